@@ -1,0 +1,29 @@
+"""Test configuration: float64 everywhere, a persistent compilation cache, shared fixtures."""
+
+import os
+import pathlib
+
+os.environ.setdefault("JAX_ENABLE_X64", "1")
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+_cache = pathlib.Path(__file__).resolve().parents[1] / ".jax_cache"
+jax.config.update("jax_compilation_cache_dir", str(_cache))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def model():
+    import kdto
+
+    return kdto.models.load()
+
+
+@pytest.fixture(scope="session")
+def mj_model():
+    import kdto
+
+    return kdto.models.load_mujoco()
