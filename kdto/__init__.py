@@ -5,6 +5,9 @@ target to rest with the least disturbance to its base (Yan, Yuan, Xu, Hu, Liang)
 """
 
 from . import models, robot, rotations, target
+from ._solution import RESULTS, Solution, SolverOptions
+from ._solve import Guess, solve, solve_batch, solve_refined
+from .ocp import OCP
 from .robot import RobotModel
 from .target import TargetParams
 

@@ -238,12 +238,13 @@ def rotation_vector(R: Float[Array, "... 3 3"]) -> Float[Array, "... 3"]:
     at the identity.
     """
     v = unskew(R)
-    s = jnp.linalg.norm(v, axis=-1)
+    s2 = jnp.sum(v * v, axis=-1)
     c = 0.5 * (jnp.trace(R, axis1=-2, axis2=-1) - 1.0)
-    theta = jnp.arctan2(s, c)
-    small = s < 1e-6
-    s_safe = jnp.where(small, 1.0, s)
-    factor = jnp.where(small, 1.0 + theta**2 / 6.0, theta / s_safe)
+    small = s2 < 1e-12
+    # sqrt only of a value bounded away from 0: the gradient of |v| at v = 0 is 0 * inf = NaN.
+    s_safe = jnp.sqrt(jnp.where(small, 1.0, s2))
+    theta = jnp.arctan2(s_safe, c)
+    factor = jnp.where(small, 1.0 + s2 / 6.0, theta / s_safe)
     return v * factor[..., None]
 
 

@@ -1,0 +1,366 @@
+r"""The collocation NLP in scaled variables, with its stage structure exposed.
+
+Decision vector $z = (\tilde X, \tilde U, \tilde T)$ flattened, with $x = x_c + x_s\tilde x$,
+$u = u_c + u_s\tilde u$, $T = T_s\tilde T$.  Fixed components of $x(0)$, $x(T)$ are eliminated:
+they are overwritten on unpacking, so their entries of $z$ never matter.
+
+Every defect row is linear in the scaled states and in $\tilde G_j = T f(t_j, x_j, u_j) / x_s$
+(see `Transcription.defect_coefficients`), so the Hessian of the augmented Lagrangian is
+
+$$\nabla^2\Phi = \sum_j \nabla^2_{(\zeta_j, \tilde T)}\psi_j + \mu\sum_k J_k^T J_k
++ \nabla^2\psi_B + \mu\,\mathrm{diag}(\text{active bounds}),$$
+
+with per-point terms $\psi_j = w_j T L_j / f_s + \bar w_j^T\tilde G_j + \mathrm{PHR}(g_j)$
+($\bar w$ the defect multipliers $\lambda + \mu c$ pulled back to the points), per-segment defect
+Jacobians $J_k$, and the boundary term $\psi_B$ (terminal cost and boundary constraints).  In
+stage order ($\zeta_j = (\tilde x_j, \tilde u_j)$) it is block-banded with a dense row and column
+for $\tilde T$; `newton_system` assembles it for `kdto._newton`.  (The cross block between
+$x(0)$ and $x(T)$ that a boundary term may create is left out of that matrix: an approximation
+that only matters when both ends are free and coupled.)
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _banded
+from ._auglag import Multipliers, _bound_gaps, _clip, _phr_inequality
+from ._transcription import Transcription
+from .ocp import OCP, ResolvedOCP
+
+
+class Scaling(eqx.Module):
+    x_center: jax.Array
+    x_scale: jax.Array
+    u_center: jax.Array
+    u_scale: jax.Array
+    T_scale: jax.Array
+    f_scale: jax.Array
+
+
+class CollocationNLP(eqx.Module):
+    ocp: OCP
+    tr: Transcription
+    r: ResolvedOCP
+    s: Scaling
+    p: object
+    lower: jax.Array
+    upper: jax.Array
+
+    # -- sizes and layout --------------------------------------------------------------------
+    @property
+    def n(self):
+        return self.ocp.num_states
+
+    @property
+    def m(self):
+        return self.ocp.num_controls
+
+    @property
+    def M(self):
+        return self.tr.num_points
+
+    @property
+    def free_time(self):
+        return not self.ocp.fixed_time
+
+    def continuation_mask(self):
+        """The entries that time continuation holds: the final time."""
+        mask = np.zeros(self.M * (self.n + self.m) + (1 if self.free_time else 0), bool)
+        if self.free_time:
+            mask[-1] = True
+        return jnp.asarray(mask)
+
+    def fixed_mask(self):
+        mask = np.zeros((self.M, self.n), bool)
+        mask[0] = self.ocp.x0_fixed
+        mask[-1] |= np.asarray(self.ocp.xT_fixed)
+        return mask
+
+    def fixed_values(self):
+        """Scaled values of the fixed boundary components (rows 0 and M-1), zero elsewhere."""
+        v = jnp.zeros((self.M, self.n), self.s.x_scale.dtype)
+        x0 = jnp.where(jnp.asarray(self.ocp.x0_fixed), (self.r.x0 - self.s.x_center) / self.s.x_scale, 0.0)
+        xT = jnp.where(jnp.asarray(self.ocp.xT_fixed), (self.r.xT - self.s.x_center) / self.s.x_scale, 0.0)
+        v = v.at[0].set(x0)
+        return v.at[-1].set(jnp.where(jnp.asarray(self.ocp.xT_fixed), xT, v[-1]))
+
+    def pack(self, X, U, T):
+        s = self.s
+        parts = [((X - s.x_center) / s.x_scale).ravel(), ((U - s.u_center) / s.u_scale).ravel()]
+        if self.free_time:
+            parts.append(jnp.atleast_1d(T / s.T_scale))
+        return jnp.concatenate(parts)
+
+    def split(self, z):
+        """z -> stage matrix Z (M, n+m) of raw scaled entries, and scaled time."""
+        M, n, m = self.M, self.n, self.m
+        Xt = z[: M * n].reshape(M, n)
+        Ut = z[M * n : M * (n + m)].reshape(M, m)
+        Tt = z[M * (n + m)] if self.free_time else jnp.ones((), z.dtype)
+        return jnp.concatenate([Xt, Ut], axis=1), Tt
+
+    def join(self, Z, Tt):
+        n = self.n
+        parts = [Z[:, :n].ravel(), Z[:, n:].ravel()]
+        if self.free_time:
+            parts.append(jnp.atleast_1d(Tt))
+        return jnp.concatenate(parts)
+
+    def time(self, Tt):
+        return self.s.T_scale * Tt if self.free_time else self.r.T_min
+
+    def _point(self, zeta, Tt, mask, fixed):
+        n = self.n
+        xt = jnp.where(mask, fixed, zeta[:n])
+        x = self.s.x_center + self.s.x_scale * xt
+        u = self.s.u_center + self.s.u_scale * zeta[n:]
+        return xt, x, u, self.time(Tt)
+
+    def unpack(self, z):
+        Z, Tt = self.split(z)
+        mask, fixed = jnp.asarray(self.fixed_mask()), self.fixed_values()
+        Xt = jnp.where(mask, fixed, Z[:, : self.n])
+        X = self.s.x_center + self.s.x_scale * Xt
+        U = self.s.u_center + self.s.u_scale * Z[:, self.n :]
+        return X, U, self.time(Tt)
+
+    # -- per-point functions -------------------------------------------------------------------
+    def point_G(self, zeta, Tt, tau, mask, fixed):
+        r"""$\tilde G_j = T f(T\tau_j, x_j, u_j) / x_s$."""
+        _, x, u, T = self._point(zeta, Tt, mask, fixed)
+        return T * self.ocp.dynamics(T * tau, x, u, self.p) / self.s.x_scale
+
+    def point_cost(self, zeta, Tt, tau, weight, mask, fixed):
+        if self.ocp.running_cost is None:
+            return jnp.zeros((), zeta.dtype)
+        _, x, u, T = self._point(zeta, Tt, mask, fixed)
+        return weight * T * self.ocp.running_cost(T * tau, x, u, self.p) / self.s.f_scale
+
+    def point_path(self, zeta, Tt, tau, mask, fixed):
+        if self.ocp.path_constraints is None:
+            return jnp.zeros((0,), zeta.dtype)
+        _, x, u, T = self._point(zeta, Tt, mask, fixed)
+        return jnp.atleast_1d(self.ocp.path_constraints(T * tau, x, u, self.p))
+
+    def boundary_terms(self, x0t, xTt, Tt):
+        """(terminal cost / f_scale, boundary constraints h) from scaled boundary states."""
+        T = self.time(Tt)
+        x0 = self.s.x_center + self.s.x_scale * x0t
+        xT = self.s.x_center + self.s.x_scale * xTt
+        f = (
+            self.ocp.terminal_cost(T, x0, xT, self.p) / self.s.f_scale
+            if self.ocp.terminal_cost is not None
+            else jnp.zeros((), x0.dtype)
+        )
+        h = (
+            jnp.atleast_1d(self.ocp.boundary_constraints(T, x0, xT, self.p))
+            if self.ocp.boundary_constraints is not None
+            else jnp.zeros((0,), x0.dtype)
+        )
+        return f, h
+
+    def _point_data(self):
+        return (
+            self.tr.point_tau(),
+            self.tr.quadrature_weights(),
+            jnp.asarray(self.fixed_mask()),
+            self.fixed_values(),
+        )
+
+    def _defects(self, Xt, G):
+        """Scaled defect rows (N, R, n) from scaled states and G (both (M, n))."""
+        cx, cg, sp = self.tr.defect_coefficients()
+        return jnp.einsum("rp,kpn->krn", cx, Xt[sp]) + jnp.einsum("krp,kpn->krn", cg, G[sp])
+
+    # -- the flat evaluation ---------------------------------------------------------------------
+    def evaluate(self, z):
+        """(f / f_scale, c, g): scaled objective, equality (defects then h), inequality rows."""
+        Z, Tt = self.split(z)
+        tau, w, mask, fixed = self._point_data()
+        Xt = jnp.where(mask, fixed, Z[:, : self.n])
+        G = jax.vmap(self.point_G, in_axes=(0, None, 0, 0, 0))(Z, Tt, tau, mask, fixed)
+        L = jax.vmap(self.point_cost, in_axes=(0, None, 0, 0, 0, 0))(Z, Tt, tau, w, mask, fixed)
+        g = jax.vmap(self.point_path, in_axes=(0, None, 0, 0, 0))(Z, Tt, tau, mask, fixed)
+        fB, h = self.boundary_terms(Xt[0], Xt[-1], Tt)
+        d = self._defects(Xt, G)
+        return fB + jnp.sum(L), jnp.concatenate([d.ravel(), h]), g.ravel()
+
+    @property
+    def num_defect_rows(self):
+        return self.tr.num_defects * self.n
+
+    # -- the Newton system -----------------------------------------------------------------------
+    def newton_system(self, z, mult: Multipliers, mu, bound_terms: bool = True) -> NewtonSystem:
+        n, m, M = self.n, self.m, self.M
+        s = n + m
+        zc = _clip(z, self.lower, self.upper)
+        Z, Tt = self.split(zc)
+        tau, w, mask, fixed = self._point_data()
+        cx, cg, sp = self.tr.defect_coefficients()
+        N, R, P = cg.shape
+        nd = self.num_defect_rows
+
+        Xt = jnp.where(mask, fixed, Z[:, :n])
+        G = jax.vmap(self.point_G, in_axes=(0, None, 0, 0, 0))(Z, Tt, tau, mask, fixed)
+        d = self._defects(Xt, G)
+        ybar = mult.lam[:nd].reshape(N, R, n) + mu * d
+        # Pull the defect multipliers back to the points: wbar_j = sum cg[k,r,p] ybar[k,r].
+        contrib = jnp.einsum("krp,krn->kpn", cg, ybar)
+        wbar = jnp.zeros((M, n), z.dtype).at[sp].add(contrib)
+        ng = jax.eval_shape(self.point_path, Z[0], Tt, tau[0], mask[0], fixed[0]).shape[0]
+        nu_path = mult.nu.reshape(M, ng) if ng else jnp.zeros((M, 0), z.dtype)
+
+        def psi(v, tj, wj, mj, fj, wbj, nuj):
+            zeta, tt = v[:s], v[s]
+            out = self.point_cost(zeta, tt, tj, wj, mj, fj) + jnp.dot(wbj, self.point_G(zeta, tt, tj, mj, fj))
+            if ng:
+                out = out + _phr_inequality(nuj, self.point_path(zeta, tt, tj, mj, fj), mu)
+            return out
+
+        V = jnp.concatenate([Z, jnp.broadcast_to(Tt, (M, 1))], axis=1)
+        Hp = jax.vmap(jax.hessian(psi))(V, tau, w, mask, fixed, wbar, nu_path)
+        JG = jax.vmap(jax.jacfwd(lambda v, tj, mj, fj: self.point_G(v[:s], v[s], tj, mj, fj)))(
+            V, tau, mask, fixed
+        )  # (M, n, s+1)
+
+        # Segment Jacobians: rows (R, n), columns (P, s) + T.
+        Ex = jnp.concatenate([jax.vmap(jnp.diag)(1.0 - mask.astype(z.dtype)), jnp.zeros((M, n, m), z.dtype)], axis=2)
+        JGs = JG[sp]  # (N, P, n, s+1)
+        Exs = Ex[sp]  # (N, P, n, s)
+        Jz = cx[None, :, :, None, None] * Exs[:, None] + cg[:, :, :, None, None] * JGs[:, None, :, :, :s]
+        JT = jnp.einsum("krp,kpn->krn", cg, JGs[..., s])  # (N, R, n)
+        Jz = Jz.transpose(0, 1, 3, 2, 4).reshape(N, R * n, P * s)
+        J = jnp.concatenate([Jz, JT.reshape(N, R * n, 1)], axis=2)
+        S = mu * jnp.einsum("kai,kaj->kij", J, J)  # (N, P*s+1, P*s+1)
+
+        Pd = Hp[:, :s, :s]
+        Cd = Hp[:, :s, s]
+        Dd = jnp.sum(Hp[:, s, s])
+        Q = jnp.zeros((M - 1, s, s), z.dtype)
+        R2 = jnp.zeros((max(M - 2, 0), s, s), z.dtype)
+        blk = lambda a, b: S[:, a * s : (a + 1) * s, b * s : (b + 1) * s]
+        if P == 2:
+            Pd = Pd.at[:-1].add(blk(0, 0)).at[1:].add(blk(1, 1))
+            Q = Q + blk(1, 0)
+        else:
+            Pd = Pd.at[0:-1:2].add(blk(0, 0)).at[1::2].add(blk(1, 1)).at[2::2].add(blk(2, 2))
+            Q = Q.at[0::2].add(blk(1, 0)).at[1::2].add(blk(2, 1))
+            R2 = R2.at[0::2].add(blk(2, 0))
+        Cd = Cd.at[sp].add(S[:, : P * s, P * s].reshape(N, P, s))
+        Dd = Dd + jnp.sum(S[:, P * s, P * s])
+
+        if self.ocp.terminal_cost is not None or self.ocp.boundary_constraints is not None:
+            lam_h = mult.lam[nd:]
+
+            def psiB(v):
+                x0t, xTt, tt = v[:n], v[n : 2 * n], v[2 * n]
+                x0t = jnp.where(mask[0], fixed[0], x0t)
+                xTt = jnp.where(mask[-1], fixed[-1], xTt)
+                f, h = self.boundary_terms(x0t, xTt, tt)
+                return f + jnp.dot(lam_h, h) + 0.5 * mu * jnp.dot(h, h)
+
+            HB = jax.hessian(psiB)(jnp.concatenate([Xt[0], Xt[-1], jnp.atleast_1d(Tt)]))
+            Pd = Pd.at[0, :n, :n].add(HB[:n, :n]).at[-1, :n, :n].add(HB[n : 2 * n, n : 2 * n])
+            Cd = Cd.at[0, :n].add(HB[:n, 2 * n]).at[-1, :n].add(HB[n : 2 * n, 2 * n])
+            Dd = Dd + HB[2 * n, 2 * n]
+
+        if bound_terms:
+            lo, hi = _bound_gaps(self, z)
+            act = mu * ((mult.nu_lo + mu * lo > 0).astype(z.dtype) + (mult.nu_hi + mu * hi > 0).astype(z.dtype))
+        else:
+            act = jnp.zeros_like(z)
+        actZ, actT = self.split(act)
+        diag = actZ + jnp.concatenate([mask.astype(z.dtype), jnp.zeros((M, m), z.dtype)], axis=1)
+        Pd = Pd + jax.vmap(jnp.diag)(diag)
+        Dd = Dd + (actT if self.free_time else 0.0)
+        return NewtonSystem(P=Pd, Q=Q, R2=R2, C=Cd, D=Dd, hermite=(P == 3), free_time=self.free_time)
+
+
+class NewtonSystem(eqx.Module):
+    """The stage-ordered Hessian: point blocks P (M, s, s), first and second sub-diagonal blocks
+    Q (M-1, s, s), R2 (M-2, s, s), and the border for T: C (M, s), D ()."""
+
+    P: jax.Array
+    Q: jax.Array
+    R2: jax.Array
+    C: jax.Array
+    D: jax.Array
+    hermite: bool = eqx.field(static=True)
+    free_time: bool = eqx.field(static=True)
+
+    def restricted(self, active_Z, active_T, diag_Z, diag_T):
+        """The system with the `active` variables removed: their rows and columns zeroed and
+        their diagonal set to `diag` (projected Newton, Bertsekas 1982)."""
+        kz = 1.0 - active_Z.astype(self.P.dtype)
+        kt = 1.0 - jnp.asarray(active_T, self.P.dtype)
+        P = self.P * kz[:, :, None] * kz[:, None, :] + jax.vmap(jnp.diag)(active_Z * diag_Z)
+        Q = self.Q * kz[1:, :, None] * kz[:-1, None, :]
+        R2 = self.R2 * kz[2:, :, None] * kz[:-2, None, :]
+        C = self.C * kz * kt
+        D = self.D * kt + (1.0 - kt) * diag_T
+        return NewtonSystem(P=P, Q=Q, R2=R2, C=C, D=D, hermite=self.hermite, free_time=self.free_time)
+
+    def superblocks(self, delta):
+        P, Q, R2, C = self.P, self.Q, self.R2, self.C
+        M, s, _ = P.shape
+        eye = jnp.eye(s, dtype=P.dtype)
+        P = P + delta * eye
+        if not self.hermite:
+            return P, Q, C
+        # Pad to an even number of points with an identity block, then pair them up.
+        P = jnp.concatenate([P, eye[None]], 0)
+        Q = jnp.concatenate([Q, jnp.zeros((1, s, s), P.dtype)], 0)
+        R2 = jnp.concatenate([R2, jnp.zeros((2, s, s), P.dtype)], 0)
+        C = jnp.concatenate([C, jnp.zeros((1, s), P.dtype)], 0)
+        K = (M + 1) // 2
+        Pe, Po = P[0::2], P[1::2]
+        Qe = Q[0::2]  # H[2k+1, 2k]
+        Qo = Q[1::2]  # H[2k+2, 2k+1]
+        Re = R2[0::2]  # H[2k+2, 2k]
+        D = jnp.concatenate(
+            [jnp.concatenate([Pe, jnp.swapaxes(Qe, 1, 2)], 2), jnp.concatenate([Qe, Po], 2)], 1
+        )
+        z = jnp.zeros((K - 1, s, s), P.dtype)
+        E = jnp.concatenate(
+            [jnp.concatenate([Re[: K - 1], Qo[: K - 1]], 2), jnp.concatenate([z, z], 2)], 1
+        )
+        return D, E, C.reshape(K, 2 * s)
+
+    def solve(self, rZ, rT, delta, frozen=False):
+        """Solve (H + delta I) x = r; rZ (M, s) stage-ordered, rT scalar; with `frozen` the
+        final time is held (its row and column dropped).  Returns (xZ, xT)."""
+        M, s = rZ.shape
+        Dblk, Eblk, Cblk = self.superblocks(delta)
+        K, b = Dblk.shape[0], Dblk.shape[1]
+        rpad = jnp.concatenate([rZ, jnp.zeros((K * b // s - M, s), rZ.dtype)], 0).reshape(K, b)
+        L, F = _banded.factor(Dblk, Eblk)
+        if self.free_time:
+            rhs = jnp.stack([rpad, Cblk], axis=-1)
+            sol = _banded.solve(L, F, rhs)
+            y, Y = sol[..., 0], sol[..., 1]
+            schur = self.D + delta - jnp.sum(Cblk * Y)
+            xT = jnp.where(frozen, 0.0, (rT - jnp.sum(Cblk * y)) / schur)
+            x = y - Y * xT
+        else:
+            x = _banded.solve(L, F, rpad)
+            xT = jnp.zeros((), rZ.dtype)
+        return x.reshape(-1, s)[:M], xT
+
+    def dense(self):
+        """The dense Hessian in stage order with T last (tests only)."""
+        M, s, _ = self.P.shape
+        H = jnp.zeros((M * s + 1, M * s + 1), self.P.dtype)
+        for j in range(M):
+            H = H.at[j * s : (j + 1) * s, j * s : (j + 1) * s].set(self.P[j])
+        for j in range(M - 1):
+            H = H.at[(j + 1) * s : (j + 2) * s, j * s : (j + 1) * s].set(self.Q[j])
+            H = H.at[j * s : (j + 1) * s, (j + 1) * s : (j + 2) * s].set(self.Q[j].T)
+        for j in range(M - 2):
+            H = H.at[(j + 2) * s : (j + 3) * s, j * s : (j + 1) * s].set(self.R2[j])
+            H = H.at[j * s : (j + 1) * s, (j + 2) * s : (j + 3) * s].set(self.R2[j].T)
+        H = H.at[: M * s, M * s].set(self.C.ravel()).at[M * s, : M * s].set(self.C.ravel())
+        return H.at[M * s, M * s].set(self.D)

@@ -1,0 +1,187 @@
+"""Result types: status codes, solver options and the `Solution` pytree."""
+
+from __future__ import annotations
+
+import enum
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+from ._transcription import Transcription
+
+
+class RESULTS(enum.IntEnum):
+    """Solver status codes, carried per batch element as int32 arrays (`Solution.status`)."""
+
+    converged = 0
+    max_iterations = 1
+    diverged = 2
+    infeasible = 3
+
+    @property
+    def message(self) -> str:
+        return _MESSAGES[self]
+
+    @classmethod
+    def describe(cls, code) -> str:
+        return cls(int(code)).name
+
+
+_MESSAGES = {
+    RESULTS.converged: "converged: constraints and stationarity within tolerance",
+    RESULTS.max_iterations: "stopped at the iteration limit before reaching the tolerances",
+    RESULTS.diverged: "diverged: a non-finite value appeared",
+    RESULTS.infeasible: "infeasible: the constraint violation stalled at the maximum penalty",
+}
+
+
+class SolverOptions(eqx.Module):
+    r"""Options of `kdto.solve` (all static: changing one recompiles).
+
+    - `constraint_tol`: max scaled constraint violation (defects in units of each state's scale,
+      bounds in units of each variable's scale, user constraints as given).
+    - `optimality_tol`: max-norm of the scaled Lagrangian gradient.
+    - `max_outer`, `max_inner`: augmented-Lagrangian and inner iteration limits (per outer
+      iteration); `max_linesearch`: zoom line-search steps.
+    - `penalty_init` (default: 10 for L-BFGS, 1e5 for Newton), `penalty_growth`,
+      `penalty_max`: the penalty $\mu$ schedule in scaled units (PHR; Nocedal & Wright 2006,
+      Algorithm 17.4).
+    - `inner_tol_init`: the first inner tolerance; it falls tenfold per outer iteration down to
+      `optimality_tol`.
+    - `memory`: L-BFGS history length.
+    - `inner`: `"lbfgs"` (optax's L-BFGS with its zoom line search; the default) or `"newton"`
+      (structured Newton on the same subproblem, block-banded Cholesky; see `kdto._newton`),
+      with `max_newton` Newton iterations per outer iteration; its bounds are handled by a log
+      barrier whose weight starts at `barrier_init` and falls superlinearly to `barrier_min`.
+    - `time_continuation`: for a free final time, hold T at its guess for up to this many outer
+      iterations, until the scaled violation is below `time_release_violation` (0 disables).
+    - `dtype`: `"float64"` (reference) or `"float32"`.
+    - `state_scale`, `control_scale`: override the automatic scales (tuples or None).
+    """
+
+    constraint_tol: float = eqx.field(static=True, default=1e-7)
+    optimality_tol: float = eqx.field(static=True, default=1e-6)
+    max_outer: int = eqx.field(static=True, default=40)
+    max_inner: int = eqx.field(static=True, default=3000)
+    max_linesearch: int = eqx.field(static=True, default=25)
+    penalty_init: float | None = eqx.field(static=True, default=None)
+    penalty_growth: float = eqx.field(static=True, default=10.0)
+    penalty_max: float = eqx.field(static=True, default=1e9)
+    inner_tol_init: float = eqx.field(static=True, default=1e-2)
+    memory: int = eqx.field(static=True, default=20)
+    inner: str = eqx.field(static=True, default="lbfgs")
+    max_newton: int = eqx.field(static=True, default=60)
+    barrier_init: float = eqx.field(static=True, default=0.1)
+    barrier_min: float = eqx.field(static=True, default=1e-9)
+    time_continuation: int = eqx.field(static=True, default=3)
+    time_release_violation: float = eqx.field(static=True, default=1e-3)
+    dtype: str = eqx.field(static=True, default="float64")
+    state_scale: tuple | None = eqx.field(static=True, default=None)
+    control_scale: tuple | None = eqx.field(static=True, default=None)
+
+    def __check_init__(self):
+        if self.inner not in ("lbfgs", "newton"):
+            raise ValueError(f"options.inner must be 'lbfgs' or 'newton'; got {self.inner!r}")
+        if self.dtype not in ("float64", "float32"):
+            raise ValueError(f"options.dtype must be 'float64' or 'float32'; got {self.dtype!r}")
+        for name in ("constraint_tol", "optimality_tol", "inner_tol_init", "initial_penalty"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"options.{name} must be positive")
+        if self.penalty_growth <= 1:
+            raise ValueError("options.penalty_growth must be > 1")
+
+
+    @property
+    def initial_penalty(self) -> float:
+        """`penalty_init`, or its default: 10 for L-BFGS, 1e5 for Newton (which is insensitive to
+        the conditioning a large penalty brings, and a weak first penalty lets the first
+        subproblems trade feasibility for objective, e.g. by collapsing a free final time)."""
+        if self.penalty_init is not None:
+            return float(self.penalty_init)
+        return 1e5 if self.inner == "newton" else 10.0
+
+
+class Multipliers(eqx.Module):
+    """Lagrange multipliers at the solution (PHR sign convention: L = f + lam.c + nu.g)."""
+
+    defects: Float[Array, "D n"]
+    boundary: Float[Array, " nh"]
+    path: Float[Array, "M ng"]
+    lower: Float[Array, " nz"]
+    upper: Float[Array, " nz"]
+
+
+class Iterations(eqx.Module):
+    outer: Int[Array, ""]
+    inner: Int[Array, ""]
+
+
+class Solution(eqx.Module):
+    """The result of `kdto.solve` (a pytree; under `solve_batch` every leaf gains a batch axis).
+
+    **Fields:**
+
+    - `t` (M,), `x` (M, n), `u` (M, m): the collocation points (mesh nodes, and for
+      Hermite-Simpson the segment midpoints interleaved); `xdot` (M, n) the dynamics there.
+    - `T`: final time; `cost`: objective value (grid quadrature).
+    - `status`: a `RESULTS` code; `converged`: `status == converged`.
+    - `max_defect`: max scaled defect; `max_bound_violation`: max scaled bound violation;
+      `max_path_violation`, `max_boundary_violation`: user constraints as given.
+    - `iterations`: `outer` (augmented-Lagrangian) and total `inner` iterations.
+    - `kkt_residual`: max-norm of the scaled Lagrangian gradient.
+    - `multipliers`: `Multipliers`; with `penalty` and `z` (the scaled decision vector) they
+      define the active set and the KKT system for implicit differentiation.
+    - `segment_error` (N, n): per-segment dynamics-residual integral (OptimTraj's error).
+    - `transcription`: the method and mesh.
+    """
+
+    t: Float[Array, " M"]
+    x: Float[Array, "M n"]
+    u: Float[Array, "M m"]
+    xdot: Float[Array, "M n"]
+    T: Float[Array, ""]
+    cost: Float[Array, ""]
+    status: Int[Array, ""]
+    converged: Bool[Array, ""]
+    max_defect: Float[Array, ""]
+    max_bound_violation: Float[Array, ""]
+    max_path_violation: Float[Array, ""]
+    max_boundary_violation: Float[Array, ""]
+    iterations: Iterations
+    kkt_residual: Float[Array, ""]
+    multipliers: Multipliers
+    penalty: Float[Array, ""]
+    z: Float[Array, " nz"]
+    segment_error: Float[Array, "N n"]
+    transcription: Transcription
+
+    @property
+    def method(self) -> str:
+        return self.transcription.method
+
+    @property
+    def num_segments(self) -> int:
+        return self.transcription.num_segments
+
+    @property
+    def nodes(self):
+        """(t, x, u) at the mesh nodes only."""
+        st = self.transcription.node_stride
+        return self.t[..., ::st], self.x[..., ::st, :], self.u[..., ::st, :]
+
+    def interpolate(self, t):
+        """`(x(t), u(t))` from the method's own interpolant (see `kdto._transcription`).
+
+        Works on an unbatched `Solution`; for a batch use `jax.vmap`.
+        """
+        if self.T.ndim:
+            raise ValueError("interpolate() needs an unbatched Solution; use jax.vmap over a batch")
+        return self.transcription.interpolate(self.x, self.u, self.xdot, self.T, t)
+
+    def message(self) -> str:
+        return RESULTS(int(self.status)).message if self.status.ndim == 0 else str(self.status)
+
+
+def status_code(x) -> Array:
+    return jnp.asarray(x, jnp.int32)

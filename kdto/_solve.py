@@ -1,0 +1,360 @@
+"""`solve` / `solve_batch`: transcribe an `OCP`, scale it, run the augmented Lagrangian.
+
+Scaling (automatic, from the bounds): each state or control component with two finite bounds
+is mapped affinely onto [-1, 1]; one with an infinite bound is divided by its typical size (the
+largest of its boundary values, guess and finite bound; 1 if all are zero).  The final time is
+divided by its guess, defects by their state's scale, and the objective by
+max(1, |objective at the guess|).  Forces of 30 N, positions of 0.1 m and times of 5 s all become
+O(1) numbers.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _auglag
+from ._nlp import CollocationNLP, Scaling
+from ._solution import Iterations, Multipliers, Solution, SolverOptions, status_code
+from ._transcription import Transcription, refine_mesh, uniform_mesh
+from .ocp import OCP, ResolvedOCP, validate_parameters
+
+__all__ = ["solve", "solve_batch", "solve_refined", "Guess"]
+
+
+class Guess(eqx.Module):
+    """An initial guess: the final time and states/controls at times `t` (linearly
+    interpolated onto the collocation points).  With `t`, `x`, `u` left `None`, only the final
+    time is given and the default guess (boundary states interpolated linearly, zero controls)
+    is used with it."""
+
+    T: object
+    t: object = None
+    x: object = None
+    u: object = None
+
+
+def _dtype(options: SolverOptions):
+    if options.dtype == "float64":
+        if not jax.config.jax_enable_x64:
+            raise ValueError(
+                "kdto's reference path is float64: call jax.config.update('jax_enable_x64', True) "
+                "before creating arrays (or pass options=SolverOptions(dtype='float32'))"
+            )
+        return jnp.float64
+    return jnp.float32
+
+
+def _cast(tree, dtype):
+    def c(v):
+        if eqx.is_array_like(v) and jnp.issubdtype(jnp.asarray(v).dtype, jnp.floating):
+            return jnp.asarray(v, dtype)
+        return v
+
+    return jax.tree_util.tree_map(c, tree)
+
+
+def _component_scales(lo, hi, typical, override):
+    finite = jnp.isfinite(lo) & jnp.isfinite(hi) & (hi > lo)
+    lo_s, hi_s = jnp.where(finite, lo, 0.0), jnp.where(finite, hi, 0.0)
+    center = jnp.where(finite, 0.5 * (lo_s + hi_s), 0.0)
+    # A magnitude far below the vector's largest one carries no scale information (a zero rate
+    # in the guess, say): fall back to 1.
+    tiny = typical <= 1e-6 * jnp.maximum(1.0, jnp.max(jnp.where(jnp.isfinite(typical), typical, 0.0)))
+    typ = jnp.where(tiny, 1.0, typical)
+    scale = jnp.where(finite, 0.5 * (hi_s - lo_s), typ)
+    if override is not None:
+        scale = jnp.broadcast_to(jnp.asarray(override, lo.dtype), lo.shape)
+        center = jnp.zeros_like(lo)
+    return center, scale
+
+
+def _finite_abs(a):
+    return jnp.where(jnp.isfinite(a), jnp.abs(a), 0.0)
+
+
+def _default_T(r: ResolvedOCP):
+    finite_hi = jnp.isfinite(r.T_max)
+    mid = 0.5 * (r.T_min + jnp.where(finite_hi, r.T_max, 0.0))
+    return jnp.where(finite_hi, mid, jnp.maximum(r.T_min, 1.0))
+
+
+def _initial_guess(ocp: OCP, r: ResolvedOCP, tr: Transcription, guess):
+    """States (M, n), controls (M, m) and T for the collocation points."""
+    tau = tr.point_tau()
+    if guess is None or (isinstance(guess, Guess) and guess.t is None):
+        if ocp.fixed_time:
+            T = r.T_min
+        else:
+            T = _default_T(r) if guess is None else jnp.asarray(guess.T, r.x0.dtype)
+        mid = jnp.where(
+            jnp.isfinite(r.state_lo) & jnp.isfinite(r.state_hi),
+            0.5 * (jnp.where(jnp.isfinite(r.state_lo), r.state_lo, 0) + jnp.where(jnp.isfinite(r.state_hi), r.state_hi, 0)),
+            jnp.clip(0.0, r.state_lo, r.state_hi),
+        )
+        a = jnp.where(jnp.isnan(r.x0), jnp.where(jnp.isnan(r.xT), mid, r.xT), r.x0)
+        b = jnp.where(jnp.isnan(r.xT), a, r.xT)
+        X = a[None] + tau[:, None] * (b - a)[None]
+        U = jnp.broadcast_to(jnp.clip(0.0, r.control_lo, r.control_hi), (tr.num_points, ocp.num_controls))
+        return X, U, jnp.asarray(T, X.dtype)
+    if isinstance(guess, Solution):
+        T = jnp.asarray(r.T_min if ocp.fixed_time else guess.T, r.x0.dtype)
+        X, U = guess.transcription.interpolate(guess.x, guess.u, guess.xdot, guess.T, tau * guess.T)
+        return X, U, T
+    T = jnp.asarray(r.T_min if ocp.fixed_time else guess.T, r.x0.dtype)
+    tg = jnp.asarray(guess.t, r.x0.dtype)
+    tq = tau * T
+    xg, ug = jnp.asarray(guess.x, r.x0.dtype), jnp.asarray(guess.u, r.x0.dtype)
+    X = jax.vmap(lambda col: jnp.interp(tq, tg * (T / tg[-1]), col), in_axes=1, out_axes=1)(xg)
+    U = jax.vmap(lambda col: jnp.interp(tq, tg * (T / tg[-1]), col), in_axes=1, out_axes=1)(ug)
+    return X, U, T
+
+
+def _evaluate_points(ocp: OCP, tr: Transcription, X, U, T, p):
+    t = T * tr.point_tau()
+    F = jax.vmap(lambda ti, xi, ui: ocp.dynamics(ti, xi, ui, p))(t, X, U)
+    if ocp.running_cost is not None:
+        L = jax.vmap(lambda ti, xi, ui: ocp.running_cost(ti, xi, ui, p))(t, X, U)
+        running = T * jnp.dot(tr.quadrature_weights(), L)
+    else:
+        running = jnp.zeros((), X.dtype)
+    terminal = ocp.terminal_cost(T, X[0], X[-1], p) if ocp.terminal_cost is not None else 0.0
+    if ocp.path_constraints is not None:
+        g = jax.vmap(lambda ti, xi, ui: jnp.atleast_1d(ocp.path_constraints(ti, xi, ui, p)))(t, X, U)
+    else:
+        g = jnp.zeros((tr.num_points, 0), X.dtype)
+    if ocp.boundary_constraints is not None:
+        h = jnp.atleast_1d(ocp.boundary_constraints(T, X[0], X[-1], p))
+    else:
+        h = jnp.zeros((0,), X.dtype)
+    return t, F, terminal + running, g, h
+
+
+def _solve_impl(ocp: OCP, p, guess, tr: Transcription, options: SolverOptions) -> Solution:
+    dtype = tr.mesh.dtype
+    r = ocp.resolve(p, dtype)
+    X0, U0, T0 = _initial_guess(ocp, r, tr, guess)
+    T0 = jnp.clip(T0, r.T_min, r.T_max)
+    typical_x = jnp.maximum(
+        jnp.maximum(_finite_abs(r.x0), _finite_abs(r.xT)), jnp.max(jnp.abs(X0), axis=0)
+    )
+    typical_x = jnp.maximum(typical_x, jnp.maximum(_finite_abs(r.state_lo), _finite_abs(r.state_hi)))
+    xc, xs = _component_scales(r.state_lo, r.state_hi, typical_x, options.state_scale)
+    uc, us = _component_scales(r.control_lo, r.control_hi, jnp.max(jnp.abs(U0), axis=0), options.control_scale)
+    Ts = jnp.where(T0 > 0, T0, 1.0)
+    _, _, f0, _, _ = _evaluate_points(ocp, tr, X0, U0, T0, p)
+    f_scale = jnp.maximum(1.0, jnp.where(jnp.isfinite(f0), jnp.abs(f0), 1.0))
+    scaling = Scaling(xc, xs, uc, us, Ts, f_scale)
+    nlp = CollocationNLP(ocp, tr, r, scaling, p, jnp.zeros(0, dtype), jnp.zeros(0, dtype))
+    lo, hi = _bounds(nlp)
+    nlp = eqx.tree_at(lambda a: (a.lower, a.upper), nlp, (lo, hi))
+    z0 = nlp.pack(X0, U0, T0)
+    st = _auglag.AugmentedLagrangian(options).run(nlp, z0)
+
+    zc = _auglag._clip(st.z, lo, hi)
+    X, U, T = nlp.unpack(zc)
+    t, F, cost, g, h = _evaluate_points(ocp, tr, X, U, T, p)
+    d = tr.defects(X, F, T) / xs
+    nd = d.size
+    lam = st.mult.lam
+    mult = Multipliers(
+        defects=lam[:nd].reshape(d.shape) * f_scale,
+        boundary=lam[nd:] * f_scale,
+        path=st.mult.nu.reshape(g.shape) * f_scale,
+        lower=st.mult.nu_lo * f_scale,
+        upper=st.mult.nu_hi * f_scale,
+    )
+    seg_err = tr.segment_errors(ocp.dynamics, X, U, F, T, p)
+    zero = jnp.zeros((), dtype)
+    return Solution(
+        t=t,
+        x=X,
+        u=U,
+        xdot=F,
+        T=jnp.asarray(T, dtype),
+        cost=cost,
+        status=status_code(st.status),
+        converged=st.status == 0,
+        max_defect=jnp.max(jnp.abs(d), initial=zero),
+        max_bound_violation=st.viol.bounds,
+        max_path_violation=jnp.max(jnp.maximum(g, 0.0), initial=zero),
+        max_boundary_violation=jnp.max(jnp.abs(h), initial=zero),
+        iterations=Iterations(outer=st.outer, inner=st.inner),
+        kkt_residual=st.kkt,
+        multipliers=mult,
+        penalty=st.mu,
+        z=st.z,
+        segment_error=seg_err / xs,
+        transcription=tr,
+    )
+
+
+def _bounds(nlp: CollocationNLP):
+    s, r = nlp.s, nlp.r
+    free = ~jnp.asarray(nlp.fixed_mask())
+    xl = jnp.where(free, ((r.state_lo - s.x_center) / s.x_scale)[None], -jnp.inf)
+    xh = jnp.where(free, ((r.state_hi - s.x_center) / s.x_scale)[None], jnp.inf)
+    ul = jnp.broadcast_to((r.control_lo - s.u_center) / s.u_scale, (nlp.M, nlp.m))
+    uh = jnp.broadcast_to((r.control_hi - s.u_center) / s.u_scale, (nlp.M, nlp.m))
+    lo = [xl.ravel(), ul.ravel()]
+    hi = [xh.ravel(), uh.ravel()]
+    if nlp.free_time:
+        lo.append(jnp.atleast_1d(r.T_min / s.T_scale))
+        hi.append(jnp.atleast_1d(r.T_max / s.T_scale))
+    return jnp.concatenate(lo), jnp.concatenate(hi)
+
+
+_solve_jit = eqx.filter_jit(_solve_impl)
+
+
+def _check_guess(ocp: OCP, guess):
+    if guess is None or isinstance(guess, Solution):
+        return guess
+    if isinstance(guess, Mapping):
+        guess = Guess(**{k: guess.get(k) for k in ("T", "t", "x", "u")})
+    if not isinstance(guess, Guess):
+        raise ValueError("guess must be None, a Solution, a Guess or a mapping with keys T, t, x, u")
+    if guess.t is None:
+        if guess.x is not None or guess.u is not None:
+            raise ValueError("guess: give t, x and u together (or only T)")
+        if not np.all(np.asarray(guess.T) > 0):
+            raise ValueError("guess.T must be positive")
+        return guess
+    t, x, u = (np.asarray(v) for v in (guess.t, guess.x, guess.u))
+    if t.ndim != 1 or x.shape != (t.size, ocp.num_states) or u.shape != (t.size, ocp.num_controls):
+        raise ValueError(
+            f"guess shapes must be t (K,), x (K, {ocp.num_states}), u (K, {ocp.num_controls}); "
+            f"got {t.shape}, {x.shape}, {u.shape}"
+        )
+    if np.any(np.diff(t) <= 0) or t[0] != 0:
+        raise ValueError("guess.t must start at 0 and increase strictly")
+    return guess
+
+
+def _transcription(num_segments, method, mesh, dtype) -> Transcription:
+    if mesh is not None:
+        mesh = np.asarray(mesh, dtype=np.float64)
+        if mesh.ndim != 1 or mesh.size < 2 or mesh[0] != 0 or mesh[-1] != 1 or np.any(np.diff(mesh) <= 0):
+            raise ValueError("mesh must increase strictly from 0 to 1")
+        num_segments = mesh.size - 1
+        mesh = jnp.asarray(mesh, dtype)
+    else:
+        if not isinstance(num_segments, int | np.integer) or num_segments < 1:
+            raise ValueError(f"num_segments must be a positive integer; got {num_segments!r}")
+        mesh = uniform_mesh(int(num_segments), dtype)
+    return Transcription(method=method, num_segments=int(num_segments), mesh=mesh)
+
+
+def _check_ocp(ocp):
+    if not isinstance(ocp, OCP):
+        raise ValueError(f"expected a kdto.OCP; got {type(ocp).__name__}")
+
+
+def solve(
+    ocp: OCP,
+    p=None,
+    *,
+    num_segments: int = 50,
+    method: str = "hermite_simpson",
+    guess=None,
+    mesh=None,
+    options: SolverOptions | None = None,
+) -> Solution:
+    """Solve an `OCP` by direct collocation with the augmented-Lagrangian / L-BFGS solver.
+
+    **Arguments:**
+
+    - `ocp`: the problem; `p`: its parameters (a pytree, `{}` or `None` for none).
+    - `num_segments`: mesh segments (uniform unless `mesh` is given).
+    - `method`: `"hermite_simpson"` (default) or `"trapezoidal"`.
+    - `guess`: `None` (boundary states interpolated linearly, zero controls), a `Solution` (a
+      warm start, interpolated onto this mesh by its own method), or a `Guess`.
+    - `mesh`: optional breakpoints in [0, 1] (overrides `num_segments`).
+    - `options`: `SolverOptions`.
+
+    **Returns:** a `Solution`; check `status` / `converged` (no exception is raised inside jit).
+
+    The whole solve is one jitted function of `(ocp arrays, p, guess)`; calling it again with new
+    values reuses the compiled code.
+    """
+    _check_ocp(ocp)
+    options = options or SolverOptions()
+    dtype = _dtype(options)
+    p = {} if p is None else p
+    validate_parameters(ocp, p)
+    guess = _check_guess(ocp, guess)
+    tr = _transcription(num_segments, method, mesh, dtype)
+    return _solve_jit(_cast(ocp, dtype), _cast(p, dtype), _cast(guess, dtype), tr, options)
+
+
+def _batched_solve(ocp, p_batch, guess, tr, options, guess_batched):
+    fn = eqx.filter_vmap(
+        lambda p, g: _solve_impl(ocp, p, g, tr, options), in_axes=(0, 0 if guess_batched else None)
+    )
+    return fn(p_batch, guess)
+
+
+_solve_batch_jit = eqx.filter_jit(_batched_solve)
+
+
+def solve_batch(
+    ocp: OCP,
+    p_batch,
+    *,
+    num_segments: int = 50,
+    method: str = "hermite_simpson",
+    guess=None,
+    guess_batched: bool = False,
+    mesh=None,
+    options: SolverOptions | None = None,
+) -> Solution:
+    """`vmap` of `solve` over the leading axis of every leaf of `p_batch`.
+
+    Each element carries its own `status`; an infeasible or diverging element does not change the
+    others' answers.  `guess` is shared unless `guess_batched=True` (then it has a batch axis).
+    """
+    _check_ocp(ocp)
+    options = options or SolverOptions()
+    dtype = _dtype(options)
+    validate_parameters(ocp, p_batch, batched=True)
+    if not jax.tree_util.tree_leaves(p_batch):
+        raise ValueError("p_batch has no arrays to batch over")
+    guess = guess if guess_batched else _check_guess(ocp, guess)
+    tr = _transcription(num_segments, method, mesh, dtype)
+    return _solve_batch_jit(_cast(ocp, dtype), _cast(p_batch, dtype), _cast(guess, dtype), tr, options, guess_batched)
+
+
+def solve_refined(
+    ocp: OCP,
+    p=None,
+    *,
+    num_segments: int = 25,
+    method: str = "hermite_simpson",
+    error_tol: float = 1e-6,
+    max_rounds: int = 4,
+    max_segments: int = 400,
+    guess=None,
+    options: SolverOptions | None = None,
+) -> tuple[Solution, list[Solution]]:
+    """Solve, then bisect every segment whose error estimate (`Solution.segment_error`, in
+    scaled units) exceeds `error_tol` and re-solve warm-started, up to `max_rounds` times.
+
+    Returns the last solution and the history.  Each new mesh size compiles anew.
+    """
+    sol = solve(ocp, p, num_segments=num_segments, method=method, guess=guess, options=options)
+    history = [sol]
+    for _ in range(max_rounds):
+        err = np.asarray(jnp.max(sol.segment_error, axis=1))
+        if err.max() <= error_tol or sol.num_segments >= max_segments:
+            break
+        mesh = refine_mesh(np.asarray(sol.transcription.mesh), err, error_tol, max_segments)
+        if mesh.size - 1 == sol.num_segments:
+            break
+        sol = solve(ocp, p, method=method, guess=sol, mesh=mesh, options=options)
+        history.append(sol)
+    return sol, history
+
