@@ -114,6 +114,7 @@ class InnerResult(eqx.Module):
     iterations: Int[Array, ""]
     finite: Bool[Array, ""]
     grad: Float[Array, " nz"] | None = None
+    nu: tuple | None = None
 
 
 class _LBFGSCarry(eqx.Module):
@@ -232,16 +233,17 @@ class AugmentedLagrangian(eqx.Module):
         if newton:
             from ._newton import barrier_newton
 
-            res = barrier_newton(nlp, fun, st.z, st.omega, st.mult, mu, st.barrier, o.max_newton, keep)
+            res = barrier_newton(
+                nlp, fun, st.z, st.omega, st.mult, mu, st.barrier, o.max_newton, keep,
+                nu0=(st.mult.nu_lo, st.mult.nu_hi),
+            )  # fmt: skip
         else:
             res = lbfgs_minimize(fun, st.z, st.omega, o)
         z = res.z
         viol, (f, c, g) = violation(nlp, z)
         lo, hi = _bound_gaps(nlp, z)
         if newton:
-            from ._newton import bound_multipliers
-
-            nu_lo, nu_hi = bound_multipliers(z, nlp.lower, nlp.upper, st.barrier, keep)
+            nu_lo, nu_hi = res.nu
         else:
             nu_lo = jnp.maximum(0.0, st.mult.nu_lo + mu * lo)
             nu_hi = jnp.maximum(0.0, st.mult.nu_hi + mu * hi)
@@ -262,10 +264,10 @@ class AugmentedLagrangian(eqx.Module):
         # Birgin & Martinez 2014, tau = 1/2), or when one cut off at its iteration limit left the
         # violation almost unchanged.
         grow = ((inner_done & (v > 0.5 * st.viol.total)) | (v > 0.9 * st.viol.total)) & ~feasible
-        mu_new = jnp.where(grow, jnp.minimum(mu * o.penalty_growth, o.penalty_max), mu)
+        mu_new = jnp.where(grow, jnp.minimum(mu * o.penalty_growth, o.max_penalty), mu)
         improved = v < 0.9 * st.best_viol
         stall = jnp.where(improved, 0, st.stall + 1)
-        infeasible = (mu >= o.penalty_max) & (stall >= 8) & inner_done & ~feasible
+        infeasible = (mu >= o.max_penalty) & (stall >= 8) & inner_done & ~feasible
         omega = jnp.where(inner_done, jnp.maximum(st.omega * 0.1, o.optimality_tol), st.omega)
         # Superlinear barrier decrease after each solved subproblem (IPOPT's rule).
         barrier = jnp.where(

@@ -38,6 +38,8 @@ _SIGMA = 1e-4
 
 class _Carry(eqx.Module):
     z: Array
+    nu_lo: Array
+    nu_hi: Array
     value: Array
     grad: Array
     delta: Array
@@ -88,9 +90,24 @@ def _max_step(z, d, lo, hi, flo, fhi):
     return jnp.minimum(1.0, jnp.minimum(jnp.min(a_lo, initial=jnp.inf), jnp.min(a_hi, initial=jnp.inf)))
 
 
-def barrier_newton(nlp, fun, z0, tol, mult, mu, beta, max_iter: int, hold=False) -> InnerResult:
+def _slacks(z, lo, hi, flo, fhi):
+    slo = jnp.where(flo, z - jnp.where(flo, lo, 0.0), 1.0)
+    shi = jnp.where(fhi, jnp.where(fhi, hi, 0.0) - z, 1.0)
+    return slo, shi
+
+
+def _safeguard(nu, s, mask, beta, kappa=1e10):
+    """Keep each bound multiplier within [beta / (kappa s), kappa beta / s] (IPOPT eq. 16)."""
+    return jnp.where(mask, jnp.clip(nu, beta / (kappa * s), kappa * beta / s), 0.0)
+
+
+def barrier_newton(
+    nlp, fun, z0, tol, mult, mu, beta, max_iter: int, hold=False, nu0=None
+) -> InnerResult:
     """Minimize `fun` (the merit without bound terms) plus the log barrier of weight `beta` over
-    `nlp`'s box; `hold` marks variables kept fixed (time continuation).  Stops when the max-norm
+    `nlp`'s box, primal-dual: the bound multipliers $\nu$ are iterated with $z$ and the barrier
+    curvature is $\nu_l/(z-l) + \nu_u/(u-z)$.  `hold` marks variables kept fixed (time
+    continuation); `nu0` = (nu_lo, nu_hi) warm-starts the multipliers.  Stops when the max-norm
     of the barrier-merit gradient is below `tol`."""
     lo, hi = nlp.lower, nlp.upper
     hold = jnp.broadcast_to(jnp.asarray(hold), z0.shape)
@@ -105,15 +122,23 @@ def barrier_newton(nlp, fun, z0, tol, mult, mu, beta, max_iter: int, hold=False)
         return v + bv, jnp.where(hold, 0.0, g + bg)
 
     v0, g0 = psi(z0)
+    slo0, shi0 = _slacks(z0, lo, hi, flo, fhi)
+    if nu0 is None:
+        nu_lo0, nu_hi0 = beta / slo0, beta / shi0
+    else:
+        nu_lo0, nu_hi0 = nu0
+    nu_lo0 = _safeguard(nu_lo0, slo0, flo, beta)
+    nu_hi0 = _safeguard(nu_hi0, shi0, fhi, beta)
 
     def cond(c: _Carry):
         return (c.it < max_iter) & (_maxabs(c.grad) > tol) & ~c.stop
 
     def body(c: _Carry):
         g = c.grad
+        slo, shi = _slacks(c.z, lo, hi, flo, fhi)
+        sigma = jnp.where(flo, c.nu_lo / slo, 0.0) + jnp.where(fhi, c.nu_hi / shi, 0.0)
         system = nlp.newton_system(c.z, mult, mu, bound_terms=False)
-        _, _, bh = barrier_terms(c.z, lo, hi, beta, flo, fhi)
-        bZ, bT = nlp.split(bh)
+        bZ, bT = nlp.split(sigma)
         hZ, hT = nlp.split(hold)
         system = eqx.tree_at(
             lambda s: (s.P, s.D), system, (system.P + jax.vmap(jnp.diag)(bZ), system.D + (bT if nlp.free_time else 0.0))
@@ -155,12 +180,27 @@ def barrier_newton(nlp, fun, z0, tol, mult, mu, beta, max_iter: int, hold=False)
         # Below the rounding level of the value, the gradient judges the step.
         tiny = jnp.abs(alpha * slope) < 1e3 * eps * jnp.maximum(1.0, jnp.abs(c.value))
         ok = (ok_ls | (tiny & (_maxabs(g1) < 0.9 * _maxabs(g)))) & jnp.isfinite(v1)
+        # Multiplier step (primal-dual) with its own fraction-to-boundary rule.
+        dnu_lo = jnp.where(flo, beta / slo - c.nu_lo - (c.nu_lo / slo) * d, 0.0)
+        dnu_hi = jnp.where(fhi, beta / shi - c.nu_hi + (c.nu_hi / shi) * d, 0.0)
+        a_nu = jnp.minimum(
+            1.0,
+            jnp.minimum(
+                jnp.min(jnp.where(dnu_lo < 0, -_TAU * c.nu_lo / jnp.where(dnu_lo < 0, dnu_lo, -1.0), jnp.inf)),
+                jnp.min(jnp.where(dnu_hi < 0, -_TAU * c.nu_hi / jnp.where(dnu_hi < 0, dnu_hi, -1.0), jnp.inf)),
+            ),
+        )
         z1 = jnp.where(ok, zt, c.z)
+        slo1, shi1 = _slacks(z1, lo, hi, flo, fhi)
+        nu_lo1 = _safeguard(jnp.where(ok, c.nu_lo + a_nu * dnu_lo, c.nu_lo), slo1, flo, beta)
+        nu_hi1 = _safeguard(jnp.where(ok, c.nu_hi + a_nu * dnu_hi, c.nu_hi), shi1, fhi, beta)
         v1 = jnp.where(ok, v1, c.value)
         g1 = jnp.where(ok, g1, c.grad)
-        return _Carry(z1, v1, g1, delta, c.it + 1, ~ok)
+        return _Carry(z1, nu_lo1, nu_hi1, v1, g1, delta, c.it + 1, ~ok)
 
-    init = _Carry(z0, v0, g0, jnp.zeros((), z0.dtype), jnp.zeros((), jnp.int32), ~jnp.isfinite(v0))
+    init = _Carry(
+        z0, nu_lo0, nu_hi0, v0, g0, jnp.zeros((), z0.dtype), jnp.zeros((), jnp.int32), ~jnp.isfinite(v0)
+    )
     out = jax.lax.while_loop(cond, body, init)
     return InnerResult(
         z=out.z,
@@ -169,4 +209,5 @@ def barrier_newton(nlp, fun, z0, tol, mult, mu, beta, max_iter: int, hold=False)
         iterations=out.it,
         finite=jnp.isfinite(out.value) & jnp.all(jnp.isfinite(out.grad)),
         grad=out.grad,
+        nu=(out.nu_lo, out.nu_hi),
     )

@@ -45,7 +45,7 @@ class SolverOptions(eqx.Module):
     - `max_outer`, `max_inner`: augmented-Lagrangian and inner iteration limits (per outer
       iteration); `max_linesearch`: zoom line-search steps.
     - `penalty_init` (default: 10 for L-BFGS, 1e5 for Newton), `penalty_growth`,
-      `penalty_max`: the penalty $\mu$ schedule in scaled units (PHR; Nocedal & Wright 2006,
+      `penalty_max` (default: 1e8 for L-BFGS, 1e6 for Newton): the penalty $\mu$ schedule in scaled units (PHR; Nocedal & Wright 2006,
       Algorithm 17.4).
     - `inner_tol_init`: the first inner tolerance; it falls tenfold per outer iteration down to
       `optimality_tol`.
@@ -67,7 +67,7 @@ class SolverOptions(eqx.Module):
     max_linesearch: int = eqx.field(static=True, default=25)
     penalty_init: float | None = eqx.field(static=True, default=None)
     penalty_growth: float = eqx.field(static=True, default=10.0)
-    penalty_max: float = eqx.field(static=True, default=1e9)
+    penalty_max: float | None = eqx.field(static=True, default=None)
     inner_tol_init: float = eqx.field(static=True, default=1e-2)
     memory: int = eqx.field(static=True, default=20)
     inner: str = eqx.field(static=True, default="lbfgs")
@@ -100,6 +100,14 @@ class SolverOptions(eqx.Module):
         if self.penalty_init is not None:
             return float(self.penalty_init)
         return 1e5 if self.inner == "newton" else 10.0
+
+    @property
+    def max_penalty(self) -> float:
+        """`penalty_max`, or its default: 1e8 for L-BFGS, 1e6 for Newton (a larger penalty only
+        narrows the valley Newton has to follow; the multipliers do the rest)."""
+        if self.penalty_max is not None:
+            return float(self.penalty_max)
+        return 1e6 if self.inner == "newton" else 1e8
 
 
 class Multipliers(eqx.Module):
