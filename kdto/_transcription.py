@@ -114,7 +114,10 @@ class Transcription(eqx.Module):
         return xs.reshape(t.shape + X.shape[1:]), us.reshape(t.shape + U.shape[1:])
 
     def _interp_one(self, X, U, F, T, t):
-        tau = jnp.clip(t / T, 0.0, 1.0)
+        # `where` rather than `clip`: at t = 0 or t = T, clip's derivative is 1/2 (a tie), which
+        # would halve d/dt (and d/dT) of the interpolant at the ends.
+        tau = t / T
+        tau = jnp.where(tau < 0.0, 0.0, jnp.where(tau > 1.0, 1.0, tau))
         k, s, d = self._locate(tau)
         h = T * d
         st = self.node_stride

@@ -293,11 +293,23 @@ def validate_parameters(ocp: OCP, p, batched: bool = False) -> None:
         return
     if not any(callable(v) for v in (ocp.x0, ocp.xT, ocp.state_bounds, ocp.control_bounds, ocp.time_bounds)):
         return
-    r = ocp.resolve(p, jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
     n, m = ocp.num_states, ocp.num_controls
-    for field, v, size in (("x0", r.x0, n), ("xT", r.xT, n)):
-        if v.shape != (size,):
-            raise ValueError(f"OCP field '{field}' evaluated at p has shape {v.shape}, expected ({size},)")
+    # Check the raw values: `resolve` broadcasts them (a wrong size fails there with a bare
+    # broadcasting error, and a (1,) one would pass silently).
+    for field, size in (("x0", n), ("xT", n)):
+        if callable(getattr(ocp, field)):
+            shape = np.shape(getattr(ocp, field)(p))
+            if shape != (size,):
+                raise ValueError(f"OCP field '{field}' evaluated at p has shape {shape}, expected ({size},)")
+    for field, size in (("state_bounds", n), ("control_bounds", m)):
+        if callable(getattr(ocp, field)):
+            for side, b in zip(("lower", "upper"), getattr(ocp, field)(p), strict=True):
+                if np.ndim(b) != 0 and np.shape(b) != (size,):
+                    raise ValueError(
+                        f"OCP field '{field}' evaluated at p: {side} bound has shape {np.shape(b)}, "
+                        f"expected () or ({size},)"
+                    )
+    r = ocp.resolve(p, jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
     slo, shi = np.asarray(r.state_lo), np.asarray(r.state_hi)
     _check_bounds(slo, shi, "state_bounds")
     _check_bounds(np.asarray(r.control_lo), np.asarray(r.control_hi), "control_bounds")

@@ -151,29 +151,27 @@ def _check_q(model: RobotModel, q) -> None:
 def arm_kinematics(arm: Arm, q: Float[Array, " n"]) -> ArmKinematics:
     """Forward kinematics of a serial hinge chain, MuJoCo's convention: each body frame is placed
     by `body_pos`/`body_rot` in its parent, then turned by `q_i` about its hinge through the
-    anchor."""
+    anchor.  A `lax.scan` over the links keeps the compiled graph small."""
     if jnp.shape(q) != (arm.num_joints,):
         raise ValueError(f"arm joint vector must have shape ({arm.num_joints},); got {jnp.shape(q)}")
-    R = jnp.eye(3, dtype=arm.mass.dtype)
-    p = jnp.zeros(3, dtype=arm.mass.dtype)
-    anchors, axes, coms, rots = [], [], [], []
-    for i in range(arm.num_joints):
-        p_b = p + R @ arm.body_pos[i]
-        R_b = R @ arm.body_rot[i]
-        anchor = p_b + R_b @ arm.joint_pos[i]
-        R = R_b @ rot.axis_angle_matrix(arm.joint_axis[i], q[i])
-        p = anchor - R @ arm.joint_pos[i]
-        anchors.append(anchor)
-        axes.append(R_b @ arm.joint_axis[i])
-        coms.append(p + R @ arm.com[i])
-        rots.append(R)
+    dtype = arm.mass.dtype
+
+    def link(carry, inp):
+        p, R = carry
+        body_pos, body_rot, axis, jpos, com, qi = inp
+        p_b = p + R @ body_pos
+        R_b = R @ body_rot
+        anchor = p_b + R_b @ jpos
+        R1 = R_b @ rot.axis_angle_matrix(axis, qi)
+        p1 = anchor - R1 @ jpos
+        return (p1, R1), (anchor, R_b @ axis, p1 + R1 @ com, R1)
+
+    init = (jnp.zeros(3, dtype), jnp.eye(3, dtype=dtype))
+    (p, R), (anchors, axes, coms, rots) = jax.lax.scan(
+        link, init, (arm.body_pos, arm.body_rot, arm.joint_axis, arm.joint_pos, arm.com, q)
+    )
     return ArmKinematics(
-        joint_pos=jnp.stack(anchors),
-        joint_axis=jnp.stack(axes),
-        com=jnp.stack(coms),
-        rot=jnp.stack(rots),
-        ee_pos=p + R @ arm.ee_pos,
-        ee_rot=R @ arm.ee_rot,
+        joint_pos=anchors, joint_axis=axes, com=coms, rot=rots, ee_pos=p + R @ arm.ee_pos, ee_rot=R @ arm.ee_rot
     )
 
 
@@ -191,15 +189,21 @@ def end_effector_poses(
     return jnp.stack([k.ee_pos for k in ks]), jnp.stack([k.ee_rot for k in ks])
 
 
-def _jacobian_at(kin: ArmKinematics, point: Float[Array, "3"], upto: int | None = None) -> Array:
-    """Columns $k_j \\times (\\text{point} - p_j)$ over $k_j$ for joints j < upto, zeros after."""
-    n = kin.joint_axis.shape[0]
+def _jacobian_at(kin: ArmKinematics, point: Float[Array, "3"]) -> Array:
+    """Columns $k_j \\times (\\text{point} - p_j)$ over $k_j$ (6, n)."""
     lin = jnp.cross(kin.joint_axis, point - kin.joint_pos)
-    ang = kin.joint_axis
-    J = jnp.concatenate([lin, ang], axis=1).T
-    if upto is not None:
-        J = J * (jnp.arange(n) < upto)[None, :]
-    return J
+    return jnp.concatenate([lin, kin.joint_axis], axis=1).T
+
+
+def _link_jacobians(kin: ArmKinematics) -> tuple[Array, Array]:
+    """$J_{Ti}$, $J_{Ri}$ of eq. 5 for every link i at once, (n, 3, n) each: columns j <= i are
+    $k_j \\times (r_i - p_j)$ and $k_j$, the rest zero."""
+    n = kin.joint_axis.shape[0]
+    mask = (jnp.arange(n)[None, :] <= jnp.arange(n)[:, None]).astype(kin.com.dtype)  # (i, j)
+    lin = jnp.cross(kin.joint_axis[None, :, :], kin.com[:, None, :] - kin.joint_pos[None, :, :])
+    JT = jnp.swapaxes(lin * mask[:, :, None], 1, 2)
+    JR = jnp.swapaxes(jnp.broadcast_to(kin.joint_axis, (n, n, 3)) * mask[:, :, None], 1, 2)
+    return JT, JR
 
 
 def manipulator_jacobian(arm: Arm, q: Float[Array, " n"]) -> Float[Array, "6 n"]:
@@ -225,10 +229,13 @@ def base_jacobian(p_0e: Float[Array, "3"]) -> Float[Array, "6 6"]:
 
 
 def _body_blocks(m, r, I):
-    """The momentum contribution [[m E, -m r^x], [m r^x, I - m r^x r^x]] of one body."""
+    """The momentum contribution [[m E, -m r^x], [m r^x, I - m r^x r^x]] of bodies (batched)."""
     e = jnp.eye(3, dtype=r.dtype)
     rx = rot.skew(r)
-    return jnp.block([[m * e, -m * rx], [m * rx, I - m * rx @ rx]])
+    m = jnp.asarray(m)[..., None, None]
+    top = jnp.concatenate([m * e, -m * rx], axis=-1)
+    bot = jnp.concatenate([m * rx, I - m * rx @ rx], axis=-1)
+    return jnp.concatenate([top, bot], axis=-2)
 
 
 def momentum_matrices(
@@ -250,15 +257,13 @@ def momentum_matrices(
     HB = _body_blocks(model.base_mass, jnp.zeros(3, dtype), model.base_inertia)
     cols = []
     for arm, kin in zip(model.arms, ks, strict=True):
-        Hk = jnp.zeros((6, arm.num_joints), dtype)
-        for i in range(arm.num_joints):
-            r = kin.com[i]
-            Ii = kin.rot[i] @ arm.inertia[i] @ kin.rot[i].T
-            HB = HB + _body_blocks(arm.mass[i], r, Ii)
-            J = _jacobian_at(kin, r, upto=i + 1)
-            JT, JR = J[:3], J[3:]
-            Hk = Hk + jnp.concatenate([arm.mass[i] * JT, Ii @ JR + arm.mass[i] * rot.skew(r) @ JT])
-        cols.append(Hk)
+        Iw = jnp.einsum("iab,ibc,idc->iad", kin.rot, arm.inertia, kin.rot)
+        HB = HB + jnp.sum(_body_blocks(arm.mass, kin.com, Iw), axis=0)
+        JT, JR = _link_jacobians(kin)
+        m = arm.mass[:, None, None]
+        lin = jnp.sum(m * JT, axis=0)
+        ang = jnp.sum(jnp.einsum("iab,ibj->iaj", Iw, JR) + m * jnp.einsum("iab,ibj->iaj", rot.skew(kin.com), JT), axis=0)
+        cols.append(jnp.concatenate([lin, ang], axis=0))
     return HB, jnp.concatenate(cols, axis=1)
 
 

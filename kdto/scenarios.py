@@ -1,0 +1,132 @@
+"""Named detumbling scenarios from the paper (Section 4, Tables 3-4, Figs. 5-16).
+
+Each scenario is a set of `kdto.detumble.DetumbleParams` (a batch is a leading axis on every
+leaf, solved with one `vmap`), the static `DetumbleConfig`, and labels.
+
+- `paper-4.1`: s_ini = (0, 0, 0.4, 0, 0, 0; 0.1, 0.05, 0, 0, 0, 0), s_fin = (0, 0, 0.3, 0...),
+  w1 = w2 = 1, wf = 0, wt = 1, w3 = 0 (Section 4.1).
+- `paper-4.1-min-force`: the comparison objective of ref. [21], w1 T + int |F_l|^2 + |F_r|^2.
+- `paper-table4`: target mass/inertia 100/20, 110/22, 120/24 with the base at 100/20 (Table 4);
+  each optimized (Fig. 8), and the nominal plan replayed on the heavier targets (Fig. 9).
+- `paper-fig10`: initial linear velocity (0.20, 0.10, 0), (0.22, 0.11, 0), (0.24, 0.12, 0).
+- `paper-4.2`: initial velocity (0.15, 0.10, 0, 0.05, 0.04, 0.03), w3 = 0 and w3 = 1.
+- `random-N`: N random tumbling initial states within the workspace (for benchmarks).
+
+Note on `paper-4.2`: the paper gives the initial velocity as a 6-vector (0.15, 0.10, 0, 0.05,
+0.04, 0.03); its last three entries are read as Euler-angle rates (the state of eq. 21).
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import detumble as dt
+from .robot import RobotModel
+
+__all__ = ["Scenario", "get", "names", "stack_params", "random_params"]
+
+S_INI_41 = (0.0, 0.0, 0.4, 0.0, 0.0, 0.0, 0.1, 0.05, 0.0, 0.0, 0.0, 0.0)
+S_FIN = (0.0, 0.0, 0.3, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+@dataclass
+class Scenario:
+    """A named problem: `params` (batched when `batched`), `config`, one label per case."""
+
+    name: str
+    description: str
+    params: dt.DetumbleParams
+    config: dt.DetumbleConfig
+    labels: list[str]
+    batched: bool
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def size(self) -> int:
+        return len(self.labels)
+
+    def case(self, i: int) -> dt.DetumbleParams:
+        if not self.batched:
+            if i != 0:
+                raise IndexError(i)
+            return self.params
+        return jax.tree_util.tree_map(lambda a: a[i], self.params)
+
+
+def stack_params(ps: list[dt.DetumbleParams]) -> dt.DetumbleParams:
+    """Stack parameter sets along a new leading axis (a batch for `vmap`)."""
+    return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *ps)
+
+
+def random_params(model: RobotModel, n: int, seed: int = 0, **kw) -> dt.DetumbleParams:
+    """`n` random tumbling states: position within 0.15 m of (0, 0, 0.4), small Euler angles,
+    linear velocity up to 0.15 m/s per axis, Euler rates up to 0.05 rad/s; the paper's 4.1
+    weights and s_fin.  Batched along the leading axis."""
+    rng = np.random.default_rng(seed)
+    ps = []
+    for _ in range(n):
+        s = np.zeros(12)
+        s[:3] = np.array([0.0, 0.0, 0.4]) + rng.uniform(-0.15, 0.15, 3)
+        s[3:6] = rng.uniform(-0.2, 0.2, 3)
+        s[6:9] = rng.uniform(-0.15, 0.15, 3)
+        s[9:12] = rng.uniform(-0.05, 0.05, 3)
+        ps.append(dt.make_params(model, s, S_FIN, **kw))
+    return stack_params(ps)
+
+
+def names() -> list[str]:
+    return ["paper-4.1", "paper-4.1-min-force", "paper-table4", "paper-fig10", "paper-4.2", "random-N"]
+
+
+def get(name: str, model: RobotModel | None = None, attitude: str = "euler") -> Scenario:
+    """The scenario called `name` (see the module docstring); `random-8` etc. for random-N."""
+    from . import models
+
+    model = model or models.load()
+    config = dt.DetumbleConfig(attitude=attitude)
+    if name == "paper-4.1":
+        p = dt.make_params(model, S_INI_41, S_FIN)
+        return Scenario(name, "min detumbling time + base disturbance torque (Sec. 4.1)", p, config, ["paper-4.1"], False)
+    if name == "paper-4.1-min-force":
+        p = dt.make_params(model, S_INI_41, S_FIN, w2=0.0, w_force=1.0)
+        return Scenario(name, "min detumbling time + arm forces, ref. [21] (Sec. 4.1)", p, config, [name], False)
+    if name == "paper-table4":
+        base = model.with_base(100.0, (20.0, 20.0, 20.0))
+        cases, labels = [], []
+        for m, I, lab in ((100.0, 20.0, "0%"), (110.0, 22.0, "10%"), (120.0, 24.0, "20%")):
+            robot = base.with_target(m, (I, I, I))
+            cases.append(dt.make_params(robot, S_INI_41, S_FIN))
+            labels.append(f"target {m:g} kg / {I:g} kg m^2 ({lab})")
+        return Scenario(
+            name, "target mass/inertia uncertainty, base 100 kg / 20 kg m^2 (Table 4, Figs. 8-9)",
+            stack_params(cases), config, labels, True, {"replay_nominal": True},
+        )  # fmt: skip
+    if name == "paper-fig10":
+        cases, labels = [], []
+        for v in ((0.20, 0.10, 0.0), (0.22, 0.11, 0.0), (0.24, 0.12, 0.0)):
+            s = np.array(S_INI_41)
+            s[6:9] = v
+            cases.append(dt.make_params(model, s, S_FIN))
+            labels.append(f"v0 = ({v[0]:.2f}, {v[1]:.2f}, {v[2]:.2f}) m/s")
+        return Scenario(name, "larger initial velocity, larger disturbance (Fig. 10)", stack_params(cases), config, labels, True)
+    if name == "paper-4.2":
+        s = np.array(S_INI_41)
+        s[6:12] = (0.15, 0.10, 0.0, 0.05, 0.04, 0.03)
+        cases = [dt.make_params(model, s, S_FIN, w3=w3) for w3 in (0.0, 1.0)]
+        config = dt.DetumbleConfig(attitude=attitude, joints=True)
+        return Scenario(
+            name, "singularity avoidance: w3 = 0 and w3 = 1 (Sec. 4.2, Figs. 11-16)",
+            stack_params(cases), config, ["w3 = 0", "w3 = 1"], True,
+        )  # fmt: skip
+    m = re.fullmatch(r"random-(\d+)", name)
+    if m:
+        n = int(m.group(1))
+        if n < 1:
+            raise ValueError("random-N needs N >= 1")
+        return Scenario(name, f"{n} random tumbling initial states", random_params(model, n), config, [f"#{i}" for i in range(n)], True)
+    raise ValueError(f"unknown scenario {name!r}; known: {', '.join(names())} (random-N with any N)")
