@@ -311,12 +311,28 @@ def solve_batch(
     guess_batched: bool = False,
     mesh=None,
     options: SolverOptions | None = None,
+    devices=None,
+    chunk_size: int | None = None,
+    workdir=None,
+    progress=None,
 ) -> Solution:
     """`vmap` of `solve` over the leading axis of every leaf of `p_batch`.
 
     Each element carries its own `status`; an infeasible or diverging element does not change the
     others' answers.  `guess` is shared unless `guess_batched=True` (then it has a batch axis).
+
+    `devices` ("all" or a list) shards the batch over several devices, `chunk_size` bounds the
+    members per call, `workdir` makes the chunks resumable and `progress(k, n)` is called after
+    each chunk (see `kdto.distributed`).
     """
+    if devices is not None or chunk_size is not None or workdir is not None or progress is not None:
+        from .distributed import solve_sharded
+
+        return solve_sharded(
+            ocp, p_batch, devices=devices, chunk_size=chunk_size, workdir=workdir, progress=progress,
+            num_segments=num_segments, method=method, guess=guess, guess_batched=guess_batched,
+            mesh=mesh, options=options,
+        )  # fmt: skip
     _check_ocp(ocp)
     options = options or SolverOptions()
     dtype = _dtype(options)

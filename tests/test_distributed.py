@@ -1,0 +1,123 @@
+"""Sharding a batch over devices (kdto.distributed), on CPU with four forced host devices.
+
+`XLA_FLAGS=--xla_force_host_platform_device_count=4` must be set before JAX starts, so the checks
+run in a subprocess and report back as JSON.
+"""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+SCRIPT = textwrap.dedent(
+    r"""
+    import json, os, sys
+    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
+    import jax, jax.numpy as jnp, numpy as np
+    jax.config.update("jax_enable_x64", True)
+    import kdto
+    from kdto import distributed
+
+    ocp = kdto.OCP(
+        dynamics=lambda t, x, u, p: jnp.array([x[1], u[0]]),
+        running_cost=lambda t, x, u, p: p["w"] * u[0] ** 2,
+        x0=[0.0, 0.0], xT=lambda p: jnp.stack([p["xf"], 0.0]),
+        time_bounds=(1.0, 1.0), num_controls=1, num_states=2,
+    )
+    B = int(sys.argv[1])
+    workdir = sys.argv[2]
+    mode = sys.argv[3]
+    p = {"w": jnp.linspace(1.0, 2.0, B), "xf": jnp.linspace(0.5, 1.5, B)}
+    o = kdto.SolverOptions(inner="newton")
+    out = {"devices": len(jax.devices())}
+    if mode == "compare":
+        ref = kdto.solve_batch(ocp, p, num_segments=8, options=o)
+        sh = kdto.solve_batch(ocp, p, num_segments=8, options=o, devices="all")
+        two = kdto.solve_batch(ocp, p, num_segments=8, options=o, devices=jax.devices()[:2], chunk_size=3)
+        out["shape"] = list(sh.cost.shape)
+        out["diff_cost"] = float(jnp.max(jnp.abs(ref.cost - sh.cost)))
+        out["diff_x"] = float(jnp.max(jnp.abs(ref.x - sh.x)))
+        out["diff_two"] = float(jnp.max(jnp.abs(ref.cost - two.cost)))
+        out["status"] = np.asarray(sh.status).tolist()
+        out["analytic_err"] = float(jnp.max(jnp.abs(sh.cost - 12 * p["w"] * p["xf"] ** 2)))
+        out["padded"] = [int(x) for x in np.shape(distributed.pad_batch({"a": np.zeros((B, 2))}, 4)[0]["a"])]
+    else:
+        stop_after = int(mode)  # interrupt after this many chunks (0: run to the end)
+
+        def progress(k, n):
+            if stop_after and k >= stop_after:
+                raise KeyboardInterrupt
+        try:
+            sol = kdto.solve_batch(ocp, p, num_segments=8, options=o, devices="all", chunk_size=4,
+                                   workdir=workdir, progress=progress)
+            out["cost"] = np.asarray(sol.cost).tolist()
+            out["finished"] = True
+        except KeyboardInterrupt:
+            out["finished"] = False
+    print("RESULT" + json.dumps(out))
+    """
+)
+
+
+def _run(tmp_path, *args):
+    script = tmp_path / "shard.py"
+    script.write_text(SCRIPT)
+    env = dict(os.environ)
+    env["JAX_ENABLE_X64"] = "1"
+    r = subprocess.run([sys.executable, str(script), *map(str, args)], capture_output=True, text=True, env=env, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    line = [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT")][-1]
+    return json.loads(line[len("RESULT") :])
+
+
+def test_sharded_equals_unsharded_with_padding(tmp_path):
+    out = _run(tmp_path, 10, tmp_path / "w", "compare")
+    assert out["devices"] == 4
+    assert out["shape"] == [10]  # 10 members padded to 12 for 4 devices, then unpadded
+    assert out["padded"] == [12, 2]
+    assert out["diff_cost"] < 1e-10 and out["diff_x"] < 1e-10
+    assert out["diff_two"] < 1e-10  # a device subset with chunks not divisible by the batch
+    assert out["status"] == [0] * 10
+    assert out["analytic_err"] < 1e-4  # block move with weight w and target xf: J = 12 w xf^2
+
+
+@pytest.mark.parametrize("stop_after", [2])
+def test_interrupted_sweep_resumes_without_repeating(tmp_path, stop_after):
+    wd = tmp_path / "work"
+    script = tmp_path / "shard.py"
+    script.write_text(SCRIPT)
+    env = dict(os.environ, JAX_ENABLE_X64="1")
+
+    def run(mode):
+        r = subprocess.run([sys.executable, str(script), "10", str(wd), str(mode)], capture_output=True, text=True, env=env, timeout=900)
+        assert r.returncode == 0, r.stderr[-3000:]
+        return json.loads([ln for ln in r.stdout.splitlines() if ln.startswith("RESULT")][-1][len("RESULT") :])
+
+    # First run: interrupted after `stop_after` of the 3 chunks (10 members in chunks of 4).
+    first = run(stop_after)
+    assert first["finished"] is False
+    saved = sorted(wd.glob("chunk_*.npz"))
+    assert len(saved) == stop_after  # nothing finished was lost
+    stamps = {p.name: p.stat().st_mtime_ns for p in saved}
+    second = run(0)
+    assert second["finished"] is True
+    after = sorted(wd.glob("chunk_*.npz"))
+    assert len(after) == 3
+    for p in after:
+        if p.name in stamps:
+            assert p.stat().st_mtime_ns == stamps[p.name]  # finished chunks were not recomputed
+    # The resumed result equals an uninterrupted run.
+    fresh = run_fresh(tmp_path, env)
+    assert max(abs(a - b) for a, b in zip(second["cost"], fresh, strict=True)) < 1e-12
+
+
+def run_fresh(tmp_path, env):
+    script = tmp_path / "fresh.py"
+    script.write_text(SCRIPT)
+    wd = tmp_path / "fresh_work"
+    r = subprocess.run([sys.executable, str(script), "10", str(wd), "0"], capture_output=True, text=True, env=env, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return json.loads([ln for ln in r.stdout.splitlines() if ln.startswith("RESULT")][-1][len("RESULT") :])["cost"]
