@@ -1,0 +1,162 @@
+r"""A catalogue of optimal-control problems with closed-form optima (optimistix's `helpers.py`
+for OCPs), shared by the tests of the generic layer.
+
+Every `OCP` is built once, here, at import: `kdto.solve` compiles per OCP *structure* (its
+callables' identity and its static fields), so module-level objects let every test that poses
+the same problem reuse one compiled solver.
+
+Problems (state $x$, control $u$, final time $T$):
+
+- `BLOCK`: double integrator $\ddot x = u$, $x: 0 \to 1$ at rest in $T = 1$,
+  $\min\int u^2$.  $u = 6 - 12t$, $x = 3t^2 - 2t^3$, $J^* = 12$.  The states are cubic and the
+  control linear, so Hermite-Simpson represents the optimum exactly.
+- `MIN_TIME`: $\ddot x = u$, $|u| \le 1$, $(0, 0) \to (1, 0)$, $\min T$.  Bang-bang,
+  $u = +1$ on $[0, 1)$ and $-1$ on $(1, 2]$, $T^* = 2$.
+- `BLOCK_PATH`: `BLOCK` with the path constraint $v \le 1.2$ (the free optimum peaks at 1.5).
+  Accelerate with $u = 38.4(1/4 - t)$ on $[0, 1/4]$, coast at $v = 1.2$ on $[1/4, 3/4]$,
+  decelerate symmetrically: $J^* = 2\int_0^{1/4}(38.4(1/4 - t))^2 dt = 15.36$.  (On an
+  unconstrained arc $u$ is linear; continuity of $u$ at the junction, $u(t_1) = 0$, and
+  $v(t_1) = V = 1.2$, $x(1) = 1$ give $t_1 = 3(V - 1)/(2V) = 1/4$.)
+  The multipliers' total: $J^*(V) = 16V^3/(9(V - 1))$ for a limit $V$, so
+  $dJ^*/dV = -38.4$ at $V = 1.2$; relaxing $g \le 0$ to $g \le \epsilon$ raises $V$ by
+  $\epsilon$, hence $\sum_j \nu_j \approx 38.4$.
+- `LQ`: $\dot x = u$, $x(0) = 1$, $x(1)$ free, $\min\int(x^2 + u^2)$.  Euler-Lagrange:
+  $\ddot x = x$ with $\dot x(1) = 0$, so $x = \cosh(1 - t)/\cosh 1$,
+  $u = -x\tanh(1 - t)$ and $J^* = [x\dot x]_0^1 = \tanh 1$.  Not polynomial: the
+  discretization error is visible and has the method's order.
+- `BLOCK_P`: `BLOCK` with the target position `p["xf"]` (callable `xT`) and the control bound
+  `p["umax"]` (callable `control_bounds`).  While $6|x_f| \le u_{max}$ the bound is inactive and
+  $J^* = 12 x_f^2$; a bang-bang move covers at most $u_{max}/4$ in $T = 1$, so
+  $|x_f| > u_{max}/4$ is infeasible.
+- `PULSE`: $\dot x = u + b(t)$ with $b$ a narrow unit-area Gaussian at $t = 1/2$, $x(0) =
+  x(1) = 0$, $\min\int u^2$: $u \equiv -\int b = -1$, $J^* = 1$; the state has a sharp step, a
+  localized feature for mesh refinement.
+"""
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+
+from kdto import OCP
+
+
+def double_integrator(t, x, u, p):
+    return jnp.stack([x[1], u[0]])
+
+
+def effort(t, x, u, p):
+    return u[0] ** 2
+
+
+def final_time(T, x0, xT, p):
+    return T
+
+
+def speed_limit(t, x, u, p):
+    return x[1] - 1.2
+
+
+def integrator(t, x, u, p):
+    return u
+
+
+def lq_cost(t, x, u, p):
+    return x[0] ** 2 + u[0] ** 2
+
+
+BLOCK = OCP(
+    dynamics=double_integrator,
+    running_cost=effort,
+    x0=[0.0, 0.0],
+    xT=[1.0, 0.0],
+    time_bounds=(1.0, 1.0),
+    num_controls=1,
+)
+BLOCK_COST = 12.0
+
+
+def block_u(t):
+    return 6.0 - 12.0 * t
+
+
+def block_x(t):
+    return np.stack([3 * t**2 - 2 * t**3, 6 * t - 6 * t**2], axis=-1)
+
+
+MIN_TIME = OCP(
+    dynamics=double_integrator,
+    terminal_cost=final_time,
+    x0=[0.0, 0.0],
+    xT=[1.0, 0.0],
+    control_bounds=(-1.0, 1.0),
+    time_bounds=(0.5, 10.0),
+)
+MIN_TIME_T = 2.0
+
+BLOCK_PATH = OCP(
+    dynamics=double_integrator,
+    running_cost=effort,
+    path_constraints=speed_limit,
+    x0=[0.0, 0.0],
+    xT=[1.0, 0.0],
+    time_bounds=(1.0, 1.0),
+    num_controls=1,
+)
+BLOCK_PATH_COST = 15.36
+
+LQ = OCP(
+    dynamics=integrator,
+    running_cost=lq_cost,
+    x0=[1.0],
+    xT=None,
+    time_bounds=(1.0, 1.0),
+    num_controls=1,
+)
+LQ_COST = math.tanh(1.0)
+
+
+def lq_x(t):
+    return np.cosh(1.0 - t) / np.cosh(1.0)
+
+
+def _block_p_target(p):
+    return jnp.stack([p["xf"], jnp.zeros_like(p["xf"])])
+
+
+def _block_p_bounds(p):
+    return (-p["umax"], p["umax"])
+
+
+BLOCK_P = OCP(
+    dynamics=double_integrator,
+    running_cost=effort,
+    x0=[0.0, 0.0],
+    xT=_block_p_target,
+    control_bounds=_block_p_bounds,
+    time_bounds=(1.0, 1.0),
+    num_controls=1,
+)
+
+
+_BUMP_WIDTH = 0.05
+
+
+def bump_forcing(t):
+    """A unit-area Gaussian pulse at t = 1/2 (area erf(10) = 1 to machine precision)."""
+    return jnp.exp(-(((t - 0.5) / _BUMP_WIDTH) ** 2)) / (_BUMP_WIDTH * math.sqrt(math.pi))
+
+
+def pulse_dynamics(t, x, u, p):
+    return u + bump_forcing(t)
+
+
+PULSE = OCP(
+    dynamics=pulse_dynamics,
+    running_cost=effort,
+    x0=[0.0],
+    xT=[0.0],
+    time_bounds=(1.0, 1.0),
+    num_controls=1,
+)
+PULSE_COST = 1.0
