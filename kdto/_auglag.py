@@ -267,7 +267,9 @@ class AugmentedLagrangian(eqx.Module):
         mu_new = jnp.where(grow, jnp.minimum(mu * o.penalty_growth, o.max_penalty), mu)
         improved = v < 0.9 * st.best_viol
         stall = jnp.where(improved, 0, st.stall + 1)
-        infeasible = (mu >= o.max_penalty) & (stall >= 8) & inner_done & ~feasible
+        # At the largest penalty, eight outer iterations without a 10 % fall of the violation mean
+        # no feasible point is within reach (a local infeasibility certificate, not a proof).
+        infeasible = (mu >= o.max_penalty) & (stall >= 8) & ~feasible
         omega = jnp.where(inner_done, jnp.maximum(st.omega * 0.1, o.optimality_tol), st.omega)
         # Superlinear barrier decrease after each solved subproblem (IPOPT's rule).
         barrier = jnp.where(

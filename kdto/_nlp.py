@@ -194,7 +194,11 @@ class CollocationNLP(eqx.Module):
         return self.tr.num_defects * self.n
 
     # -- the Newton system -----------------------------------------------------------------------
-    def newton_system(self, z, mult: Multipliers, mu, bound_terms: bool = True) -> NewtonSystem:
+    def newton_system(
+        self, z, mult: Multipliers, mu, bound_terms: bool = True, path_linear: bool = False
+    ) -> NewtonSystem:
+        """The stage-structured Hessian of the merit at `z` (with `path_linear` and `mu = 0`: of
+        the Lagrangian, the path constraints entering as `nu . g`)."""
         n, m, M = self.n, self.m, self.M
         s = n + m
         zc = _clip(z, self.lower, self.upper)
@@ -218,7 +222,8 @@ class CollocationNLP(eqx.Module):
             zeta, tt = v[:s], v[s]
             out = self.point_cost(zeta, tt, tj, wj, mj, fj) + jnp.dot(wbj, self.point_G(zeta, tt, tj, mj, fj))
             if ng:
-                out = out + _phr_inequality(nuj, self.point_path(zeta, tt, tj, mj, fj), mu)
+                gj = self.point_path(zeta, tt, tj, mj, fj)
+                out = out + (jnp.dot(nuj, gj) if path_linear else _phr_inequality(nuj, gj, mu))
             return out
 
         V = jnp.concatenate([Z, jnp.broadcast_to(Tt, (M, 1))], axis=1)

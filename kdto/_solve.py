@@ -59,14 +59,20 @@ def _cast(tree, dtype):
 
 
 def _component_scales(lo, hi, typical, override):
+    """Center and scale of each component: two finite bounds map onto [-1, 1] unless the
+    component's typical size (boundary values, guess) is far smaller than the box, in which case
+    that size is the scale (a box of +-1000 around values of order 1 must not make a scaled
+    tolerance of 1e-8 mean 1e-5); otherwise the typical size, or 1."""
     finite = jnp.isfinite(lo) & jnp.isfinite(hi) & (hi > lo)
     lo_s, hi_s = jnp.where(finite, lo, 0.0), jnp.where(finite, hi, 0.0)
-    center = jnp.where(finite, 0.5 * (lo_s + hi_s), 0.0)
+    half = 0.5 * (hi_s - lo_s)
     # A magnitude far below the vector's largest one carries no scale information (a zero rate
     # in the guess, say): fall back to 1.
     tiny = typical <= 1e-6 * jnp.maximum(1.0, jnp.max(jnp.where(jnp.isfinite(typical), typical, 0.0)))
     typ = jnp.where(tiny, 1.0, typical)
-    scale = jnp.where(finite, 0.5 * (hi_s - lo_s), typ)
+    informative = ~tiny & (typ < 1e-2 * half)
+    center = jnp.where(finite & ~informative, 0.5 * (lo_s + hi_s), 0.0)
+    scale = jnp.where(finite, jnp.where(informative, typ, half), typ)
     if override is not None:
         scale = jnp.broadcast_to(jnp.asarray(override, lo.dtype), lo.shape)
         center = jnp.zeros_like(lo)
@@ -134,11 +140,7 @@ def _evaluate_points(ocp: OCP, tr: Transcription, X, U, T, p):
     return t, F, terminal + running, g, h
 
 
-def _solve_impl(ocp: OCP, p, guess, tr: Transcription, options: SolverOptions) -> Solution:
-    dtype = tr.mesh.dtype
-    r = ocp.resolve(p, dtype)
-    X0, U0, T0 = _initial_guess(ocp, r, tr, guess)
-    T0 = jnp.clip(T0, r.T_min, r.T_max)
+def _scaling(ocp: OCP, r, tr: Transcription, X0, U0, T0, p, options: SolverOptions) -> Scaling:
     typical_x = jnp.maximum(
         jnp.maximum(_finite_abs(r.x0), _finite_abs(r.xT)), jnp.max(jnp.abs(X0), axis=0)
     )
@@ -148,13 +150,54 @@ def _solve_impl(ocp: OCP, p, guess, tr: Transcription, options: SolverOptions) -
     Ts = jnp.where(T0 > 0, T0, 1.0)
     _, _, f0, _, _ = _evaluate_points(ocp, tr, X0, U0, T0, p)
     f_scale = jnp.maximum(1.0, jnp.where(jnp.isfinite(f0), jnp.abs(f0), 1.0))
-    scaling = Scaling(xc, xs, uc, us, Ts, f_scale)
+    # The scaling only conditions the NLP; it is held fixed under differentiation.
+    return jax.lax.stop_gradient(Scaling(xc, xs, uc, us, Ts, f_scale))
+
+
+def _build_nlp(ocp: OCP, tr: Transcription, p, scaling: Scaling) -> CollocationNLP:
+    dtype = tr.mesh.dtype
+    r = ocp.resolve(p, dtype)
     nlp = CollocationNLP(ocp, tr, r, scaling, p, jnp.zeros(0, dtype), jnp.zeros(0, dtype))
     lo, hi = _bounds(nlp)
-    nlp = eqx.tree_at(lambda a: (a.lower, a.upper), nlp, (lo, hi))
-    z0 = nlp.pack(X0, U0, T0)
-    st = _auglag.AugmentedLagrangian(options).run(nlp, z0)
+    return eqx.tree_at(lambda a: (a.lower, a.upper), nlp, (lo, hi))
 
+
+@eqx.filter_custom_vjp
+def _optimize(p, ocp, tr, options, scaling, z0):
+    """Run the augmented Lagrangian; differentiable in `p` by the implicit function theorem."""
+    nlp = _build_nlp(ocp, tr, p, scaling)
+    return _auglag.AugmentedLagrangian(options).run(nlp, z0)
+
+
+@_optimize.def_fwd
+def _optimize_fwd(perturbed, p, ocp, tr, options, scaling, z0):
+    st = _optimize.fn(p, ocp, tr, options, scaling, z0)
+    return st, st
+
+
+@_optimize.def_bwd
+def _optimize_bwd(st, grad_obj, perturbed, p, ocp, tr, options, scaling, z0):
+    from ._implicit import kkt_vjp
+
+    zbar = grad_obj.z if grad_obj.z is not None else jnp.zeros_like(st.z)
+    tol = jnp.maximum(1e-7, 1e3 * st.barrier)
+    pbar = kkt_vjp(lambda pp: _build_nlp(ocp, tr, pp, scaling), p, st.z, st.mult, zbar, tol)
+    return jax.tree_util.tree_map(lambda g, d: g if d else None, pbar, perturbed)
+
+
+def _solve_impl(ocp: OCP, p, guess, tr: Transcription, options: SolverOptions) -> Solution:
+    dtype = tr.mesh.dtype
+    r0 = ocp.resolve(jax.lax.stop_gradient(p), dtype)
+    X0, U0, T0 = jax.lax.stop_gradient(_initial_guess(ocp, r0, tr, guess))
+    T0 = jnp.clip(T0, r0.T_min, r0.T_max)
+    scaling = _scaling(ocp, r0, tr, X0, U0, T0, jax.lax.stop_gradient(p), options)
+    nlp0 = _build_nlp(ocp, tr, jax.lax.stop_gradient(p), scaling)
+    z0 = jax.lax.stop_gradient(nlp0.pack(X0, U0, T0))
+    st = _optimize(p, ocp, tr, options, scaling, z0)
+
+    nlp = _build_nlp(ocp, tr, p, scaling)
+    lo, hi = nlp.lower, nlp.upper
+    xs, f_scale = scaling.x_scale, scaling.f_scale
     zc = _auglag._clip(st.z, lo, hi)
     X, U, T = nlp.unpack(zc)
     t, F, cost, g, h = _evaluate_points(ocp, tr, X, U, T, p)
@@ -185,10 +228,10 @@ def _solve_impl(ocp: OCP, p, guess, tr: Transcription, options: SolverOptions) -
         max_boundary_violation=jnp.max(jnp.abs(h), initial=zero),
         iterations=Iterations(outer=st.outer, inner=st.inner),
         kkt_residual=st.kkt,
-        multipliers=mult,
+        multipliers=jax.lax.stop_gradient(mult),
         penalty=st.mu,
         z=st.z,
-        segment_error=seg_err / xs,
+        segment_error=jax.lax.stop_gradient(seg_err / xs),
         transcription=tr,
     )
 
