@@ -8,7 +8,7 @@ OUT    ?= results
 export JAX_ENABLE_X64 := 1
 export PYTHONUNBUFFERED := 1
 
-.PHONY: install demo test test-slow lint format bench clean
+.PHONY: install demo test test-slow lint format bench render-deps clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -39,6 +39,21 @@ test-slow: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_batch.py --quick
+
+# Headless OpenGL for the snapshots / GIF of `kdto simulate` (MuJoCo's offscreen renderer): EGL
+# through Mesa (libegl1, libgl1-mesa-dri), OSMesa (libosmesa6) as the fallback.  Installs them
+# only where apt-get exists and we are root; otherwise prints what to install.
+GL_PROBE := import mujoco; c = mujoco.GLContext(8, 8); c.make_current(); c.free()
+render-deps: $(STAMP)
+	@if MUJOCO_GL=egl PYOPENGL_PLATFORM=egl $(BIN)/python -c "$(GL_PROBE)" >/dev/null 2>&1; then \
+		echo "render-deps: EGL offscreen rendering works"; \
+	elif command -v apt-get >/dev/null 2>&1 && [ "$$(id -u)" = 0 ]; then \
+		apt-get update -q && apt-get install -y -q --no-install-recommends \
+			libegl1 libgl1-mesa-dri libosmesa6; \
+	else \
+		echo "render-deps: no headless OpenGL found; as root install libegl1 libgl1-mesa-dri"; \
+		echo "  (or libosmesa6 and set MUJOCO_GL=osmesa); kdto simulate skips rendering without it"; \
+	fi
 
 clean:
 	rm -rf $(VENV) .jax_cache .pytest_cache .ruff_cache

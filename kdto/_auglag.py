@@ -99,7 +99,9 @@ def violation(nlp: NLP, z) -> tuple[Violation, tuple]:
     v = Violation(
         equality=_maxabs(c),
         inequality=jnp.max(jnp.maximum(g, 0.0), initial=0.0),
-        bounds=jnp.maximum(jnp.max(jnp.maximum(lo, 0.0), initial=0.0), jnp.max(jnp.maximum(hi, 0.0), initial=0.0)),
+        bounds=jnp.maximum(
+            jnp.max(jnp.maximum(lo, 0.0), initial=0.0), jnp.max(jnp.maximum(hi, 0.0), initial=0.0)
+        ),
     )
     return v, (f, c, g)
 
@@ -201,7 +203,10 @@ class AugmentedLagrangian(eqx.Module):
             z0 = interior_point(z0, nlp.lower, nlp.upper)
         viol, (f, c, g) = violation(nlp, z0)
         mult = Multipliers(
-            lam=jnp.zeros_like(c), nu=jnp.zeros_like(g), nu_lo=jnp.zeros_like(z0), nu_hi=jnp.zeros_like(z0)
+            lam=jnp.zeros_like(c),
+            nu=jnp.zeros_like(g),
+            nu_lo=jnp.zeros_like(z0),
+            nu_hi=jnp.zeros_like(z0),
         )
         finite = jnp.isfinite(f) & jnp.all(jnp.isfinite(c)) & jnp.all(jnp.isfinite(g))
         return ALState(
@@ -273,7 +278,9 @@ class AugmentedLagrangian(eqx.Module):
         omega = jnp.where(inner_done, jnp.maximum(st.omega * 0.1, o.optimality_tol), st.omega)
         # Superlinear barrier decrease after each solved subproblem (IPOPT's rule).
         barrier = jnp.where(
-            inner_done, jnp.maximum(o.barrier_min, jnp.minimum(0.2 * st.barrier, st.barrier**1.5)), st.barrier
+            inner_done,
+            jnp.maximum(o.barrier_min, jnp.minimum(0.2 * st.barrier, st.barrier**1.5)),
+            st.barrier,
         )
         outer = st.outer + 1
         frozen = st.frozen & (outer < o.time_continuation) & (v > o.time_release_violation)
@@ -303,7 +310,11 @@ class AugmentedLagrangian(eqx.Module):
         )
         # A non-finite inner result keeps the last finite iterate for inspection.
         return jax.tree_util.tree_map(
-            lambda a, b: jnp.where(finite, a, b), new, eqx.tree_at(lambda s: (s.status, s.done, s.outer, s.inner), st, (status, done, outer, new.inner))
+            lambda a, b: jnp.where(finite, a, b),
+            new,
+            eqx.tree_at(
+                lambda s: (s.status, s.done, s.outer, s.inner), st, (status, done, outer, new.inner)
+            ),
         )
 
     def terminate(self, nlp: NLP, st: ALState) -> Bool[Array, ""]:
@@ -311,4 +322,6 @@ class AugmentedLagrangian(eqx.Module):
 
     def run(self, nlp: NLP, z0) -> ALState:
         st = self.init(nlp, z0)
-        return jax.lax.while_loop(lambda s: ~self.terminate(nlp, s), lambda s: self.step(nlp, s), st)
+        return jax.lax.while_loop(
+            lambda s: ~self.terminate(nlp, s), lambda s: self.step(nlp, s), st
+        )

@@ -73,7 +73,9 @@ def kkt_vjp(build_nlp, p, z, mult: Multipliers, zbar, active_tol):
         return jax.grad(lag)(zz)
 
     # Lagrangian Hessian from the structured system with mu = 0 (stage order -> z order).
-    mult_a = Multipliers(lam=mult.lam, nu=jnp.where(g_act, mult.nu, 0.0), nu_lo=mult.nu_lo, nu_hi=mult.nu_hi)
+    mult_a = Multipliers(
+        lam=mult.lam, nu=jnp.where(g_act, mult.nu, 0.0), nu_lo=mult.nu_lo, nu_hi=mult.nu_hi
+    )
     system = nlp.newton_system(z, mult_a, 0.0, bound_terms=False, path_linear=True)
     perm = _stage_permutation(nlp)
     Hs = system.dense()

@@ -49,7 +49,9 @@ class _Carry(eqx.Module):
 
 def _barrier_masks(lo, hi, hold):
     """Which bounds get a barrier; variables with coinciding bounds are held instead."""
-    pinned = jnp.isfinite(lo) & jnp.isfinite(hi) & (hi - lo <= 1e-12 * jnp.maximum(1.0, jnp.abs(hi)))
+    pinned = (
+        jnp.isfinite(lo) & jnp.isfinite(hi) & (hi - lo <= 1e-12 * jnp.maximum(1.0, jnp.abs(hi)))
+    )
     flo = jnp.isfinite(lo) & ~pinned
     fhi = jnp.isfinite(hi) & ~pinned
     return flo, fhi, hold | pinned
@@ -61,7 +63,9 @@ def interior_point(z, lo, hi, push=1e-2):
     margin = push * jnp.minimum(width, 2.0) * 0.5
     z = jnp.where(jnp.isfinite(lo), jnp.maximum(z, lo + margin), z)
     z = jnp.where(jnp.isfinite(hi), jnp.minimum(z, hi - margin), z)
-    pinned = jnp.isfinite(lo) & jnp.isfinite(hi) & (hi - lo <= 1e-12 * jnp.maximum(1.0, jnp.abs(hi)))
+    pinned = (
+        jnp.isfinite(lo) & jnp.isfinite(hi) & (hi - lo <= 1e-12 * jnp.maximum(1.0, jnp.abs(hi)))
+    )
     return jnp.where(pinned, 0.5 * (jnp.where(pinned, lo, 0) + jnp.where(pinned, hi, 0)), z)
 
 
@@ -69,7 +73,9 @@ def barrier_terms(z, lo, hi, beta, flo, fhi):
     """(value, gradient, Hessian diagonal) of the log barrier."""
     slo = jnp.where(flo, z - jnp.where(flo, lo, 0.0), 1.0)
     shi = jnp.where(fhi, jnp.where(fhi, hi, 0.0) - z, 1.0)
-    value = -beta * (jnp.sum(jnp.where(flo, jnp.log(slo), 0.0)) + jnp.sum(jnp.where(fhi, jnp.log(shi), 0.0)))
+    value = -beta * (
+        jnp.sum(jnp.where(flo, jnp.log(slo), 0.0)) + jnp.sum(jnp.where(fhi, jnp.log(shi), 0.0))
+    )
     grad = beta * (jnp.where(fhi, 1.0 / shi, 0.0) - jnp.where(flo, 1.0 / slo, 0.0))
     hdiag = beta * (jnp.where(flo, 1.0 / slo**2, 0.0) + jnp.where(fhi, 1.0 / shi**2, 0.0))
     return value, grad, hdiag
@@ -85,9 +91,15 @@ def bound_multipliers(z, lo, hi, beta, hold):
 
 def _max_step(z, d, lo, hi, flo, fhi):
     """Largest alpha in (0, 1] keeping tau of the distance to each bound."""
-    a_lo = jnp.where(flo & (d < 0), -_TAU * (z - jnp.where(flo, lo, 0.0)) / jnp.where(d < 0, d, -1.0), jnp.inf)
-    a_hi = jnp.where(fhi & (d > 0), _TAU * (jnp.where(fhi, hi, 0.0) - z) / jnp.where(d > 0, d, 1.0), jnp.inf)
-    return jnp.minimum(1.0, jnp.minimum(jnp.min(a_lo, initial=jnp.inf), jnp.min(a_hi, initial=jnp.inf)))
+    a_lo = jnp.where(
+        flo & (d < 0), -_TAU * (z - jnp.where(flo, lo, 0.0)) / jnp.where(d < 0, d, -1.0), jnp.inf
+    )
+    a_hi = jnp.where(
+        fhi & (d > 0), _TAU * (jnp.where(fhi, hi, 0.0) - z) / jnp.where(d > 0, d, 1.0), jnp.inf
+    )
+    return jnp.minimum(
+        1.0, jnp.minimum(jnp.min(a_lo, initial=jnp.inf), jnp.min(a_hi, initial=jnp.inf))
+    )
 
 
 def _slacks(z, lo, hi, flo, fhi):
@@ -141,9 +153,13 @@ def barrier_newton(
         bZ, bT = nlp.split(sigma)
         hZ, hT = nlp.split(hold)
         system = eqx.tree_at(
-            lambda s: (s.P, s.D), system, (system.P + jax.vmap(jnp.diag)(bZ), system.D + (bT if nlp.free_time else 0.0))
+            lambda s: (s.P, s.D),
+            system,
+            (system.P + jax.vmap(jnp.diag)(bZ), system.D + (bT if nlp.free_time else 0.0)),
         )
-        system = system.restricted(hZ, hT if nlp.free_time else True, jnp.ones_like(bZ), jnp.ones(()))
+        system = system.restricted(
+            hZ, hT if nlp.free_time else True, jnp.ones_like(bZ), jnp.ones(())
+        )
         gZ, gT = nlp.split(g)
 
         def inertia_body(t):
@@ -186,8 +202,16 @@ def barrier_newton(
         a_nu = jnp.minimum(
             1.0,
             jnp.minimum(
-                jnp.min(jnp.where(dnu_lo < 0, -_TAU * c.nu_lo / jnp.where(dnu_lo < 0, dnu_lo, -1.0), jnp.inf)),
-                jnp.min(jnp.where(dnu_hi < 0, -_TAU * c.nu_hi / jnp.where(dnu_hi < 0, dnu_hi, -1.0), jnp.inf)),
+                jnp.min(
+                    jnp.where(
+                        dnu_lo < 0, -_TAU * c.nu_lo / jnp.where(dnu_lo < 0, dnu_lo, -1.0), jnp.inf
+                    )
+                ),
+                jnp.min(
+                    jnp.where(
+                        dnu_hi < 0, -_TAU * c.nu_hi / jnp.where(dnu_hi < 0, dnu_hi, -1.0), jnp.inf
+                    )
+                ),
             ),
         )
         z1 = jnp.where(ok, zt, c.z)
@@ -199,7 +223,14 @@ def barrier_newton(
         return _Carry(z1, nu_lo1, nu_hi1, v1, g1, delta, c.it + 1, ~ok)
 
     init = _Carry(
-        z0, nu_lo0, nu_hi0, v0, g0, jnp.zeros((), z0.dtype), jnp.zeros((), jnp.int32), ~jnp.isfinite(v0)
+        z0,
+        nu_lo0,
+        nu_hi0,
+        v0,
+        g0,
+        jnp.zeros((), z0.dtype),
+        jnp.zeros((), jnp.int32),
+        ~jnp.isfinite(v0),
     )
     out = jax.lax.while_loop(cond, body, init)
     return InnerResult(

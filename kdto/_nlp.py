@@ -83,8 +83,12 @@ class CollocationNLP(eqx.Module):
     def fixed_values(self):
         """Scaled values of the fixed boundary components (rows 0 and M-1), zero elsewhere."""
         v = jnp.zeros((self.M, self.n), self.s.x_scale.dtype)
-        x0 = jnp.where(jnp.asarray(self.ocp.x0_fixed), (self.r.x0 - self.s.x_center) / self.s.x_scale, 0.0)
-        xT = jnp.where(jnp.asarray(self.ocp.xT_fixed), (self.r.xT - self.s.x_center) / self.s.x_scale, 0.0)
+        x0 = jnp.where(
+            jnp.asarray(self.ocp.x0_fixed), (self.r.x0 - self.s.x_center) / self.s.x_scale, 0.0
+        )
+        xT = jnp.where(
+            jnp.asarray(self.ocp.xT_fixed), (self.r.xT - self.s.x_center) / self.s.x_scale, 0.0
+        )
         v = v.at[0].set(x0)
         return v.at[-1].set(jnp.where(jnp.asarray(self.ocp.xT_fixed), xT, v[-1]))
 
@@ -220,7 +224,9 @@ class CollocationNLP(eqx.Module):
 
         def psi(v, tj, wj, mj, fj, wbj, nuj):
             zeta, tt = v[:s], v[s]
-            out = self.point_cost(zeta, tt, tj, wj, mj, fj) + jnp.dot(wbj, self.point_G(zeta, tt, tj, mj, fj))
+            out = self.point_cost(zeta, tt, tj, wj, mj, fj) + jnp.dot(
+                wbj, self.point_G(zeta, tt, tj, mj, fj)
+            )
             if ng:
                 gj = self.point_path(zeta, tt, tj, mj, fj)
                 out = out + (jnp.dot(nuj, gj) if path_linear else _phr_inequality(nuj, gj, mu))
@@ -233,10 +239,15 @@ class CollocationNLP(eqx.Module):
         )  # (M, n, s+1)
 
         # Segment Jacobians: rows (R, n), columns (P, s) + T.
-        Ex = jnp.concatenate([jax.vmap(jnp.diag)(1.0 - mask.astype(z.dtype)), jnp.zeros((M, n, m), z.dtype)], axis=2)
+        Ex = jnp.concatenate(
+            [jax.vmap(jnp.diag)(1.0 - mask.astype(z.dtype)), jnp.zeros((M, n, m), z.dtype)], axis=2
+        )
         JGs = JG[sp]  # (N, P, n, s+1)
         Exs = Ex[sp]  # (N, P, n, s)
-        Jz = cx[None, :, :, None, None] * Exs[:, None] + cg[:, :, :, None, None] * JGs[:, None, :, :, :s]
+        Jz = (
+            cx[None, :, :, None, None] * Exs[:, None]
+            + cg[:, :, :, None, None] * JGs[:, None, :, :, :s]
+        )
         JT = jnp.einsum("krp,kpn->krn", cg, JGs[..., s])  # (N, R, n)
         Jz = Jz.transpose(0, 1, 3, 2, 4).reshape(N, R * n, P * s)
         J = jnp.concatenate([Jz, JT.reshape(N, R * n, 1)], axis=2)
@@ -275,14 +286,19 @@ class CollocationNLP(eqx.Module):
 
         if bound_terms:
             lo, hi = _bound_gaps(self, z)
-            act = mu * ((mult.nu_lo + mu * lo > 0).astype(z.dtype) + (mult.nu_hi + mu * hi > 0).astype(z.dtype))
+            act = mu * (
+                (mult.nu_lo + mu * lo > 0).astype(z.dtype)
+                + (mult.nu_hi + mu * hi > 0).astype(z.dtype)
+            )
         else:
             act = jnp.zeros_like(z)
         actZ, actT = self.split(act)
         diag = actZ + jnp.concatenate([mask.astype(z.dtype), jnp.zeros((M, m), z.dtype)], axis=1)
         Pd = Pd + jax.vmap(jnp.diag)(diag)
         Dd = Dd + (actT if self.free_time else 0.0)
-        return NewtonSystem(P=Pd, Q=Q, R2=R2, C=Cd, D=Dd, hermite=(P == 3), free_time=self.free_time)
+        return NewtonSystem(
+            P=Pd, Q=Q, R2=R2, C=Cd, D=Dd, hermite=(P == 3), free_time=self.free_time
+        )
 
 
 class NewtonSystem(eqx.Module):
@@ -307,7 +323,9 @@ class NewtonSystem(eqx.Module):
         R2 = self.R2 * kz[2:, :, None] * kz[:-2, None, :]
         C = self.C * kz * kt
         D = self.D * kt + (1.0 - kt) * diag_T
-        return NewtonSystem(P=P, Q=Q, R2=R2, C=C, D=D, hermite=self.hermite, free_time=self.free_time)
+        return NewtonSystem(
+            P=P, Q=Q, R2=R2, C=C, D=D, hermite=self.hermite, free_time=self.free_time
+        )
 
     def superblocks(self, delta):
         P, Q, R2, C = self.P, self.Q, self.R2, self.C

@@ -82,7 +82,9 @@ def integrate(
         ok = jnp.all(jnp.isfinite(y)) & (h > 1e-14 * jnp.maximum(1.0, jnp.abs(t1)))
         return t, y, h * factor, n + 1, ok
 
-    t, y, _, n, ok = jax.lax.while_loop(cond, body, (t0, y0, h0, jnp.zeros((), jnp.int32), jnp.bool_(True)))
+    t, y, _, n, ok = jax.lax.while_loop(
+        cond, body, (t0, y0, h0, jnp.zeros((), jnp.int32), jnp.bool_(True))
+    )
     return ODEResult(y=y, steps=n, success=ok & ((t >= t1) | (span <= 0)))
 
 

@@ -91,7 +91,6 @@ class SolverOptions(eqx.Module):
         if self.penalty_growth <= 1:
             raise ValueError("options.penalty_growth must be > 1")
 
-
     @property
     def initial_penalty(self) -> float:
         """`penalty_init`, or its default: 10 for L-BFGS, 1e5 for Newton (which is insensitive to

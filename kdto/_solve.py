@@ -68,7 +68,9 @@ def _component_scales(lo, hi, typical, override):
     half = 0.5 * (hi_s - lo_s)
     # A magnitude far below the vector's largest one carries no scale information (a zero rate
     # in the guess, say): fall back to 1.
-    tiny = typical <= 1e-6 * jnp.maximum(1.0, jnp.max(jnp.where(jnp.isfinite(typical), typical, 0.0)))
+    tiny = typical <= 1e-6 * jnp.maximum(
+        1.0, jnp.max(jnp.where(jnp.isfinite(typical), typical, 0.0))
+    )
     typ = jnp.where(tiny, 1.0, typical)
     informative = ~tiny & (typ < 1e-2 * half)
     center = jnp.where(finite & ~informative, 0.5 * (lo_s + hi_s), 0.0)
@@ -99,13 +101,19 @@ def _initial_guess(ocp: OCP, r: ResolvedOCP, tr: Transcription, guess):
             T = _default_T(r) if guess is None else jnp.asarray(guess.T, r.x0.dtype)
         mid = jnp.where(
             jnp.isfinite(r.state_lo) & jnp.isfinite(r.state_hi),
-            0.5 * (jnp.where(jnp.isfinite(r.state_lo), r.state_lo, 0) + jnp.where(jnp.isfinite(r.state_hi), r.state_hi, 0)),
+            0.5
+            * (
+                jnp.where(jnp.isfinite(r.state_lo), r.state_lo, 0)
+                + jnp.where(jnp.isfinite(r.state_hi), r.state_hi, 0)
+            ),
             jnp.clip(0.0, r.state_lo, r.state_hi),
         )
         a = jnp.where(jnp.isnan(r.x0), jnp.where(jnp.isnan(r.xT), mid, r.xT), r.x0)
         b = jnp.where(jnp.isnan(r.xT), a, r.xT)
         X = a[None] + tau[:, None] * (b - a)[None]
-        U = jnp.broadcast_to(jnp.clip(0.0, r.control_lo, r.control_hi), (tr.num_points, ocp.num_controls))
+        U = jnp.broadcast_to(
+            jnp.clip(0.0, r.control_lo, r.control_hi), (tr.num_points, ocp.num_controls)
+        )
         return X, U, jnp.asarray(T, X.dtype)
     if isinstance(guess, Solution):
         T = jnp.asarray(r.T_min if ocp.fixed_time else guess.T, r.x0.dtype)
@@ -130,7 +138,9 @@ def _evaluate_points(ocp: OCP, tr: Transcription, X, U, T, p):
         running = jnp.zeros((), X.dtype)
     terminal = ocp.terminal_cost(T, X[0], X[-1], p) if ocp.terminal_cost is not None else 0.0
     if ocp.path_constraints is not None:
-        g = jax.vmap(lambda ti, xi, ui: jnp.atleast_1d(ocp.path_constraints(ti, xi, ui, p)))(t, X, U)
+        g = jax.vmap(lambda ti, xi, ui: jnp.atleast_1d(ocp.path_constraints(ti, xi, ui, p)))(
+            t, X, U
+        )
     else:
         g = jnp.zeros((tr.num_points, 0), X.dtype)
     if ocp.boundary_constraints is not None:
@@ -144,9 +154,13 @@ def _scaling(ocp: OCP, r, tr: Transcription, X0, U0, T0, p, options: SolverOptio
     typical_x = jnp.maximum(
         jnp.maximum(_finite_abs(r.x0), _finite_abs(r.xT)), jnp.max(jnp.abs(X0), axis=0)
     )
-    typical_x = jnp.maximum(typical_x, jnp.maximum(_finite_abs(r.state_lo), _finite_abs(r.state_hi)))
+    typical_x = jnp.maximum(
+        typical_x, jnp.maximum(_finite_abs(r.state_lo), _finite_abs(r.state_hi))
+    )
     xc, xs = _component_scales(r.state_lo, r.state_hi, typical_x, options.state_scale)
-    uc, us = _component_scales(r.control_lo, r.control_hi, jnp.max(jnp.abs(U0), axis=0), options.control_scale)
+    uc, us = _component_scales(
+        r.control_lo, r.control_hi, jnp.max(jnp.abs(U0), axis=0), options.control_scale
+    )
     Ts = jnp.where(T0 > 0, T0, 1.0)
     _, _, f0, _, _ = _evaluate_points(ocp, tr, X0, U0, T0, p)
     f_scale = jnp.maximum(1.0, jnp.where(jnp.isfinite(f0), jnp.abs(f0), 1.0))
@@ -260,7 +274,9 @@ def _check_guess(ocp: OCP, guess):
     if isinstance(guess, Mapping):
         guess = Guess(**{k: guess.get(k) for k in ("T", "t", "x", "u")})
     if not isinstance(guess, Guess):
-        raise ValueError("guess must be None, a Solution, a Guess or a mapping with keys T, t, x, u")
+        raise ValueError(
+            "guess must be None, a Solution, a Guess or a mapping with keys T, t, x, u"
+        )
     if guess.t is None:
         if guess.x is not None or guess.u is not None:
             raise ValueError("guess: give t, x and u together (or only T)")
@@ -281,7 +297,13 @@ def _check_guess(ocp: OCP, guess):
 def _transcription(num_segments, method, mesh, dtype) -> Transcription:
     if mesh is not None:
         mesh = np.asarray(mesh, dtype=np.float64)
-        if mesh.ndim != 1 or mesh.size < 2 or mesh[0] != 0 or mesh[-1] != 1 or np.any(np.diff(mesh) <= 0):
+        if (
+            mesh.ndim != 1
+            or mesh.size < 2
+            or mesh[0] != 0
+            or mesh[-1] != 1
+            or np.any(np.diff(mesh) <= 0)
+        ):
             raise ValueError("mesh must increase strictly from 0 to 1")
         num_segments = mesh.size - 1
         mesh = jnp.asarray(mesh, dtype)
@@ -384,7 +406,9 @@ def solve_batch(
         raise ValueError("p_batch has no arrays to batch over")
     guess = guess if guess_batched else _check_guess(ocp, guess)
     tr = _transcription(num_segments, method, mesh, dtype)
-    return _solve_batch_jit(_cast(ocp, dtype), _cast(p_batch, dtype), _cast(guess, dtype), tr, options, guess_batched)
+    return _solve_batch_jit(
+        _cast(ocp, dtype), _cast(p_batch, dtype), _cast(guess, dtype), tr, options, guess_batched
+    )
 
 
 def solve_refined(
@@ -416,4 +440,3 @@ def solve_refined(
         sol = solve(ocp, p, method=method, guess=sol, mesh=mesh, options=options)
         history.append(sol)
     return sol, history
-

@@ -129,7 +129,11 @@ class Transcription(eqx.Module):
             return x, u
         um = U[i0 + 1]
         # Quadratic Lagrange basis on s in {0, 1/2, 1}.
-        u = (2 * (s - 0.5) * (s - 1)) * U[i0] + (-4 * s * (s - 1)) * um + (2 * s * (s - 0.5)) * U[i1]
+        u = (
+            (2 * (s - 0.5) * (s - 1)) * U[i0]
+            + (-4 * s * (s - 1)) * um
+            + (2 * s * (s - 0.5)) * U[i1]
+        )
         h00 = 2 * s**3 - 3 * s**2 + 1
         h10 = s**3 - 2 * s**2 + s
         h01 = -2 * s**3 + 3 * s**2

@@ -104,7 +104,9 @@ def _ee_kinematics(model: rb.RobotModel, pos, R, v, omega, a, alpha):
     tw = jnp.stack([jnp.concatenate([v + jnp.cross(omega, r[k]), omega]) for k in range(2)])
     acc = jnp.stack(
         [
-            jnp.concatenate([a + jnp.cross(alpha, r[k]) + jnp.cross(omega, jnp.cross(omega, r[k])), alpha])
+            jnp.concatenate(
+                [a + jnp.cross(alpha, r[k]) + jnp.cross(omega, jnp.cross(omega, r[k])), alpha]
+            )
             for k in range(2)
         ]
     )
@@ -161,7 +163,9 @@ def _rk4_over_samples(f, y0, ts, inputs):
     odd = 0.5 * (even[:-1] + even[1:])
     out = out.at[1 : 2 * odd.shape[0] : 2].set(odd)
     if K % 2 == 0:  # an even count leaves one last sample: one Euler step
-        last = out[-2] + (ts[-1] - ts[-2]) * f(out[-2], jax.tree_util.tree_map(lambda a: a[-2], inputs))
+        last = out[-2] + (ts[-1] - ts[-2]) * f(
+            out[-2], jax.tree_util.tree_map(lambda a: a[-2], inputs)
+        )
         out = out.at[-1].set(last)
     return out
 
@@ -177,7 +181,9 @@ def _response(y, twist_fn, inputs_all, ts):
     R = rot.quat_to_matrix(quat)
     tw = jax.vmap(twist_fn)(y, inputs_all)
     angle = 2 * jnp.arctan2(jnp.linalg.norm(quat[:, 1:], axis=-1), jnp.abs(quat[:, 0]))
-    return BaseResponse(position=pos, euler=rot.matrix_to_euler_zyx(R), quat=quat, twist=tw, angle=angle)
+    return BaseResponse(
+        position=pos, euler=rot.matrix_to_euler_zyx(R), quat=quat, twist=tw, angle=angle
+    )
 
 
 def _target_block(target, pos, R):
@@ -237,7 +243,9 @@ def _base_rigid(model, ts, Fdis):
         qd = 0.5 * rot.quat_multiply(quat, jnp.concatenate([jnp.zeros(1, y.dtype), w]))
         return jnp.concatenate([Rb @ v, qd, vdot, wdot])
 
-    y0 = jnp.concatenate([jnp.zeros(3, ts.dtype), jnp.array([1.0, 0, 0, 0], ts.dtype), jnp.zeros(6, ts.dtype)])
+    y0 = jnp.concatenate(
+        [jnp.zeros(3, ts.dtype), jnp.array([1.0, 0, 0, 0], ts.dtype), jnp.zeros(6, ts.dtype)]
+    )
     y = _rk4_over_samples(f, y0, ts, Fdis)
     return _response(y, lambda yy, F: yy[7:13], Fdis, ts)
 
@@ -272,10 +280,14 @@ def analyze(
     ts = dense_times(sol, per_segment)
     X, U = sol.interpolate(ts)
     pos, R, v, omega, a, alpha = jax.vmap(lambda x, u: _target_motion(config, p, x, u))(X, U)
-    P_des, R_des, TW, ACC = jax.vmap(lambda *z: _ee_kinematics(model, *z))(pos, R, v, omega, a, alpha)
+    P_des, R_des, TW, ACC = jax.vmap(lambda *z: _ee_kinematics(model, *z))(
+        pos, R, v, omega, a, alpha
+    )
     q = _joint_scan(model, p.q_ini, P_des, R_des, TW, ts, config.pinv_damping, closure_iterations)
     qdot = jax.vmap(lambda qq, tw: rb.joint_rates(model, qq, tw, config.pinv_damping))(q, TW)
-    qddot = jax.vmap(lambda qq, qd, ac: rb.joint_accelerations(model, qq, qd, ac, config.pinv_damping))(q, qdot, ACC)
+    qddot = jax.vmap(
+        lambda qq, qd, ac: rb.joint_accelerations(model, qq, qd, ac, config.pinv_damping)
+    )(q, qdot, ACC)
     err = jax.vmap(lambda qq, pd, Rd: _closure_error(model, qq, pd, Rd))(q, P_des, R_des)
     manip = jax.vmap(lambda qq: rb.manipulability(model, qq))(q)
     F_t = jax.vmap(lambda RR, u: tgt.total_wrench(model.target, RR, u))(R, U)
@@ -301,7 +313,9 @@ def analyze(
         base_momentum=base_m,
         base_rigid=base_r,
         continuous=cont,
-        cos_beta=jnp.cos(states[:, 4]) if config.attitude == "euler" else jnp.sqrt(1.0 - jnp.clip(R[:, 2, 0] ** 2, 0.0, 1.0)),
+        cos_beta=jnp.cos(states[:, 4])
+        if config.attitude == "euler"
+        else jnp.sqrt(1.0 - jnp.clip(R[:, 2, 0] ** 2, 0.0, 1.0)),
         lower_bound=dt.lower_bound(p),
         angular_momentum_change=dt.angular_momentum_change(p),
         terms_grid=grid_terms(config, ocp, p, sol),
@@ -309,4 +323,3 @@ def analyze(
 
 
 analyze_jit = eqx.filter_jit(analyze)
-

@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
-import os
 import sys
 import time
 from pathlib import Path
@@ -24,17 +23,9 @@ __all__ = ["main"]
 
 
 def _setup_jax():
-    os.environ.setdefault("JAX_ENABLE_X64", "1")
-    import jax
+    from .config import setup
 
-    jax.config.update("jax_enable_x64", True)
-    cache = os.environ.get("KDTO_CACHE_DIR", str(Path.home() / ".cache" / "kdto" / "jax"))
-    try:
-        Path(cache).mkdir(parents=True, exist_ok=True)
-        jax.config.update("jax_compilation_cache_dir", cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-    except OSError:
-        pass
+    setup()
 
 
 def quiet_mjx_import():
@@ -59,7 +50,17 @@ def _case_dicts(pls, scenario, method):
     return [P.plan_json(pl, scenario, method) for pl in pls]
 
 
-def solve_scenario(name, *, segments=50, method="hermite_simpson", attitude="euler", out="results", figures=True, chunk=64, quiet=False):
+def solve_scenario(
+    name,
+    *,
+    segments=50,
+    method="hermite_simpson",
+    attitude="euler",
+    out="results",
+    figures=True,
+    chunk=64,
+    quiet=False,
+):
     """Plan a named scenario and write DIR/NAME.json and figures; returns (result dict, paths)."""
     import jax
 
@@ -70,7 +71,9 @@ def solve_scenario(name, *, segments=50, method="hermite_simpson", attitude="eul
     out = Path(out)
     sc = S.get(name, attitude=attitude)
     say = (lambda *a: None) if quiet else print
-    say(f"kdto: planning {name} ({sc.description}); {sc.size} case(s), {segments} {method} segments, {attitude} attitude")
+    say(
+        f"kdto: planning {name} ({sc.description}); {sc.size} case(s), {segments} {method} segments, {attitude} attitude"
+    )
     t0 = time.perf_counter()
     if not sc.batched:
         pl = P.plan(sc.params, sc.config, label=sc.labels[0], num_segments=segments, method=method)
@@ -82,11 +85,19 @@ def solve_scenario(name, *, segments=50, method="hermite_simpson", attitude="eul
 
         def work(a, b):
             sub = jax.tree_util.tree_map(lambda x: x[a:b], sc.params)
-            got = P.plan_batch(sub, sc.config, labels=sc.labels[a:b], num_segments=segments, method=method)
+            got = P.plan_batch(
+                sub, sc.config, labels=sc.labels[a:b], num_segments=segments, method=method
+            )
             pls.extend(got)
             return _case_dicts(got, name, method)
 
-        meta = {"scenario": name, "segments": segments, "method": method, "attitude": attitude, "n": sc.size}
+        meta = {
+            "scenario": name,
+            "segments": segments,
+            "method": method,
+            "attitude": attitude,
+            "n": sc.size,
+        }
         cases, counts = _resume.run_chunked(
             work, sc.size, chunk, out / ".partial" / f"{name}-{method}-{segments}-{attitude}", meta,
             progress=None if quiet or sc.size <= chunk else _progress(f"  chunks of {chunk}"),
@@ -157,7 +168,9 @@ def _figures(name, result, out):
     elif name == "paper-table4":
         paths.append(plotting.fig8_trajectories(result["cases"], f / "fig8_trajectories.png"))
         if "replay_nominal" in result:
-            paths.append(plotting.fig9_replay_force(result["replay_nominal"], f / "fig9_replay_force.png"))
+            paths.append(
+                plotting.fig9_replay_force(result["replay_nominal"], f / "fig9_replay_force.png")
+            )
     elif name == "paper-fig10":
         paths.append(plotting.fig10_velocity_sweep(result["cases"], f / "fig10_velocity_sweep.png"))
     elif name == "paper-4.2":
@@ -174,7 +187,17 @@ def _figures(name, result, out):
 
 
 def _table(rows):
-    head = ["scenario", "status", "T* [s]", "J* grid", "J* cont.", "int|tau_dis|", "int|tau_dis|^2", "M_d pred.", "att. dist. [rad]"]
+    head = [
+        "scenario",
+        "status",
+        "T* [s]",
+        "J* grid",
+        "J* cont.",
+        "int|tau_dis|",
+        "int|tau_dis|^2",
+        "M_d pred.",
+        "att. dist. [rad]",
+    ]
     lines = [" | ".join(head), " | ".join("---" for _ in head)]
     for r in rows:
         lines.append(" | ".join(str(x) for x in r))
@@ -238,8 +261,12 @@ def cmd_demo(args):
     print()
     print("Section 4.1: minimum base disturbance (paper-4.1) vs minimum arm force (ref. [21])")
     print(_table(rows))
-    print("  J* grid / cont.: the paper's objective (eq. 31, regularization excluded) on the grid and")
-    print("  re-evaluated in continuous time; M_d: eq. 32 with w_p = w_o = 1 from momentum conservation.")
+    print(
+        "  J* grid / cont.: the paper's objective (eq. 31, regularization excluded) on the grid and"
+    )
+    print(
+        "  re-evaluated in continuous time; M_d: eq. 32 with w_p = w_o = 1 from momentum conservation."
+    )
     if not args.no_simulate:
         try:
             quiet_mjx_import()
@@ -262,7 +289,9 @@ def main(argv=None) -> int:
     s = sub.add_parser("solve", help="plan a named scenario")
     s.add_argument("scenario")
     s.add_argument("--segments", type=int, default=50)
-    s.add_argument("--method", default="hermite_simpson", choices=["hermite_simpson", "trapezoidal"])
+    s.add_argument(
+        "--method", default="hermite_simpson", choices=["hermite_simpson", "trapezoidal"]
+    )
     s.add_argument("--attitude", default="euler", choices=["euler", "quaternion"])
     s.add_argument("--out", default="results")
     s.add_argument("--chunk", type=int, default=64, help="batch chunk size (resumable)")
@@ -286,4 +315,3 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":  # pragma: no cover
     raise SystemExit(main())
-

@@ -40,6 +40,7 @@ of the target trajectory (its defects pin it down; it has no freedom of its own)
 
 from __future__ import annotations
 
+import functools
 import math
 
 import equinox as eqx
@@ -143,11 +144,15 @@ def make_params(
         pos_lo=pos_lo, pos_hi=pos_hi, angle_max=angle_max, beta_margin=beta_margin,
         f_max=f_max, tau_max=tau_max, T_min=T_min, T_max=T_max,
     )  # fmt: skip
-    shapes = dict(s_ini=(12,), s_fin=(12,), pos_lo=(3,), pos_hi=(3,), angle_max=(3,), f_max=(3,), tau_max=(3,))
+    shapes = dict(
+        s_ini=(12,), s_fin=(12,), pos_lo=(3,), pos_hi=(3,), angle_max=(3,), f_max=(3,), tau_max=(3,)
+    )
     for k, v in vals.items():
         arr = np.asarray(v, dtype=np.float64)
         if arr.shape != shapes.get(k, ()):
-            raise ValueError(f"detumble parameter '{k}' must have shape {shapes.get(k, ())}; got {arr.shape}")
+            raise ValueError(
+                f"detumble parameter '{k}' must have shape {shapes.get(k, ())}; got {arr.shape}"
+            )
         if not np.all(np.isfinite(arr)):
             raise ValueError(f"detumble parameter '{k}' must be finite; got {arr.tolist()}")
     for k in ("w1", "w2", "w3", "wf", "wt", "w_force", "rho"):
@@ -170,9 +175,13 @@ def make_params(
         hi = np.asarray(pos_hi, dtype=np.float64)
         bmax = np.minimum(np.asarray(angle_max), [math.inf, math.pi / 2 - beta_margin, math.inf])
         if np.any(s[:3] < lo) or np.any(s[:3] > hi):
-            raise ValueError(f"detumble '{name}' position {s[:3].tolist()} lies outside [{lo.tolist()}, {hi.tolist()}]")
+            raise ValueError(
+                f"detumble '{name}' position {s[:3].tolist()} lies outside [{lo.tolist()}, {hi.tolist()}]"
+            )
         if np.any(np.abs(s[3:6]) > bmax):
-            raise ValueError(f"detumble '{name}' Euler angles {s[3:6].tolist()} exceed the bounds {bmax.tolist()}")
+            raise ValueError(
+                f"detumble '{name}' Euler angles {s[3:6].tolist()} exceed the bounds {bmax.tolist()}"
+            )
     for what, m in (("target", robot.target.mass), ("base", robot.base_mass)):
         if not float(m) > 0:
             raise ValueError(f"{what} mass must be positive; got {float(m)}")
@@ -275,8 +284,15 @@ def term_integrands(config: DetumbleConfig):
 
 
 def detumble_ocp(config: DetumbleConfig | None = None) -> OCP:
-    """The OCP of eq. 31 for parameters `DetumbleParams` (all values come from `p`)."""
-    config = config or DetumbleConfig()
+    """The OCP of eq. 31 for parameters `DetumbleParams` (all values come from `p`).
+
+    Memoized per config: the same callables come back, so every scenario with this config
+    reuses one compiled solver."""
+    return _detumble_ocp(config or DetumbleConfig())
+
+
+@functools.cache
+def _detumble_ocp(config: DetumbleConfig) -> OCP:
     nt = config.num_target_states
     nq = 14 if config.joints else 0
 
@@ -308,7 +324,9 @@ def detumble_ocp(config: DetumbleConfig | None = None) -> OCP:
     def state_bounds(p: DetumbleParams):
         inf = jnp.full(3, jnp.inf, p.pos_lo.dtype)
         if config.attitude == "euler":
-            amax = jnp.minimum(p.angle_max, jnp.stack([jnp.inf, jnp.pi / 2 - p.beta_margin, jnp.inf]))
+            amax = jnp.minimum(
+                p.angle_max, jnp.stack([jnp.inf, jnp.pi / 2 - p.beta_margin, jnp.inf])
+            )
             lo = jnp.concatenate([p.pos_lo, -amax, -inf, -inf])
             hi = jnp.concatenate([p.pos_hi, amax, inf, inf])
         else:

@@ -61,7 +61,9 @@ def resolve_devices(devices) -> list:
 def _batch_size(tree) -> int:
     sizes = {np.shape(x)[0] for x in jax.tree_util.tree_leaves(tree) if np.ndim(x) > 0}
     if len(sizes) != 1:
-        raise ValueError(f"batched parameters must share one leading axis; got sizes {sorted(sizes)}")
+        raise ValueError(
+            f"batched parameters must share one leading axis; got sizes {sorted(sizes)}"
+        )
     return sizes.pop()
 
 
@@ -119,14 +121,22 @@ def _fingerprint(obj) -> str:
             h.update(repr(x.__code__.co_consts).encode())
         elif eqx.is_array_like(x) and not isinstance(x, str):
             a = np.asarray(x)
-            h.update(str(a.dtype).encode() + str(a.shape).encode() + np.ascontiguousarray(a).tobytes())
+            h.update(
+                str(a.dtype).encode() + str(a.shape).encode() + np.ascontiguousarray(a).tobytes()
+            )
         else:
             h.update(repr(x).encode())
 
     leaves = jax.tree_util.tree_leaves(obj, is_leaf=callable)
     for leaf in leaves:
         visit(leaf)
-    for name in ("dynamics", "running_cost", "terminal_cost", "path_constraints", "boundary_constraints"):
+    for name in (
+        "dynamics",
+        "running_cost",
+        "terminal_cost",
+        "path_constraints",
+        "boundary_constraints",
+    ):
         fn = getattr(obj, name, None)
         if fn is not None:
             visit(fn)
@@ -196,7 +206,9 @@ def solve_sharded(
     template = jax.eval_shape(
         lambda p, g: _batched_solve(ocp_c, p, g, tr, opts, guess_batched),
         _cast(jax.tree_util.tree_map(lambda x: x[:1], p_host), dtype),
-        _cast(jax.tree_util.tree_map(lambda x: x[:1], g_host), dtype) if guess_batched else _cast(g_host, dtype),
+        _cast(jax.tree_util.tree_map(lambda x: x[:1], g_host), dtype)
+        if guess_batched
+        else _cast(g_host, dtype),
     )
     leaves_t, treedef = jax.tree_util.tree_flatten(template)
     tag = _meta_key(
@@ -205,7 +217,11 @@ def solve_sharded(
             "method": method,
             "options": repr(options),
             "ocp": _fingerprint(ocp),
-            "p": hashlib.sha256(b"".join(np.ascontiguousarray(x).tobytes() for x in jax.tree_util.tree_leaves(p_host))).hexdigest(),
+            "p": hashlib.sha256(
+                b"".join(
+                    np.ascontiguousarray(x).tobytes() for x in jax.tree_util.tree_leaves(p_host)
+                )
+            ).hexdigest(),
         }
     )
     wd = Path(workdir) if workdir is not None else None
@@ -216,7 +232,9 @@ def solve_sharded(
     for k, a in enumerate(starts):
         stop = min(a + chunk, b)
         path = wd / f"chunk_{a:09d}_{stop:09d}.npz" if wd is not None else None
-        leaves = _load_chunk(path, tag, len(leaves_t)) if path is not None and path.exists() else None
+        leaves = (
+            _load_chunk(path, tag, len(leaves_t)) if path is not None and path.exists() else None
+        )
         if leaves is None:
             sub = jax.tree_util.tree_map(lambda x: x[a:stop], p_host)
             sub, n_real = pad_batch(sub, nd)
@@ -228,13 +246,19 @@ def solve_sharded(
                 gsub = _cast(gsub, dtype)
             out = fn(_to_global(_cast(sub, dtype), shard), gsub)
             out = _gather(out)
-            leaves = [np.asarray(x)[:n_real] if np.ndim(x) > 0 else np.asarray(x) for x in jax.tree_util.tree_leaves(out)]
+            leaves = [
+                np.asarray(x)[:n_real] if np.ndim(x) > 0 else np.asarray(x)
+                for x in jax.tree_util.tree_leaves(out)
+            ]
             if path is not None:
                 _save_chunk(path, leaves, tag)
         parts.append(leaves)
         if progress is not None:
             progress(k + 1, len(starts))
-    joined = [np.concatenate([pt[i] for pt in parts], axis=0) if np.ndim(parts[0][i]) > 0 else parts[0][i] for i in range(len(leaves_t))]
+    joined = [
+        np.concatenate([pt[i] for pt in parts], axis=0) if np.ndim(parts[0][i]) > 0 else parts[0][i]
+        for i in range(len(leaves_t))
+    ]
     return jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x) for x in joined])
 
 

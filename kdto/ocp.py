@@ -36,7 +36,9 @@ def _as_vector(value, size: int | None, field: str) -> np.ndarray:
     if a.ndim == 0:
         a = np.full((size if size is not None else 1,), float(a))
     if a.ndim != 1:
-        raise ValueError(f"OCP field '{field}' must be a scalar or a 1-d array; got shape {a.shape}")
+        raise ValueError(
+            f"OCP field '{field}' must be a scalar or a 1-d array; got shape {a.shape}"
+        )
     if size is not None and a.shape != (size,):
         raise ValueError(f"OCP field '{field}' must have shape ({size},); got {a.shape}")
     return a
@@ -48,11 +50,15 @@ def _check_bounds(lo, hi, field: str) -> None:
         raise ValueError(f"OCP field '{field}': lower and upper bounds differ in shape")
     for name, a in (("lower", lo), ("upper", hi)):
         if np.isnan(a).any():
-            raise ValueError(f"OCP field '{field}': {name} bound has NaN at index {np.flatnonzero(np.isnan(a)).tolist()}")
+            raise ValueError(
+                f"OCP field '{field}': {name} bound has NaN at index {np.flatnonzero(np.isnan(a)).tolist()}"
+            )
     bad = np.flatnonzero(lo > hi)
     if bad.size:
         i = int(bad[0])
-        raise ValueError(f"OCP field '{field}': lower bound > upper bound at index {i} ({lo[i]} > {hi[i]})")
+        raise ValueError(
+            f"OCP field '{field}': lower bound > upper bound at index {i} ({lo[i]} > {hi[i]})"
+        )
 
 
 def _check_within(x, lo, hi, field: str, bounds_field: str) -> None:
@@ -167,7 +173,11 @@ class OCP(eqx.Module):
             if v is None:
                 return np.full(n, np.nan), (False,) * n
             if callable(v):
-                mask = (True,) * n if mask is None else tuple(bool(b) for b in np.asarray(mask).ravel())
+                mask = (
+                    (True,) * n
+                    if mask is None
+                    else tuple(bool(b) for b in np.asarray(mask).ravel())
+                )
                 if len(mask) != n:
                     raise ValueError(f"OCP field '{field}_fixed' must have {n} entries")
                 return v, mask
@@ -284,14 +294,18 @@ def validate_parameters(ocp: OCP, p, batched: bool = False) -> None:
     if batched:
         sizes = {np.shape(v)[0] for _, v in paths if np.ndim(v) > 0}
         if len(sizes) > 1:
-            raise ValueError(f"batched parameters must share the leading axis; got sizes {sorted(sizes)}")
+            raise ValueError(
+                f"batched parameters must share the leading axis; got sizes {sorted(sizes)}"
+            )
         if not sizes:
             return
         (b,) = sizes
         for i in range(b):
             validate_parameters(ocp, jax.tree_util.tree_map(lambda v: v[i], p), batched=False)
         return
-    if not any(callable(v) for v in (ocp.x0, ocp.xT, ocp.state_bounds, ocp.control_bounds, ocp.time_bounds)):
+    if not any(
+        callable(v) for v in (ocp.x0, ocp.xT, ocp.state_bounds, ocp.control_bounds, ocp.time_bounds)
+    ):
         return
     n, m = ocp.num_states, ocp.num_controls
     # Check the raw values: `resolve` broadcasts them (a wrong size fails there with a bare
@@ -300,7 +314,9 @@ def validate_parameters(ocp: OCP, p, batched: bool = False) -> None:
         if callable(getattr(ocp, field)):
             shape = np.shape(getattr(ocp, field)(p))
             if shape != (size,):
-                raise ValueError(f"OCP field '{field}' evaluated at p has shape {shape}, expected ({size},)")
+                raise ValueError(
+                    f"OCP field '{field}' evaluated at p has shape {shape}, expected ({size},)"
+                )
     for field, size in (("state_bounds", n), ("control_bounds", m)):
         if callable(getattr(ocp, field)):
             for side, b in zip(("lower", "upper"), getattr(ocp, field)(p), strict=True):

@@ -59,7 +59,9 @@ class Checks:
 
     @property
     def ok(self) -> bool:
-        return self.converged and self.gap_ok and self.bound_ok and self.resim_ok and self.closure_ok
+        return (
+            self.converged and self.gap_ok and self.bound_ok and self.resim_ok and self.closure_ok
+        )
 
     @property
     def failed(self) -> list[str]:
@@ -201,10 +203,20 @@ def plan_batch(
     labels = labels or [f"#{i}" for i in range(b)]
     guess = jax.vmap(dt.default_guess)(params)
     t0 = time.perf_counter()
-    sols = solve_batch(ocp, params, num_segments=num_segments, method=method, guess=guess, guess_batched=True, options=options)
+    sols = solve_batch(
+        ocp,
+        params,
+        num_segments=num_segments,
+        method=method,
+        guess=guess,
+        guess_batched=True,
+        options=options,
+    )
     jax.block_until_ready(sols)
     t_batch = time.perf_counter() - t0
-    analyses = eqx.filter_jit(eqx.filter_vmap(lambda p, s: an.analyze(config, ocp, p, s, per_segment)))(params, sols)
+    analyses = eqx.filter_jit(
+        eqx.filter_vmap(lambda p, s: an.analyze(config, ocp, p, s, per_segment))
+    )(params, sols)
     out = []
     for i in range(b):
         take = lambda a: a[i]
@@ -314,7 +326,9 @@ def plan_json(pl: Plan, scenario: str, method: str | None = None) -> dict:
             "segments": sol.num_segments,
             "s_ini": p.s_ini,
             "s_fin": p.s_fin,
-            "weights": {k: float(getattr(p, k)) for k in ("w1", "w2", "w3", "wf", "wt", "w_force", "rho")},
+            "weights": {
+                k: float(getattr(p, k)) for k in ("w1", "w2", "w3", "wf", "wt", "w_force", "rho")
+            },
             "target_mass_kg": float(p.robot.target.mass),
             "base_mass_kg": float(p.robot.base_mass),
             "angular_momentum_change_N_m_s": A.angular_momentum_change,
@@ -336,7 +350,11 @@ def plan_json(pl: Plan, scenario: str, method: str | None = None) -> dict:
         "closure_residual_m": float(np.max(np.asarray(A.closure_position))),
         "closure_residual_rad": float(np.max(np.asarray(A.closure_orientation))),
         "manipulability": A.manipulability,
-        "disturbance_wrench": {"t_s": A.t, "force_N": A.disturbance[:, :3], "torque_N_m": A.disturbance[:, 3:]},
+        "disturbance_wrench": {
+            "t_s": A.t,
+            "force_N": A.disturbance[:, :3],
+            "torque_N_m": A.disturbance[:, 3:],
+        },
         "base_momentum_prediction": bm,
         "base_rigid_prediction": br,
         "M_d": bm["M_d"],

@@ -84,7 +84,9 @@ def fig6_base_disturbance(ds: list[dict], path, key: str = "base_momentum_predic
         t, p, e = _a(b["t_s"]), _a(b["position_m"]), _a(b["euler_rad"])
         for i, c in enumerate(_XYZ):
             ax[0].plot(t, p[:, i], styles[j % 4], color=f"C{i}", label=f"{d['scenario']} {c}")
-            ax[1].plot(t, e[:, 2 - i], styles[j % 4], color=f"C{i}", label=f"{d['scenario']} about {c}")
+            ax[1].plot(
+                t, e[:, 2 - i], styles[j % 4], color=f"C{i}", label=f"{d['scenario']} about {c}"
+            )
     ax[0].set_ylabel("base position disturbance [m]")
     ax[1].set_ylabel("base attitude disturbance [rad]")
     for a in ax:
@@ -101,11 +103,13 @@ def fig7_trajectory_metric(ds: list[dict], path) -> Path:
     fig = plt.figure(figsize=(11, 4.5))
     ax3 = fig.add_subplot(1, 2, 1, projection="3d")
     ax = fig.add_subplot(1, 2, 2)
-    for j, d in enumerate(ds):
+    for d in ds:
         s = _a(d["dense"]["states"])
         ax3.plot(s[:, 0], s[:, 1], s[:, 2], label=d["scenario"])
         b = d["base_momentum_prediction"]
-        md = np.linalg.norm(_a(b["position_m"]), axis=1) + np.linalg.norm(_a(b["euler_rad"]), axis=1)
+        md = np.linalg.norm(_a(b["position_m"]), axis=1) + np.linalg.norm(
+            _a(b["euler_rad"]), axis=1
+        )
         ax.plot(_a(b["t_s"]), md, label=f"{d['scenario']} (M_d = {md[-1]:.3f})")
     ax3.set_xlabel("x [m]")
     ax3.set_ylabel("y [m]")
@@ -119,7 +123,9 @@ def fig7_trajectory_metric(ds: list[dict], path) -> Path:
     return _save(fig, path)
 
 
-def fig8_trajectories(ds: list[dict], path, title="optimal trajectories per target mass (cf. Fig. 8)") -> Path:
+def fig8_trajectories(
+    ds: list[dict], path, title="optimal trajectories per target mass (cf. Fig. 8)"
+) -> Path:
     plt = _plt()
     fig, ax = plt.subplots(1, 3, figsize=(13, 4))
     for d in ds:
@@ -164,7 +170,9 @@ def fig10_velocity_sweep(ds: list[dict], path) -> Path:
         s = _a(d["dense"]["states"])
         ax3.plot(s[:, 0], s[:, 1], s[:, 2], label=d.get("label", ""))
         b = d["base_momentum_prediction"]
-        md = np.linalg.norm(_a(b["position_m"]), axis=1) + np.linalg.norm(_a(b["euler_rad"]), axis=1)
+        md = np.linalg.norm(_a(b["position_m"]), axis=1) + np.linalg.norm(
+            _a(b["euler_rad"]), axis=1
+        )
         ax.plot(_a(b["t_s"]), md, label=f"{d.get('label', '')} M_d={md[-1]:.3f}")
     ax3.legend(fontsize=7)
     ax.set_xlabel("t [s]")
@@ -233,7 +241,9 @@ def fig14_target_velocity(d: dict, path) -> Path:
     return _save(fig, path)
 
 
-def fig15_base_velocity(ds: list[dict], path, key: str = "base_momentum_prediction", title=None) -> Path:
+def fig15_base_velocity(
+    ds: list[dict], path, key: str = "base_momentum_prediction", title=None
+) -> Path:
     """Fig. 15: the base's linear and angular velocity (the uncontrolled base moves)."""
     plt = _plt()
     fig, ax = plt.subplots(1, 2, figsize=(11, 4))
@@ -242,8 +252,20 @@ def fig15_base_velocity(ds: list[dict], path, key: str = "base_momentum_predicti
         b = d[key]
         t, v, w = _a(b["t_s"]), _a(b["linear_velocity_m_s"]), _a(b["angular_velocity_rad_s"])
         for i, c in enumerate(_XYZ):
-            ax[0].plot(t, v[:, i], styles[j % 4], color=f"C{i}", label=f"{d.get('label', d['scenario'])} v_{c}")
-            ax[1].plot(t, w[:, i], styles[j % 4], color=f"C{i}", label=f"{d.get('label', d['scenario'])} w_{c}")
+            ax[0].plot(
+                t,
+                v[:, i],
+                styles[j % 4],
+                color=f"C{i}",
+                label=f"{d.get('label', d['scenario'])} v_{c}",
+            )
+            ax[1].plot(
+                t,
+                w[:, i],
+                styles[j % 4],
+                color=f"C{i}",
+                label=f"{d.get('label', d['scenario'])} w_{c}",
+            )
     ax[0].set_ylabel("base linear velocity [m/s]")
     ax[1].set_ylabel("base angular velocity [rad/s]")
     for a in ax:

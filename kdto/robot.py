@@ -145,7 +145,9 @@ class ArmKinematics(eqx.Module):
 def _check_q(model: RobotModel, q) -> None:
     n = model.num_joints
     if jnp.shape(q)[-1:] != (n,):
-        raise ValueError(f"q must have shape ({n},) (left joints then right joints); got {jnp.shape(q)}")
+        raise ValueError(
+            f"q must have shape ({n},) (left joints then right joints); got {jnp.shape(q)}"
+        )
 
 
 def arm_kinematics(arm: Arm, q: Float[Array, " n"]) -> ArmKinematics:
@@ -153,7 +155,9 @@ def arm_kinematics(arm: Arm, q: Float[Array, " n"]) -> ArmKinematics:
     by `body_pos`/`body_rot` in its parent, then turned by `q_i` about its hinge through the
     anchor.  A `lax.scan` over the links keeps the compiled graph small."""
     if jnp.shape(q) != (arm.num_joints,):
-        raise ValueError(f"arm joint vector must have shape ({arm.num_joints},); got {jnp.shape(q)}")
+        raise ValueError(
+            f"arm joint vector must have shape ({arm.num_joints},); got {jnp.shape(q)}"
+        )
     dtype = arm.mass.dtype
 
     def link(carry, inp):
@@ -171,7 +175,12 @@ def arm_kinematics(arm: Arm, q: Float[Array, " n"]) -> ArmKinematics:
         link, init, (arm.body_pos, arm.body_rot, arm.joint_axis, arm.joint_pos, arm.com, q)
     )
     return ArmKinematics(
-        joint_pos=anchors, joint_axis=axes, com=coms, rot=rots, ee_pos=p + R @ arm.ee_pos, ee_rot=R @ arm.ee_rot
+        joint_pos=anchors,
+        joint_axis=axes,
+        com=coms,
+        rot=rots,
+        ee_pos=p + R @ arm.ee_pos,
+        ee_rot=R @ arm.ee_rot,
     )
 
 
@@ -262,13 +271,20 @@ def momentum_matrices(
         JT, JR = _link_jacobians(kin)
         m = arm.mass[:, None, None]
         lin = jnp.sum(m * JT, axis=0)
-        ang = jnp.sum(jnp.einsum("iab,ibj->iaj", Iw, JR) + m * jnp.einsum("iab,ibj->iaj", rot.skew(kin.com), JT), axis=0)
+        ang = jnp.sum(
+            jnp.einsum("iab,ibj->iaj", Iw, JR)
+            + m * jnp.einsum("iab,ibj->iaj", rot.skew(kin.com), JT),
+            axis=0,
+        )
         cols.append(jnp.concatenate([lin, ang], axis=0))
     return HB, jnp.concatenate(cols, axis=1)
 
 
 def momentum(
-    model: RobotModel, q: Float[Array, "14"], base_twist: Float[Array, "6"], qdot: Float[Array, "14"]
+    model: RobotModel,
+    q: Float[Array, "14"],
+    base_twist: Float[Array, "6"],
+    qdot: Float[Array, "14"],
 ) -> Float[Array, "6"]:
     """(P, L) of base + arms (eq. 6)."""
     HB, Hbm = momentum_matrices(model, q)

@@ -190,9 +190,15 @@ def matrix_to_quat(R: Float[Array, "3 3"]) -> Float[Array, "4"]:
     cands = jnp.stack(
         [
             jnp.array([1.0 + tr, R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]),
-            jnp.array([R[2, 1] - R[1, 2], 1.0 + 2 * R[0, 0] - tr, R[0, 1] + R[1, 0], R[0, 2] + R[2, 0]]),
-            jnp.array([R[0, 2] - R[2, 0], R[0, 1] + R[1, 0], 1.0 + 2 * R[1, 1] - tr, R[1, 2] + R[2, 1]]),
-            jnp.array([R[1, 0] - R[0, 1], R[0, 2] + R[2, 0], R[1, 2] + R[2, 1], 1.0 + 2 * R[2, 2] - tr]),
+            jnp.array(
+                [R[2, 1] - R[1, 2], 1.0 + 2 * R[0, 0] - tr, R[0, 1] + R[1, 0], R[0, 2] + R[2, 0]]
+            ),
+            jnp.array(
+                [R[0, 2] - R[2, 0], R[0, 1] + R[1, 0], 1.0 + 2 * R[1, 1] - tr, R[1, 2] + R[2, 1]]
+            ),
+            jnp.array(
+                [R[1, 0] - R[0, 1], R[0, 2] + R[2, 0], R[1, 2] + R[2, 1], 1.0 + 2 * R[2, 2] - tr]
+            ),
         ]
     )
     # Each candidate is 4 q_i q; pick the one with the largest |q_i| for accuracy.
@@ -254,6 +260,8 @@ def rotation_vector_to_matrix(v: Float[Array, "3"]) -> Float[Array, "3 3"]:
     small = theta2 < 1e-12
     theta = jnp.sqrt(jnp.where(small, 1.0, theta2))
     a = jnp.where(small, 1.0 - theta2 / 6.0, jnp.sin(theta) / theta)
-    b = jnp.where(small, 0.5 - theta2 / 24.0, (1.0 - jnp.cos(theta)) / jnp.where(small, 1.0, theta2))
+    b = jnp.where(
+        small, 0.5 - theta2 / 24.0, (1.0 - jnp.cos(theta)) / jnp.where(small, 1.0, theta2)
+    )
     k = skew(v)
     return jnp.eye(3, dtype=v.dtype) + a * k + b * (k @ k)

@@ -80,7 +80,14 @@ def random_params(model: RobotModel, n: int, seed: int = 0, **kw) -> dt.Detumble
 
 
 def names() -> list[str]:
-    return ["paper-4.1", "paper-4.1-min-force", "paper-table4", "paper-fig10", "paper-4.2", "random-N"]
+    return [
+        "paper-4.1",
+        "paper-4.1-min-force",
+        "paper-table4",
+        "paper-fig10",
+        "paper-4.2",
+        "random-N",
+    ]
 
 
 def get(name: str, model: RobotModel | None = None, attitude: str = "euler") -> Scenario:
@@ -91,10 +98,19 @@ def get(name: str, model: RobotModel | None = None, attitude: str = "euler") -> 
     config = dt.DetumbleConfig(attitude=attitude)
     if name == "paper-4.1":
         p = dt.make_params(model, S_INI_41, S_FIN)
-        return Scenario(name, "min detumbling time + base disturbance torque (Sec. 4.1)", p, config, ["paper-4.1"], False)
+        return Scenario(
+            name,
+            "min detumbling time + base disturbance torque (Sec. 4.1)",
+            p,
+            config,
+            ["paper-4.1"],
+            False,
+        )
     if name == "paper-4.1-min-force":
         p = dt.make_params(model, S_INI_41, S_FIN, w2=0.0, w_force=1.0)
-        return Scenario(name, "min detumbling time + arm forces, ref. [21] (Sec. 4.1)", p, config, [name], False)
+        return Scenario(
+            name, "min detumbling time + arm forces, ref. [21] (Sec. 4.1)", p, config, [name], False
+        )
     if name == "paper-table4":
         base = model.with_base(100.0, (20.0, 20.0, 20.0))
         cases, labels = [], []
@@ -113,7 +129,14 @@ def get(name: str, model: RobotModel | None = None, attitude: str = "euler") -> 
             s[6:9] = v
             cases.append(dt.make_params(model, s, S_FIN))
             labels.append(f"v0 = ({v[0]:.2f}, {v[1]:.2f}, {v[2]:.2f}) m/s")
-        return Scenario(name, "larger initial velocity, larger disturbance (Fig. 10)", stack_params(cases), config, labels, True)
+        return Scenario(
+            name,
+            "larger initial velocity, larger disturbance (Fig. 10)",
+            stack_params(cases),
+            config,
+            labels,
+            True,
+        )
     if name == "paper-4.2":
         s = np.array(S_INI_41)
         s[6:12] = (0.15, 0.10, 0.0, 0.05, 0.04, 0.03)
@@ -128,5 +151,14 @@ def get(name: str, model: RobotModel | None = None, attitude: str = "euler") -> 
         n = int(m.group(1))
         if n < 1:
             raise ValueError("random-N needs N >= 1")
-        return Scenario(name, f"{n} random tumbling initial states", random_params(model, n), config, [f"#{i}" for i in range(n)], True)
-    raise ValueError(f"unknown scenario {name!r}; known: {', '.join(names())} (random-N with any N)")
+        return Scenario(
+            name,
+            f"{n} random tumbling initial states",
+            random_params(model, n),
+            config,
+            [f"#{i}" for i in range(n)],
+            True,
+        )
+    raise ValueError(
+        f"unknown scenario {name!r}; known: {', '.join(names())} (random-N with any N)"
+    )

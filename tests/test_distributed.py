@@ -67,7 +67,13 @@ def _run(tmp_path, *args):
     script.write_text(SCRIPT)
     env = dict(os.environ)
     env["JAX_ENABLE_X64"] = "1"
-    r = subprocess.run([sys.executable, str(script), *map(str, args)], capture_output=True, text=True, env=env, timeout=900)
+    r = subprocess.run(
+        [sys.executable, str(script), *map(str, args)],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=900,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     line = [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT")][-1]
     return json.loads(line[len("RESULT") :])
@@ -92,9 +98,17 @@ def test_interrupted_sweep_resumes_without_repeating(tmp_path, stop_after):
     env = dict(os.environ, JAX_ENABLE_X64="1")
 
     def run(mode):
-        r = subprocess.run([sys.executable, str(script), "10", str(wd), str(mode)], capture_output=True, text=True, env=env, timeout=900)
+        r = subprocess.run(
+            [sys.executable, str(script), "10", str(wd), str(mode)],
+            capture_output=True,
+            text=True,
+            env=env,
+            timeout=900,
+        )
         assert r.returncode == 0, r.stderr[-3000:]
-        return json.loads([ln for ln in r.stdout.splitlines() if ln.startswith("RESULT")][-1][len("RESULT") :])
+        return json.loads(
+            [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT")][-1][len("RESULT") :]
+        )
 
     # First run: interrupted after `stop_after` of the 3 chunks (10 members in chunks of 4).
     first = run(stop_after)
@@ -118,6 +132,14 @@ def run_fresh(tmp_path, env):
     script = tmp_path / "fresh.py"
     script.write_text(SCRIPT)
     wd = tmp_path / "fresh_work"
-    r = subprocess.run([sys.executable, str(script), "10", str(wd), "0"], capture_output=True, text=True, env=env, timeout=900)
+    r = subprocess.run(
+        [sys.executable, str(script), "10", str(wd), "0"],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=900,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
-    return json.loads([ln for ln in r.stdout.splitlines() if ln.startswith("RESULT")][-1][len("RESULT") :])["cost"]
+    return json.loads(
+        [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT")][-1][len("RESULT") :]
+    )["cost"]

@@ -94,7 +94,10 @@ def load(path: str | os.PathLike | None = None, dtype=None) -> RobotModel:
     arms = []
     for arm in ARM_NAMES:
         parent = base
-        fields = {k: [] for k in ("body_pos", "body_rot", "joint_axis", "joint_pos", "com", "mass", "inertia")}
+        fields = {
+            k: []
+            for k in ("body_pos", "body_rot", "joint_axis", "joint_pos", "com", "mass", "inertia")
+        }
         for i in range(1, NUM_LINKS + 1):
             b = _id(m, mujoco.mjtObj.mjOBJ_BODY, f"{arm}_link{i}", "body", p)
             if m.body_parentid[b] != parent:
@@ -104,7 +107,9 @@ def load(path: str | os.PathLike | None = None, dtype=None) -> RobotModel:
                 )
             j = _id(m, mujoco.mjtObj.mjOBJ_JOINT, f"{arm}_j{i}", "joint", p)
             if m.jnt_bodyid[j] != b or m.body_jntnum[b] != 1:
-                raise ValueError(f"MJCF {p}: body '{arm}_link{i}' must carry exactly joint '{arm}_j{i}'")
+                raise ValueError(
+                    f"MJCF {p}: body '{arm}_link{i}' must carry exactly joint '{arm}_j{i}'"
+                )
             if m.jnt_type[j] != mujoco.mjtJoint.mjJNT_HINGE:
                 raise ValueError(f"MJCF {p}: joint '{arm}_j{i}' must be a hinge")
             if m.body_mass[b] <= 0:
@@ -141,7 +146,9 @@ def load(path: str | os.PathLike | None = None, dtype=None) -> RobotModel:
         grasp_pos.append(m.site_pos[s])
         grasp_rot.append(_quat_to_mat(m.site_quat[s]))
     target = tgt.TargetParams(
-        mass=arr(m.body_mass[tb]), inertia=arr(_inertia(m, tb)), grasp_points=arr(np.stack(grasp_pos))
+        mass=arr(m.body_mass[tb]),
+        inertia=arr(_inertia(m, tb)),
+        grasp_points=arr(np.stack(grasp_pos)),
     )
 
     q0 = np.zeros(2 * NUM_LINKS)
