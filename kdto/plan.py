@@ -143,8 +143,13 @@ def plan(
     max_refinements: int = 2,
     guess=None,
     per_segment: int = 20,
+    measure_compile: bool = True,
 ) -> Plan:
-    """Solve, analyze and check one detumbling problem (see the module docstring)."""
+    """Solve, analyze and check one detumbling problem (see the module docstring).
+
+    With `measure_compile` the first solve runs twice, so that `compile_time_s` (first call minus
+    second) and `solve_time_s` (second call) are honest; without it the first call's time, which
+    includes any compilation, is reported as the solve time."""
     config = config or dt.DetumbleConfig()
     options = options or DEFAULT_OPTIONS
     ocp = dt.detumble_ocp(config)
@@ -155,7 +160,7 @@ def plan(
     compile_time = math.nan
     for round_ in range(max_refinements + 1):
         sol, elapsed = _solve_one(ocp, params, n, method, options, guess)
-        if round_ == 0:
+        if round_ == 0 and measure_compile:
             # A second call of the same compiled solve: its time is the solve alone.
             sol2, elapsed2 = _solve_one(ocp, params, n, method, options, guess)
             compile_time = max(elapsed - elapsed2, 0.0)
@@ -240,7 +245,7 @@ def plan_batch(
         if not checks.ok and refine:
             again = plan(
                 p_i, config, label=labels[i], num_segments=2 * num_segments, method=method, options=options,
-                refine=True, max_refinements=max_refinements - 1, guess=s_i, per_segment=per_segment,
+                refine=True, max_refinements=max_refinements - 1, guess=s_i, per_segment=per_segment, measure_compile=False,
             )  # fmt: skip
             again.history = hist + again.history
             pl = again

@@ -31,7 +31,7 @@ def _plan(name):
 
     t0 = time.perf_counter()
     sc = kdto.scenarios.get(name)
-    pl = kdto.plan.plan(sc.params, sc.config, num_segments=SEGMENTS)
+    pl = kdto.plan.plan(sc.params, sc.config, num_segments=SEGMENTS, measure_compile=False)
     print(f"planned {name} in {time.perf_counter() - t0:.0f} s")
     # through JSON, as `kdto simulate` reads it
     return json.loads(json.dumps(_io.to_jsonable(kdto.plan.plan_json(pl, name))))

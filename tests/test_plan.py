@@ -1,0 +1,320 @@
+"""The paper's claims and the physics of solved detumbling plans (kdto.plan on kdto.scenarios).
+
+Every plan here uses 25 Hermite-Simpson segments (the solver and the analysis compile once per
+configuration and batch size; the persistent cache keeps them between runs).  The default
+50-segment plans are what `make demo` and benchmarks/RESULTS.md show.
+
+The Section 4.1 pair runs in CI.  The batch scenarios (Figs. 9-10, random states), Section 4.2
+(collocated joints) and the quaternion comparison each compile another solver and analysis
+(several minutes on 2 cores, more when a member needs mesh refinement), so they are marked
+`slow`: `make test-slow` runs them; benchmarks/RESULTS.md records their last run.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+import kdto
+from kdto import detumble as dt
+from kdto import plan as P
+from kdto import scenarios
+
+N = 25
+
+
+def _trapz(y, t):
+    y, t = np.asarray(y), np.asarray(t)
+    return np.sum(0.5 * (y[1:] + y[:-1]) * np.diff(t)[:, None] if y.ndim > 1 else 0.5 * (y[1:] + y[:-1]) * np.diff(t), axis=0)  # fmt: skip
+
+
+def _torque_integrals(pl):
+    A = pl.analysis
+    tau = np.asarray(A.disturbance)[:, 3:]
+    return (
+        _trapz(tau, A.t),
+        float(_trapz(np.linalg.norm(tau, axis=1), A.t)),
+        float(_trapz(np.sum(tau**2, axis=1), A.t)),
+    )
+
+
+def _attitude_disturbance(pl):
+    return float(np.linalg.norm(np.asarray(pl.analysis.base_momentum.euler)[-1]))
+
+
+def _assert_converged(pl, name):
+    c = pl.checks
+    assert c.converged, (name, c.status, pl.history)
+    assert c.max_defect < 1e-6, (name, c.max_defect)
+    assert c.ok, (name, c.failed, pl.history)
+
+
+# ---------------------------------------------------------------------------------- single cases
+
+
+@pytest.fixture(scope="module")
+def single(model):
+    out = {}
+    for name in ("paper-4.1", "paper-4.1-min-force"):
+        sc = scenarios.get(name, model)
+        out[name] = P.plan(sc.params, sc.config, label=name, num_segments=N, measure_compile=False)
+    return out
+
+
+@pytest.mark.xdist_group("plans")
+def test_paper_41_beats_min_force_on_disturbance(single):
+    """Sec. 4.1, Figs. 5-7: minimizing the base-disturbance torque gives a smaller torque integral
+    and a smaller base attitude disturbance than minimizing the arm forces (ref. [21])."""
+    a, b = single["paper-4.1"], single["paper-4.1-min-force"]
+    _, abs_a, sq_a = _torque_integrals(a)
+    _, abs_b, sq_b = _torque_integrals(b)
+    att_a, att_b = _attitude_disturbance(a), _attitude_disturbance(b)
+    print(f"int|tau_dis| {abs_a:.4f} vs {abs_b:.4f}; |delta o| {att_a:.4e} vs {att_b:.4e} rad")
+    assert abs_a < 0.9 * abs_b
+    # (not the squared integral: the min-force plan takes 3.5x longer, and int|tau|^2 >= |L0|^2/T)
+    assert sq_b >= float(np.sum(np.asarray(dt.angular_momentum_change(b.params)) ** 2)) / float(
+        b.solution.T
+    ) * (1 - 1e-3)
+    assert att_a < 0.5 * att_b
+    # and the min-force plan uses smaller forces: each plan wins on its own objective
+    f2 = lambda pl: float(
+        _trapz(np.sum(np.asarray(pl.analysis.controls) ** 2, axis=1), pl.analysis.t)
+    )
+    assert f2(b) < f2(a)
+
+
+@pytest.mark.xdist_group("plans")
+def test_disturbance_torque_integral_is_the_angular_momentum_change(single):
+    """eq. 20 with Sigma_0 inertial: int tau_dis dt = L(0) - L(T), the target's angular momentum
+    about the base CoM.  Exactly (to the integrator's 1e-10 tolerance) along the continuous
+    re-simulation of the plan (eq. 22 under the interpolated controls), with L(T) of the
+    re-simulated end state; and to the re-simulation error against Delta L = L(s_ini) - L(s_fin)
+    itself (the plan's own collocation accuracy at 25 segments, ~1e-3)."""
+    for name, pl in single.items():
+        tgt = pl.params.robot.target
+        ocp = dt.detumble_ocp(pl.config)
+        ints = {
+            f"tau{i}": (lambda t, x, u, p, i=i: kdto.target.disturbance_wrench_from_arms(
+                p.robot.target, x[:12], u)[3 + i])
+            for i in range(3)
+        }  # fmt: skip
+        ev = kdto.evaluate_continuous(ocp, pl.params, pl.solution, integrands=ints)
+        integral = np.array([float(ev.integrals[f"tau{i}"]) for i in range(3)])
+        L = lambda s: np.asarray(kdto.target.angular_momentum(tgt, s))
+        exact = L(pl.params.s_ini) - L(ev.x_final[:12])
+        dl = np.asarray(dt.angular_momentum_change(pl.params))
+        err_exact = np.abs(integral - exact).max() / np.linalg.norm(dl)
+        err_plan = np.abs(integral - dl).max() / np.linalg.norm(dl)
+        print(f"{name}: int tau_dis = {integral}, L(0) - L(T) = {exact} (rel. {err_exact:.1e}), "
+              f"Delta L = {dl} (rel. {err_plan:.1e})")  # fmt: skip
+        assert bool(ev.success)
+        assert err_exact < 1e-8
+        assert err_plan < 2e-3
+
+
+@pytest.mark.xdist_group("plans")
+def test_paper_41_continuous_cost_is_within_1_percent_of_its_bound(single):
+    """The continuous-time cost (adaptive re-integration and quadrature of the interpolated
+    plan) is not below 2|L0| = 8.944 and within 1 % above it; grid and continuous costs agree."""
+    pl = single["paper-4.1"]
+    c = pl.checks
+    bound = float(dt.lower_bound(pl.params))
+    print(f"grid {c.cost_grid:.6f} continuous {c.cost_continuous:.6f} bound {bound:.6f}")
+    assert bound == pytest.approx(8.944272, rel=1e-6)
+    assert bound <= c.cost_continuous <= 1.01 * bound
+    assert c.gap < 0.01
+
+
+@pytest.mark.xdist_group("plans")
+def test_min_force_matches_its_closed_form(single):
+    """paper-4.1-min-force: with the target's attitude at rest the torques vanish and the
+    minimum-norm split gives |F_l|^2 + |F_r|^2 = m^2 |a|^2 / 2, so for a fixed T each axis is
+    a minimum-energy double integrator (linear acceleration, closed form), and the optimum is a
+    one-dimensional minimization over T of T + (1 + rho) m^2/2 int|a|^2 (the solver also carries
+    the regularization rho; the paper's cost J* leaves it out).  Hermite-Simpson is exact for
+    cubic states, so T* and J* match to 1e-5."""
+    pl = single["paper-4.1-min-force"]
+    p = pl.params
+    m, rho = float(p.robot.target.mass), float(p.rho)
+    x0, v0 = np.asarray(p.s_ini[:3]), np.asarray(p.s_ini[6:9])
+    xf = np.asarray(p.s_fin[:3])
+
+    def energy(T):  # int |a|^2 dt with a(t) = a0 + b t meeting both ends
+        A = np.array([[T, T**2 / 2], [T**2 / 2, T**3 / 6]])
+        e = 0.0
+        for i in range(3):
+            a0, b = np.linalg.solve(A, [-v0[i], xf[i] - x0[i] - v0[i] * T])
+            e += a0**2 * T + a0 * b * T**2 + b**2 * T**3 / 3
+        return e
+
+    f = lambda T: T + (1 + rho) * m**2 / 2 * energy(T)
+    lo, hi = 1.0, 60.0  # golden section: f is unimodal in T
+    g = (math.sqrt(5) - 1) / 2
+    for _ in range(200):
+        c, d = hi - g * (hi - lo), lo + g * (hi - lo)
+        lo, hi = (lo, d) if f(c) < f(d) else (c, hi)
+    T_star = 0.5 * (lo + hi)
+    J_star = T_star + m**2 / 2 * energy(T_star)
+    print(
+        f"closed form T* = {T_star:.8f}, J* = {J_star:.8f}; kdto {pl.solution.T}, {pl.checks.cost_grid}"
+    )
+    assert float(pl.solution.T) == pytest.approx(T_star, rel=1e-5)
+    assert pl.checks.cost_grid == pytest.approx(J_star, rel=1e-5)
+    # the forces are the minimum-norm split: equal on both arms, no torques
+    U = np.asarray(pl.solution.u)
+    np.testing.assert_allclose(U[..., :3], U[..., 6:9], atol=1e-4)
+    assert np.abs(U[..., [3, 4, 5, 9, 10, 11]]).max() < 1e-4
+
+
+@pytest.mark.xdist_group("plans")
+def test_resimulated_target_ends_at_s_fin(single):
+    """Integrating eq. 22 under the interpolated optimal controls (adaptive DOPRI5, tolerance
+    1e-10) ends close to s_fin."""
+    for name, pl in single.items():
+        A = pl.analysis
+        err = np.abs(np.asarray(A.continuous.x_final)[:12] - np.asarray(pl.params.s_fin)).max()
+        print(f"{name}: re-simulated final state error {err:.2e}")
+        assert bool(A.continuous.success)
+        assert err < 1e-3
+        _assert_converged(pl, name)
+
+
+@pytest.mark.xdist_group("plans")
+def test_base_response_predictions_agree(single):
+    """The base's attitude change predicted from momentum conservation (base + arms + target,
+    eq. 6 extended) and from the rigid-body response of the base alone to the disturbance
+    wrench (eq. 20) point the same way; the second neglects the arms' inertia, which turns
+    with the base, so it overestimates the rotation (50 kg m^2 against roughly 80 for base +
+    arms about the base CoM)."""
+    for name, pl in single.items():
+        em = np.asarray(pl.analysis.base_momentum.euler)[-1]
+        er = np.asarray(pl.analysis.base_rigid.euler)[-1]
+        cos = em @ er / (np.linalg.norm(em) * np.linalg.norm(er))
+        ratio = np.linalg.norm(er) / np.linalg.norm(em)
+        print(f"{name}: momentum {em}, rigid {er}, cos {cos:.4f}, ratio {ratio:.3f}")
+        assert cos > 0.9
+        assert 1.0 < ratio < 2.5
+        # the total angular momentum stays: the base keeps turning after the manoeuvre
+        w_end = np.asarray(pl.analysis.base_momentum.twist)[-1, 3:]
+        assert np.linalg.norm(w_end) > 1e-4
+
+
+@pytest.mark.xdist_group("plans")
+def test_plan_json_has_the_stable_keys(single):
+    d = P.plan_json(single["paper-4.1"], "paper-4.1")
+    for k in ("scenario", "status", "converged", "T_s", "cost_grid", "cost_continuous", "terms",
+              "nodes", "dense", "joints", "closure_residual_m", "manipulability"):  # fmt: skip
+        assert k in d, k
+    for k in ("t_s", "states", "controls"):
+        assert np.asarray(d["nodes"][k]).shape[0] == N + 1
+        assert np.asarray(d["dense"][k]).shape[0] >= 20 * N
+    assert np.asarray(d["dense"]["states"]).shape[1] == 12
+    assert np.asarray(d["joints"]["q_rad"]).shape[1] == 14
+    assert d["status"] == "ok" and d["converged"] is True
+    assert d["closure_residual_m"] < 1e-6
+
+
+# ---------------------------------------------------------------------------------- the quaternion
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("quaternion")
+def test_quaternion_and_euler_states_give_the_same_plan(model, single):
+    """The singularity-free attitude state solves the same continuous problem: T* and the
+    continuous cost agree with the Euler plan (different discretizations: within 0.1 %).
+    Slow (a second compiled solver); the dynamics equivalence is in test_detumble, and the
+    per-scenario comparison in benchmarks/RESULTS.md."""
+    sc = scenarios.get("paper-4.1", model, attitude="quaternion")
+    q = P.plan(sc.params, sc.config, num_segments=N, measure_compile=False)
+    e = single["paper-4.1"]
+    _assert_converged(q, "quaternion")
+    print(f"T* euler {float(e.solution.T):.6f} quaternion {float(q.solution.T):.6f}")
+    assert float(q.solution.T) == pytest.approx(float(e.solution.T), rel=1e-3)
+    assert q.checks.cost_continuous == pytest.approx(e.checks.cost_continuous, rel=1e-3)
+
+
+# ---------------------------------------------------------------------------------- batches
+
+
+@pytest.fixture(scope="module")
+def batches(model):
+    out = {}
+    for name in ("paper-fig10", "paper-table4", "random-3"):
+        sc = scenarios.get(name, model)
+        out[name] = (sc, P.plan_batch(sc.params, sc.config, labels=sc.labels, num_segments=N))
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("batches")
+def test_every_batch_scenario_converges_and_respects_its_bound(batches):
+    for name, (_sc, plans) in batches.items():
+        for pl in plans:
+            _assert_converged(pl, f"{name} {pl.label}")
+            lb = float(dt.lower_bound(pl.params))
+            assert lb <= pl.checks.cost_continuous <= 1.02 * lb, (name, pl.label)
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("batches")
+def test_larger_initial_velocity_disturbs_more(batches):
+    """Fig. 10: (0.20, 0.10), (0.22, 0.11), (0.24, 0.12) m/s: cost, torque integral and base
+    attitude disturbance all grow with the initial velocity."""
+    _, plans = batches["paper-fig10"]
+    J = [pl.checks.cost_continuous for pl in plans]
+    tau = [_torque_integrals(pl)[1] for pl in plans]
+    att = [_attitude_disturbance(pl) for pl in plans]
+    print(f"J* {J}\nint|tau| {tau}\n|delta o| {att}")
+    assert J[0] < J[1] < J[2]
+    assert tau[0] < tau[1] < tau[2]
+    assert att[0] < att[1] < att[2]
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("batches")
+def test_same_trajectory_on_a_heavier_target_disturbs_more(batches):
+    """Fig. 9 / Table 4: the nominal (100 kg) plan replayed on 110 and 120 kg targets needs
+    larger wrenches and disturbs the base more; the re-optimized plans cost more too."""
+    sc, plans = batches["paper-table4"]
+    nominal = plans[0]
+    sq = []
+    for i in range(3):
+        robot = sc.case(i).robot
+        r = P.replay(nominal, robot)
+        tau = np.asarray(r["disturbance_wrench"])[:, 3:]
+        sq.append(float(_trapz(np.sum(tau**2, axis=1), r["t_s"])))
+    print(f"replayed int|tau_dis|^2: {sq}")
+    assert sq[0] < sq[1] < sq[2]
+    # replaying on the nominal target reproduces the plan's own disturbance
+    assert sq[0] == pytest.approx(_torque_integrals(nominal)[2], rel=1e-3)
+    J = [pl.checks.cost_continuous for pl in plans]
+    assert J[0] < J[1] < J[2]
+
+
+# ---------------------------------------------------------------------------------- Sec. 4.2
+
+
+@pytest.fixture(scope="module")
+def sec42(model):
+    sc = scenarios.get("paper-4.2", model)
+    return [
+        P.plan(sc.case(i), sc.config, label=sc.labels[i], num_segments=N, measure_compile=False)
+        for i in range(2)
+    ]
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("sec42")
+def test_singularity_avoidance_raises_the_minimum_manipulability(sec42):
+    """Sec. 4.2, Figs. 11-16: with w3 = 1 the smallest generalized-Jacobian manipulability along
+    the trajectory is clearly higher than with w3 = 0; both converge with the chain closed."""
+    m0, m1 = (float(np.min(np.asarray(pl.analysis.manipulability))) for pl in sec42)
+    print(f"min manipulability: w3=0 {m0:.5f}, w3=1 {m1:.5f}")
+    for pl in sec42:
+        c = pl.checks
+        assert c.converged and c.max_defect < 1e-6, (pl.label, c)
+        assert c.closure_ok and c.resim_ok, (pl.label, c.failed)
+    assert m1 > 1.1 * m0
+    # the w3 = 0 case obeys its bound; the w3 = 1 case pays in time and disturbance
+    lb = float(dt.lower_bound(sec42[0].params))
+    assert lb <= sec42[0].checks.cost_continuous
