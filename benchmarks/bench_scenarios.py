@@ -25,12 +25,18 @@ import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
-from kdto import _io  # noqa: E402
+from kdto import _io, scenarios  # noqa: E402
 from kdto import plan as P  # noqa: E402
-from kdto import scenarios  # noqa: E402
 
 OUT = Path(__file__).parent / "results" / "bench_scenarios.json"
-DEFAULT = ["paper-4.1", "paper-4.1-min-force", "paper-table4", "paper-fig10", "paper-4.2", "random-8"]
+DEFAULT = [
+    "paper-4.1",
+    "paper-4.1-min-force",
+    "paper-table4",
+    "paper-fig10",
+    "paper-4.2",
+    "random-8",
+]
 
 
 def _row(name, pl, n, attitude, compile_s, solve_s):
@@ -80,7 +86,9 @@ def bench(name, n, attitude):
     return [
         _row(name, pl, n, attitude, max(first - second, 0.0), pl.history[0]["solve_time_s"])
         for pl in pls
-    ] + [{"scenario": name, "segments": n, "attitude": attitude, "batch": b, "batch_wall_s": second}]
+    ] + [
+        {"scenario": name, "segments": n, "attitude": attitude, "batch": b, "batch_wall_s": second}
+    ]
 
 
 def main():
