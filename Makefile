@@ -7,6 +7,8 @@ STAMP  := $(VENV)/.kdto-installed
 OUT    ?= results
 export JAX_ENABLE_X64 := 1
 export PYTHONUNBUFFERED := 1
+# XLA:CPU's multi-threaded Eigen pool can deadlock in long nested while loops (kdto/config.py).
+export XLA_FLAGS ?= --xla_cpu_multi_thread_eigen=false
 
 .PHONY: install demo test test-slow lint format bench render-deps clean
 
@@ -20,7 +22,7 @@ $(STAMP): pyproject.toml constraints.txt | $(BIN)/python
 
 install: $(STAMP)
 
-demo: $(STAMP)
+demo: $(STAMP) render-deps
 	$(BIN)/kdto demo --out $(OUT)
 
 lint: $(STAMP)

@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("JAX_ENABLE_X64", "1")
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")  # kdto/config.py
 
 import jax  # noqa: E402
 

@@ -5,7 +5,22 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-__all__ = ["setup", "default_cache_dir"]
+__all__ = ["setup", "default_cache_dir", "avoid_cpu_pool_deadlock"]
+
+# XLA:CPU's multi-threaded Eigen pool can wedge: every XLA thread parks on a futex and
+# `block_until_ready` never returns (seen here three times on a loaded 2-core machine, in the
+# solver's and the analysis' nested while loops; also reported upstream, e.g.
+# PyAutoLabs/PyAutoFit#1528, where this flag removed the hangs).  Single-threaded Eigen costs
+# little for kdto: its work is many small matrices, and batches parallelize through vmap.
+_EIGEN_FLAG = "--xla_cpu_multi_thread_eigen=false"
+
+
+def avoid_cpu_pool_deadlock() -> None:
+    """Add `--xla_cpu_multi_thread_eigen=false` to `XLA_FLAGS` unless it is set either way.
+    Effective only before JAX's CPU backend starts (before the first computation)."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_multi_thread_eigen" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} {_EIGEN_FLAG}".strip()
 
 
 def default_cache_dir() -> Path:
@@ -17,8 +32,10 @@ def setup(x64: bool = True, cache_dir: str | os.PathLike | None = None) -> Path 
     """Enable float64 (the reference precision; pass `x64=False` to measure float32) and JAX's
     persistent compilation cache, so a second process reuses compiled solvers.
 
-    Call it before the first JAX computation.  Returns the cache directory, or None when it
-    cannot be created (the cache is then simply off)."""
+    Also applies `avoid_cpu_pool_deadlock()` (see there).  Call it before the first JAX
+    computation.  Returns the cache directory, or None when it cannot be created (the cache is
+    then simply off)."""
+    avoid_cpu_pool_deadlock()
     import jax
 
     os.environ["JAX_ENABLE_X64"] = "1" if x64 else "0"

@@ -4,6 +4,11 @@ import os
 import pathlib
 
 os.environ.setdefault("JAX_ENABLE_X64", "1")
+# XLA:CPU's multi-threaded Eigen pool can deadlock (see kdto.config); subprocesses inherit it.
+if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false"
+    ).strip()
 
 import jax  # noqa: E402
 
