@@ -26,12 +26,12 @@ demo: $(STAMP) render-deps
 	$(BIN)/kdto demo --out $(OUT)
 
 lint: $(STAMP)
-	$(BIN)/ruff check kdto tests benchmarks examples notebooks
-	$(BIN)/ruff format --check kdto tests benchmarks examples notebooks
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 
 format: $(STAMP)
-	$(BIN)/ruff format kdto tests benchmarks examples notebooks
-	$(BIN)/ruff check --fix kdto tests benchmarks examples notebooks
+	$(BIN)/ruff format .
+	$(BIN)/ruff check --fix .
 
 test: lint
 	$(BIN)/python -m pytest -n 2 --dist loadgroup
