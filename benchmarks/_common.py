@@ -1,0 +1,160 @@
+"""Shared pieces of the kdto benchmarks: JAX set-up, machine description, result rows.
+
+Kept free of JAX at import time (the IPOPT worker processes import `benchmarks/ipopt_bench.py`,
+not this), so `setup_jax` can still choose float64 / float32 and the platform.
+"""
+
+from __future__ import annotations
+
+import datetime
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+RESULTS = HERE / "results"
+if str(HERE) not in sys.path:
+    sys.path.insert(0, str(HERE))
+
+
+def setup_jax(dtype: str = "float64"):
+    """float64 or float32 through `kdto.setup`, with JAX's persistent compilation cache *off*
+    (so every compile time printed is a cold compile).  Returns the `jax` module."""
+    import kdto
+
+    kdto.setup(x64=(dtype == "float64"))
+    import jax
+
+    jax.config.update("jax_enable_compilation_cache", False)
+    return jax
+
+
+def cpu_model() -> str:
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
+        for line in out.splitlines():
+            if line.startswith("Model name:"):
+                return line.split(":", 1)[1].strip()
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return platform.processor() or platform.machine()
+
+
+def gpu_name() -> str | None:
+    try:
+        out = subprocess.run(
+            ["nvidia-smi", "--query-gpu=name,memory.total,driver_version", "--format=csv,noheader"],
+            capture_output=True,
+            text=True,
+            timeout=20,
+        )
+        return out.stdout.strip().splitlines()[0] if out.returncode == 0 and out.stdout else None
+    except (OSError, subprocess.SubprocessError, IndexError):
+        return None
+
+
+def load_average() -> str:
+    try:
+        return " ".join(f"{x:.2f}" for x in os.getloadavg())
+    except OSError:
+        return "n/a"
+
+
+def device_label(jax) -> str:
+    """'cpu (<model>, <n> cores)' or 'gpu (<card>)': the `device` key of every result row."""
+    dev = jax.devices()[0]
+    if dev.platform == "cpu":
+        return f"cpu ({cpu_model()}, {os.cpu_count()} cores)"
+    return f"{dev.platform} ({getattr(dev, 'device_kind', '') or gpu_name()})"
+
+
+def machine(jax=None) -> dict:
+    meta = {
+        "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC"),
+        "host_cpu": cpu_model(),
+        "cpu_count": os.cpu_count(),
+        "load_average_1_5_15": load_average(),
+        "python": platform.python_version(),
+        "gpu": gpu_name(),
+    }
+    if jax is not None:
+        import jaxlib
+
+        meta.update(
+            jax=jax.__version__,
+            jaxlib=jaxlib.__version__,
+            platform=jax.devices()[0].platform,
+            devices=len(jax.devices()),
+            device=device_label(jax),
+        )
+    return meta
+
+
+def merge_rows(path: str | os.PathLike, rows: list[dict], keys: tuple[str, ...]) -> list[dict]:
+    """Replace the rows of the JSON list at `path` that match a new row on `keys`, append the
+    others, and write the file atomically (temp file + rename, `kdto._io.write_json`)."""
+    from kdto import _io
+
+    path = Path(path)
+    old = []
+    if path.exists():
+        try:
+            old = _io.read_json(path)
+        except (OSError, ValueError):
+            old = []
+        if not isinstance(old, list):
+            old = []
+    key = lambda r: tuple(r.get(k) for k in keys)
+    new_keys = {key(r) for r in rows}
+    merged = [r for r in old if key(r) not in new_keys] + list(rows)
+    _io.write_json(path, merged)
+    return merged
+
+
+def violation_stats(sol) -> dict:
+    """Per-member constraint violation = max(scaled max defect, scaled bound violation); its
+    median and worst over the batch, and the converged fraction."""
+    import numpy as np
+
+    d = np.asarray(sol.max_defect, dtype=np.float64).reshape(-1)
+    b = np.asarray(sol.max_bound_violation, dtype=np.float64).reshape(-1)
+    v = np.maximum(np.nan_to_num(d, nan=np.inf), np.nan_to_num(b, nan=np.inf))
+    conv = np.asarray(sol.converged).reshape(-1)
+    inner = np.asarray(sol.iterations.inner).reshape(-1)
+    outer = np.asarray(sol.iterations.outer).reshape(-1)
+    status = np.asarray(sol.status).reshape(-1)
+    return {
+        "converged_fraction": float(conv.mean()),
+        "converged": int(conv.sum()),
+        "status_counts": {int(s): int((status == s).sum()) for s in np.unique(status)},
+        "median_constraint_violation": float(np.median(v)),
+        "worst_constraint_violation": float(np.max(v)),
+        "median_defect": float(np.median(d)),
+        "worst_defect": float(np.nanmax(d)) if np.isfinite(d).any() else None,
+        "worst_bound_violation": float(np.nanmax(b)) if np.isfinite(b).any() else None,
+        "inner_iterations_median": float(np.median(inner)),
+        "inner_iterations_max": int(inner.max()),
+        "outer_iterations_max": int(outer.max()),
+    }
+
+
+class Timer:
+    def __enter__(self):
+        self.t0 = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc):
+        self.s = time.perf_counter() - self.t0
+        return False
+
+
+def fmt(x, spec=".3g"):
+    if x is None:
+        return "-"
+    try:
+        return format(x, spec)
+    except (TypeError, ValueError):
+        return str(x)
