@@ -14,24 +14,8 @@ import numpy as np
 
 from . import _io, models
 
-
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _save(fig, path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
-    tmp.replace(path)
-    _plt().close(fig)
-    return path
+# One figure writer (atomic: temp file + rename) for the planner's and the simulator's figures.
+from .plotting import _plt, _save  # noqa: E402
 
 
 def _rows(results, title, panels, path):
