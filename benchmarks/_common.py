@@ -14,6 +14,13 @@ import sys
 import time
 from pathlib import Path
 
+# One BLAS thread: jaxlib's CPU LAPACK calls (Cholesky, triangular solves) and casadi's MUMPS go
+# through OpenBLAS, whose worker threads on a shared 2-core machine turn a 48x48 triangular
+# solve into a 4-16 ms wait for the scheduler (measured; RESULTS.md).  Batches are parallel
+# through vmap / processes instead.  Must be set before numpy or scipy first loads OpenBLAS.
+for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
 if str(HERE) not in sys.path:
@@ -79,6 +86,7 @@ def machine(jax=None) -> dict:
         "load_average_1_5_15": load_average(),
         "python": platform.python_version(),
         "gpu": gpu_name(),
+        "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
     }
     if jax is not None:
         import jaxlib

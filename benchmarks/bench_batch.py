@@ -37,7 +37,7 @@ import time
 import _common as C
 import numpy as np
 
-KEYS = ("batch", "device", "dtype", "inner", "segments", "method")
+KEYS = ("batch", "device", "dtype", "inner", "segments", "method", "family")
 
 
 def solver_options(kdto, a):
@@ -139,6 +139,12 @@ def main(argv=None):
         "--method", default="hermite_simpson", choices=("hermite_simpson", "trapezoidal")
     )
     ap.add_argument("--dtype", default="float64", choices=("float64", "float32"))
+    ap.add_argument(
+        "--family",
+        default="random",
+        choices=("random", "near-4.1"),
+        help="problem family: random-B (default) or near-4.1-B (perturbations of paper-4.1)",
+    )
     ap.add_argument("--inner", default="newton", choices=("newton", "lbfgs"))
     ap.add_argument("--constraint-tol", type=float, default=None)
     ap.add_argument("--optimality-tol", type=float, default=None)
@@ -177,10 +183,10 @@ def main(argv=None):
     )
     bmax = max(a.batches)
     t0 = time.perf_counter()
-    sc = kdto.scenarios.get(f"random-{bmax}")
+    sc = kdto.scenarios.get(f"{a.family}-{bmax}")
     ocp = kdto.detumble.detumble_ocp(sc.config)
     guess_all = jax.vmap(kdto.detumble.default_guess)(sc.params)
-    print(f"  built random-{bmax} in {time.perf_counter() - t0:.1f} s", flush=True)
+    print(f"  built {a.family}-{bmax} in {time.perf_counter() - t0:.1f} s", flush=True)
 
     # IPOPT on the common first members (done first, while the CPU is otherwise idle).
     ser = par = None
@@ -231,6 +237,7 @@ def main(argv=None):
             "inner": a.inner,
             "segments": a.segments,
             "method": a.method,
+            "family": a.family,
             **ct,
             "wall_s": wall,
             "wall_s_all": times,

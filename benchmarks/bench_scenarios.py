@@ -70,16 +70,16 @@ def _row(name, pl, n, attitude, compile_s, solve_s):
     }
 
 
-def bench(name, n, attitude):
+def bench(name, n, attitude, refine=True):
     sc = scenarios.get(name, attitude=attitude)
     if not sc.batched:
-        pl = P.plan(sc.params, sc.config, label=sc.labels[0], num_segments=n)
+        pl = P.plan(sc.params, sc.config, label=sc.labels[0], num_segments=n, refine=refine)
         return [_row(name, pl, n, attitude, pl.compile_time_s, pl.history[0]["solve_time_s"])]
     t0 = time.perf_counter()
     P.plan_batch(sc.params, sc.config, labels=sc.labels, num_segments=n, refine=False)
     first = time.perf_counter() - t0
     t0 = time.perf_counter()
-    pls = P.plan_batch(sc.params, sc.config, labels=sc.labels, num_segments=n)
+    pls = P.plan_batch(sc.params, sc.config, labels=sc.labels, num_segments=n, refine=refine)
     second = time.perf_counter() - t0
     b = len(pls)
     # The second call's time includes analysis and any refinement; its first history entry holds
@@ -98,13 +98,18 @@ def main():
     ap.add_argument("--segments", type=int, nargs="+", default=[25, 50, 100])
     ap.add_argument("--attitude", default="euler", choices=["euler", "quaternion"])
     ap.add_argument("--out", default=str(OUT))
+    ap.add_argument(
+        "--no-refine",
+        action="store_true",
+        help="report each plan as solved on the given mesh (no re-planning of failed checks)",
+    )
     a = ap.parse_args()
     out = Path(a.out)
     rows = _io.read_json(out)["rows"] if out.exists() else []
     for name in a.scenarios:
         for n in a.segments:
             t0 = time.perf_counter()
-            new = bench(name, n, a.attitude)
+            new = bench(name, n, a.attitude, refine=not a.no_refine)
             key = lambda r: (r["scenario"], r.get("case"), r["segments"], r["attitude"])
             keys = {key(r) for r in new}
             rows = [r for r in rows if key(r) not in keys] + new

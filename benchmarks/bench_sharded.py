@@ -7,9 +7,11 @@ machine's cores, so the CPU numbers test the code path and show what the cores g
 real accelerators would.  On a GPU host the counts are the real GPUs (1, 2, 4, 8 up to what
 exists).
 
-Per count n: the batch is n * `--per-device` members of `random-<n * per-device>`; the sharded
-program of `solve_batch(devices=...)` is compiled ahead of time (`compile_s`), then called
-`--repeats` times (`wall_s`: the best, host gather included).  `efficiency(n) = solves_per_s(n) / (n * solves_per_s(1))`.
+Per count n: the batch is the first `--per-device` members of `random-<per-device>`, repeated on
+each of the n devices (`--distinct`: n * per-device distinct members), so every shard does the
+same work.  The sharded program of `solve_batch(devices=...)` is compiled ahead of time
+(`compile_s`), then called `--repeats` times (`wall_s`: the best, host gather included);
+`efficiency(n) = solves_per_s(n) / (n * solves_per_s(1))`.
 
     .venv/bin/python benchmarks/bench_sharded.py --quick                 # CPU: n = 1, 2
     .venv/bin/python benchmarks/bench_sharded.py --counts 1 2 4 --per-device 4
@@ -29,7 +31,7 @@ import time
 
 import _common as C
 
-KEYS = ("devices", "per_device", "device", "dtype", "inner", "segments", "method")
+KEYS = ("devices", "per_device", "members", "device", "dtype", "inner", "segments", "method")
 
 
 def worker(a) -> dict:
@@ -45,9 +47,17 @@ def worker(a) -> dict:
     if len(devs) < n:
         raise SystemExit(f"only {len(devs)} devices, asked for {n}")
     b = n * a.per_device
-    sc = kdto.scenarios.get(f"random-{b}")
+    if a.distinct:
+        sc = kdto.scenarios.get(f"random-{b}")
+        params = sc.params
+    else:
+        # The same per-device members on every device: each shard does identical work (a
+        # vmapped solve runs until its slowest member is done), so the efficiency measures the
+        # sharding, not which problems a shard happened to get.
+        sc = kdto.scenarios.get(f"random-{a.per_device}")
+        params = jax.tree_util.tree_map(lambda x: jax.numpy.concatenate([x] * n), sc.params)
     ocp = kdto.detumble.detumble_ocp(sc.config)
-    guess = jax.vmap(kdto.detumble.default_guess)(sc.params)
+    guess = jax.vmap(kdto.detumble.default_guess)(params)
     options = kdto.SolverOptions(inner=a.inner, dtype=a.dtype)
     # The program `solve_batch(devices=devs)` runs (kdto.distributed), compiled ahead of time
     # once: `solve_sharded` wraps a fresh `filter_jit` on every call, so calling it twice would
@@ -63,7 +73,7 @@ def worker(a) -> dict:
     dmesh = Mesh(np.asarray(devs), ("batch",))
     fn, shard = D._sharded_fn(S._cast(ocp, dtype), tr, options, guess, True, dmesh)
     host = lambda t: jax.tree_util.tree_map(np.asarray, t)
-    p_g = D._to_global(S._cast(host(sc.params), dtype), shard)
+    p_g = D._to_global(S._cast(host(params), dtype), shard)
     g_g = D._to_global(S._cast(host(guess), dtype), shard)
     t0 = time.perf_counter()
     compiled = fn.lower(p_g, g_g).compile()
@@ -84,6 +94,7 @@ def worker(a) -> dict:
         "devices": n,
         "per_device": a.per_device,
         "batch": b,
+        "members": "distinct" if a.distinct else "per-device set repeated",
         "device": meta["device"],
         "device_kinds": sorted({str(getattr(d, "device_kind", d.platform)) for d in devs}),
         "dtype": a.dtype,
@@ -115,6 +126,11 @@ def main(argv=None):
     ap.add_argument("--dtype", default="float64", choices=("float64", "float32"))
     ap.add_argument("--inner", default="newton", choices=("newton", "lbfgs"))
     ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument(
+        "--distinct",
+        action="store_true",
+        help="n * per-device distinct members (default: the same per-device set on each device)",
+    )
     ap.add_argument("--quick", action="store_true", help="CPU: n = 1, 2; 2 per device; 25 segments")
     ap.add_argument("--platform", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
@@ -149,6 +165,7 @@ def main(argv=None):
         cmd = [sys.executable, __file__, "--worker", str(n), "--platform", platform]
         for k in ("per_device", "segments", "method", "dtype", "inner", "repeats"):
             cmd += [f"--{k.replace('_', '-')}", str(getattr(a, k))]
+        cmd += ["--distinct"] if a.distinct else []
         t0 = time.perf_counter()
         p = subprocess.run(cmd, capture_output=True, text=True)
         res = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT")]

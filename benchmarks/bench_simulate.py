@@ -78,23 +78,22 @@ def prepared(sim, plan, batch, seed=0):
 
 
 def bench_mjx(sim, cases, repeats):
+    """MJX throughput through `Simulator.rollout`'s jitted program.  `compile_s` is the first
+    call minus a compiled call (tracing + lowering + XLA).  (Calling the ahead-of-time
+    `lower().compile()` executable instead hung in `block_until_ready` on jaxlib 0.10.2 CPU,
+    reproducibly, with every thread parked; the jitted call does not.)"""
+    cs = [c for c, _ in cases]
     t0 = time.perf_counter()
-    lowered = sim.lower([c for c, _ in cases])
-    t1 = time.perf_counter()
-    compiled = lowered.compile()
-    t2 = time.perf_counter()
-    mx, d0 = sim.mjx_model()
-    batch = jax.tree_util.tree_map(
-        lambda *a: jax.numpy.stack([jax.numpy.asarray(x) for x in a]), *[c for c, _ in cases]
-    )
-    jax.block_until_ready(compiled(mx, d0, batch))  # warm-up
+    out = sim.rollout(cs)
+    first = time.perf_counter() - t0
     times = []
     for _ in range(repeats):
         t3 = time.perf_counter()
-        out = jax.block_until_ready(compiled(mx, d0, batch))
+        out = sim.rollout(cs)
         times.append(time.perf_counter() - t3)
     finite = bool(np.all(np.isfinite(np.asarray(out["qpos"]))))
-    return {"lower_s": t1 - t0, "compile_s": t2 - t1, "run_s": min(times), "finite": finite}
+    run = min(times)
+    return {"lower_s": 0.0, "compile_s": max(first - run, 0.0), "run_s": run, "finite": finite}
 
 
 def bench_cpu(sim, case):
@@ -166,7 +165,7 @@ def main(argv=None):
           f"{steps} steps of {meta['timestep_s'] * 1e3:.3f} ms per case")  # fmt: skip
     print(f"{'engine':40s} {'batch':>6s} {'wall [s]':>9s} {'steps/s':>10s} {'compile [s]':>12s}")
     for r in rows:
-        comp = "" if r["compile_s"] is None else f"{r['compile_s']:.1f} (+{r['lower_s']:.1f} trace)"
+        comp = "" if r["compile_s"] is None else f"{r['compile_s']:.1f}"
         line = f"{r['engine']:40s} {r['batch']:6d} {r['wall_s']:9.2f} {r['steps_per_s']:10.0f}"
         print(f"{line} {comp:>12s}")
     path = _io.write_json(args.out, {"meta": meta, "rows": rows})

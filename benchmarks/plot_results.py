@@ -2,6 +2,9 @@
 from benchmarks/results/bench_batch.json into benchmarks/figures/solves_per_s.png.
 
     .venv/bin/python benchmarks/plot_results.py [--segments 50] [--inner newton]
+
+Each kdto series is one device / dtype / mesh size; dotted: converged solves only (a member
+that stopped unconverged counts for nothing), with "k/B conv." at each point.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ HERE = Path(__file__).resolve().parent
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", default=str(HERE / "results" / "bench_batch.json"))
-    ap.add_argument("--segments", type=int, default=50)
+    ap.add_argument("--segments", type=int, default=None, help="default: every mesh size")
     ap.add_argument("--inner", default="newton")
     ap.add_argument("--out", default=str(HERE / "figures" / "solves_per_s.png"))
     a = ap.parse_args(argv)
@@ -30,7 +33,7 @@ def main(argv=None):
     rows = [
         r
         for r in json.loads(Path(a.json).read_text())
-        if r.get("segments") == a.segments and r.get("inner") == a.inner
+        if (a.segments is None or r.get("segments") == a.segments) and r.get("inner") == a.inner
     ]
     if not rows:
         raise SystemExit(f"no rows with {a.segments} segments and inner={a.inner} in {a.json}")
@@ -39,9 +42,10 @@ def main(argv=None):
     for r in rows:
         short = r["device"].split(" (")[0].upper()
         name = r["device"].split("(", 1)[-1].rstrip(")")
-        series[(f"kdto {short} {r['dtype']} ({name})", r["device"])].append(r)
+        label = f"kdto {short} {r['dtype']} N={r['segments']} ({name})"
+        series[(label, r["device"])].append(r)
         if r.get("ipopt_solves_per_s"):
-            ipopt[r["device"]].append(r)
+            ipopt[(r["device"], r["segments"])].append(r)
 
     fig, ax = plt.subplots(figsize=(7.5, 5))
     markers = iter("osD^v<>p*")
@@ -49,12 +53,21 @@ def main(argv=None):
         rs = sorted(rs, key=lambda r: r["batch"])
         b = [r["batch"] for r in rs]
         ax.plot(b, [r["solves_per_s"] for r in rs], marker=next(markers), label=label)
-        conv = [r["converged_solves_per_s"] for r in rs]
-        if any(abs(c - r["solves_per_s"]) > 1e-9 for c, r in zip(conv, rs, strict=True)):
-            ax.plot(b, conv, ls=":", color=ax.lines[-1].get_color(), label=f"{label}, converged")
+        color = ax.lines[-1].get_color()
+        conv = [r["converged_solves_per_s"] or float("nan") for r in rs]
+        ax.plot(b, conv, ls=":", marker="x", color=color, label=f"{label}, converged only")
+        for r in rs:
+            ax.annotate(
+                f"{r['converged']}/{r['batch']} conv.",
+                (r["batch"], r["solves_per_s"]),
+                textcoords="offset points",
+                xytext=(4, -11),
+                fontsize=7,
+                color=color,
+            )
     styles = iter(["--", "-.", (0, (5, 1)), (0, (3, 1, 1, 1))])
-    for dev, rs in sorted(ipopt.items()):
-        host = rs[0].get("host_cpu", dev)
+    for (dev, nseg), rs in sorted(ipopt.items()):
+        host = f"{rs[0].get('host_cpu', dev)}, N={nseg}"
         ser = max(r["ipopt_solves_per_s"] for r in rs)
         par = max(r.get("ipopt_parallel_solves_per_s") or 0 for r in rs)
         procs = rs[0].get("ipopt_processes")
@@ -66,7 +79,8 @@ def main(argv=None):
     ax.set_yscale("log")
     ax.set_xlabel("batch size B (problems per solve_batch call)")
     ax.set_ylabel("solves / s")
-    ax.set_title(f"Detumbling NLP, {a.segments} segments Hermite-Simpson, inner={a.inner}")
+    mesh = f"{a.segments} segments" if a.segments else "random-N"
+    ax.set_title(f"Detumbling NLP ({mesh}, Hermite-Simpson), inner={a.inner}")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7, loc="best")
     fig.tight_layout()

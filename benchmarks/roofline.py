@@ -20,9 +20,12 @@ Flops and bytes come from two sources:
   $L, F$ written in the factor, $L, F$ read again by the forward and backward solves
   ($\approx 8$ matrices of $b^2$ words per superblock).
 
-The measured time of one complete iteration (`barrier_newton(..., max_iter=1)`, which also
-evaluates the merit and gradient at the start point once) at batch B, and of each component
-alone, gives the fraction of the device's peak bandwidth and flop rate that is reached.
+A typical iteration is timed as the sum of its components at batch B (one Hessian, one factor
++ solve, one line-search trial, one gradient); the first iteration from the default guess is
+also timed whole (`barrier_newton(..., max_iter=1)`), which adds the inertia-correction search
+(there ~18 shifted factorizations before the matrix is positive definite).  Flops and bytes
+times B over the typical time give the fraction of an H100's peak bandwidth / flop rate
+reached; `roofline_iteration_time_s` is the time that peak would allow.
 
     .venv/bin/python benchmarks/roofline.py --batches 1 8 --segments 25      # CPU, quick
     python benchmarks/roofline.py --batches 1 64 512 4096                    # GPU
@@ -204,14 +207,19 @@ def analyze(jax, batch: int, segments: int, method: str, dtype: str, options, re
         + comp["merit"]["xla_bytes_per_problem"]
         + comp["merit_grad"]["xla_bytes_per_problem"]
     )
-    t_it = comp["iteration"]["time_s"]
+    # A typical iteration: one Hessian, one factor + solve (the first shift accepted), one
+    # line-search trial and the merit gradient at the new point.  The measured first iteration
+    # from the guess (`iteration`) also pays the shift search (~18 factorizations there).
+    t_it = sum(comp[k]["time_s"] for k in ("hessian", "factor_solve", "merit", "merit_grad"))
     peak_f = H100["fp64_vector_flops" if dtype == "float64" else "fp32_vector_flops"]
     out.update(
         components=comp,
         flops_per_iteration_per_problem=flops,
         bytes_per_iteration_per_problem=bytes_,
+        factor_floor_bytes_per_problem=band["bytes"],
         arithmetic_intensity=flops / bytes_ if bytes_ else None,
         iteration_time_s=t_it,
+        first_iteration_time_s=comp["iteration"]["time_s"],
         achieved_flops=flops * batch / t_it,
         achieved_bandwidth_Bps=bytes_ * batch / t_it,
         fraction_of_h100_bandwidth=bytes_ * batch / t_it / H100["bandwidth_Bps"],
@@ -226,7 +234,7 @@ def analyze(jax, batch: int, segments: int, method: str, dtype: str, options, re
 
 def print_rows(rows):
     print(
-        f"{'batch':>6} {'iter [ms]':>10} {'hess':>8} {'fact+sol':>8} {'merit+g':>8} {'merit':>8}"
+        f"{'batch':>6} {'iter [ms]':>10} {'1st it':>8} {'hess':>8} {'fact+sol':>8} {'merit+g':>8} {'merit':>8}"
         f" {'MFLOP/it/pb':>11} {'MB/it/pb':>9} {'GFLOP/s':>9} {'GB/s':>8} {'%BW':>6} {'%fp':>6}"
         f" {'roofline [ms]':>13}"
     )
@@ -234,7 +242,7 @@ def print_rows(rows):
         c = r["components"]
         ms = lambda k: f"{c[k]['time_s'] * 1e3:8.2f}"
         print(
-            f"{r['batch']:6d} {r['iteration_time_s'] * 1e3:10.2f} {ms('hessian')} {ms('factor_solve')}"
+            f"{r['batch']:6d} {r['iteration_time_s'] * 1e3:10.2f} {ms('iteration')} {ms('hessian')} {ms('factor_solve')}"
             f" {ms('merit_grad')} {ms('merit')} {r['flops_per_iteration_per_problem'] / 1e6:11.2f}"
             f" {r['bytes_per_iteration_per_problem'] / 1e6:9.2f} {r['achieved_flops'] / 1e9:9.2f}"
             f" {r['achieved_bandwidth_Bps'] / 1e9:8.2f} {100 * r['fraction_of_h100_bandwidth']:6.2f}"
@@ -268,7 +276,8 @@ def main(argv=None):
         rows.append(r)
         print_rows([r])
     print(
-        "(times per batch: iter = one full Newton iteration; flops/bytes per problem: XLA cost"
+        "(times per batch: iter = a typical Newton iteration (sum of the components), 1st it ="
+        " the measured first iteration from the guess; flops/bytes per problem: XLA cost"
         " analysis of Hessian + merit + gradient, analytic banded factor/solve; %fp of the"
         f" {'fp64' if a.dtype == 'float64' else 'fp32'} vector peak, %BW of 3.35 TB/s)"
     )

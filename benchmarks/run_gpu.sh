@@ -38,10 +38,10 @@ for arg in "$@"; do
   case $step in
     batch64)
       timeout "$t" python3 benchmarks/bench_batch.py --batches ${BATCHES:-1 64 512 4096} \
-        --ipopt-problems 32 2>&1 | quiet | log ;;
+        --family ${FAMILY:-random} --repeats ${REPEATS:-1} --ipopt-problems ${IPN:-32} 2>&1 | quiet | log ;;
     batch32)
       timeout "$t" python3 benchmarks/bench_batch.py --dtype float32 --batches ${BATCHES32:-4096} \
-        --no-check --ipopt-problems 16 2>&1 | quiet | log ;;
+        --family ${FAMILY:-random} --repeats ${REPEATS:-1} --no-check --ipopt-problems 16 2>&1 | quiet | log ;;
     roofline)
       timeout "$t" python3 benchmarks/roofline.py --batches ${RBATCHES:-64 4096} 2>&1 | log ;;
     sharded)

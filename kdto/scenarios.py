@@ -11,6 +11,9 @@ leaf, solved with one `vmap`), the static `DetumbleConfig`, and labels.
 - `paper-fig10`: initial linear velocity (0.20, 0.10, 0), (0.22, 0.11, 0), (0.24, 0.12, 0).
 - `paper-4.2`: initial velocity (0.15, 0.10, 0, 0.05, 0.04, 0.03), w3 = 0 and w3 = 1.
 - `random-N`: N random tumbling initial states within the workspace (for benchmarks).
+- `near-4.1-N`: N perturbations of `paper-4.1` (position within 5 cm, each initial linear
+  velocity component scaled by a factor in [0.5, 1.5], small attitude and rates): the
+  "paper-4.1-sized" batch of the GPU throughput goal.
 
 Note on `paper-4.2`: the paper gives the initial velocity as a 6-vector (0.15, 0.10, 0, 0.05,
 0.04, 0.03); its last three entries are read as Euler-angle rates (the state of eq. 21).
@@ -28,7 +31,7 @@ import numpy as np
 from . import detumble as dt
 from .robot import RobotModel
 
-__all__ = ["Scenario", "get", "names", "stack_params", "random_params"]
+__all__ = ["Scenario", "get", "names", "stack_params", "random_params", "near_41_params"]
 
 S_INI_41 = (0.0, 0.0, 0.4, 0.0, 0.0, 0.0, 0.1, 0.05, 0.0, 0.0, 0.0, 0.0)
 S_FIN = (0.0, 0.0, 0.3, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
@@ -79,6 +82,23 @@ def random_params(model: RobotModel, n: int, seed: int = 0, **kw) -> dt.Detumble
     return stack_params(ps)
 
 
+def near_41_params(model: RobotModel, n: int, seed: int = 0, **kw) -> dt.DetumbleParams:
+    """`n` perturbations of `paper-4.1`'s initial state: position within 0.05 m of (0, 0, 0.4),
+    linear velocity (0.1, 0.05, 0) scaled per component by U(0.5, 1.5) plus U(-0.01, 0.01) in z,
+    Euler angles within 0.05 rad, Euler rates within 0.01 rad/s; the 4.1 weights and s_fin."""
+    rng = np.random.default_rng(seed)
+    ps = []
+    for _ in range(n):
+        s = np.array(S_INI_41)
+        s[:3] += rng.uniform(-0.05, 0.05, 3)
+        s[3:6] = rng.uniform(-0.05, 0.05, 3)
+        s[6:8] *= rng.uniform(0.5, 1.5, 2)
+        s[8] = rng.uniform(-0.01, 0.01)
+        s[9:12] = rng.uniform(-0.01, 0.01, 3)
+        ps.append(dt.make_params(model, s, S_FIN, **kw))
+    return stack_params(ps)
+
+
 def names() -> list[str]:
     return [
         "paper-4.1",
@@ -87,6 +107,7 @@ def names() -> list[str]:
         "paper-fig10",
         "paper-4.2",
         "random-N",
+        "near-4.1-N",
     ]
 
 
@@ -146,19 +167,20 @@ def get(name: str, model: RobotModel | None = None, attitude: str = "euler") -> 
             name, "singularity avoidance: w3 = 0 and w3 = 1 (Sec. 4.2, Figs. 11-16)",
             stack_params(cases), config, ["w3 = 0", "w3 = 1"], True,
         )  # fmt: skip
-    m = re.fullmatch(r"random-(\d+)", name)
+    m = re.fullmatch(r"(random|near-4\.1)-(\d+)", name)
     if m:
-        n = int(m.group(1))
+        n = int(m.group(2))
         if n < 1:
-            raise ValueError("random-N needs N >= 1")
+            raise ValueError(f"{m.group(1)}-N needs N >= 1")
+        near = m.group(1) == "near-4.1"
         return Scenario(
             name,
-            f"{n} random tumbling initial states",
-            random_params(model, n),
+            f"{n} perturbations of paper-4.1" if near else f"{n} random tumbling initial states",
+            (near_41_params if near else random_params)(model, n),
             config,
             [f"#{i}" for i in range(n)],
             True,
         )
     raise ValueError(
-        f"unknown scenario {name!r}; known: {', '.join(names())} (random-N with any N)"
+        f"unknown scenario {name!r}; known: {', '.join(names())} (random-N, near-4.1-N with any N)"
     )

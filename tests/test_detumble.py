@@ -216,5 +216,17 @@ def test_scenarios_are_parameter_batches(model):
     np.testing.assert_allclose(f10.params.s_ini[:, 6], [0.20, 0.22, 0.24])
     r = scenarios.get("random-5", model)
     assert r.size == 5 and r.params.s_ini.shape == (5, 12)
+    # near-4.1-N: perturbations of paper-4.1's initial state within the documented ranges.
+    near = scenarios.get("near-4.1-40", model)
+    s0 = np.asarray(near.params.s_ini)
+    base = np.asarray(scenarios.S_INI_41)
+    assert near.size == 40 and s0.shape == (40, 12)
+    assert np.all(np.abs(s0[:, :3] - base[:3]) <= 0.05)
+    assert np.all(np.abs(s0[:, 3:6]) <= 0.05) and np.all(np.abs(s0[:, 9:]) <= 0.01)
+    ratio = s0[:, 6:8] / base[6:8]
+    assert np.all((ratio >= 0.5) & (ratio <= 1.5)) and np.ptp(ratio) > 0.5
+    np.testing.assert_array_equal(s0, scenarios.get("near-4.1-40", model).params.s_ini)
+    with pytest.raises(ValueError, match="N >= 1"):
+        scenarios.get("near-4.1-0", model)
     with pytest.raises(ValueError, match="unknown scenario"):
         scenarios.get("paper-9.9", model)
