@@ -22,12 +22,14 @@ CASES = {
     "angles (0.03, -0.02, 0.01)": ([3, 4, 5], [0.03, -0.02, 0.01]),
     "rates (5, -4, 3) mrad/s": ([9, 10, 11], [0.005, -0.004, 0.003]),
     "v0z = 0.005": ([8], [0.005]),
+    "v0 = (0.24, 0.12, 0) (Fig. 10)": ([6, 7], [0.24, 0.12]),
 }
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--segments", type=int, default=50)
+    ap.add_argument("--no-time-guess", action="store_true", help="solve from the generic guess")
     a = ap.parse_args(argv)
     jax = C.setup_jax("float64")
     import kdto
@@ -44,10 +46,13 @@ def main(argv=None):
         p = dt.make_params(model, s, S.S_FIN)
         tg = float(dt.time_guess(p))
         t0 = time.perf_counter()
-        free = kdto.solve(ocp, p, num_segments=a.segments, options=opts)
+        # With the detumbling client's guess (final time from the momentum bound), as
+        # `kdto.plan` solves it; `--no-time-guess` leaves the generic default (mid-range T).
+        g = None if a.no_time_guess else dt.default_guess(p)
+        free = kdto.solve(ocp, p, num_segments=a.segments, options=opts, guess=g)
         t_free = time.perf_counter() - t0
         pf = dt.make_params(model, s, S.S_FIN, T_min=tg, T_max=tg)
-        fixed = kdto.solve(ocp, pf, num_segments=a.segments, options=opts)
+        fixed = kdto.solve(ocp, pf, num_segments=a.segments, options=opts, guess=g)
         st = lambda sol: kdto.RESULTS(int(sol.status)).name
         print(
             f"{name:32s} free: {st(free):14s} {int(free.iterations.outer):3d}/"
