@@ -8,8 +8,9 @@
 Without `--plan`, each case holds the MJCF's initial configuration with a random (weld-
 consistent) initial velocity: the same controller, constraint solve and RK4 step as a planned
 manoeuvre, without having to plan first.  The persistent compilation cache is off, so the
-compile time is honest; compile (lower + XLA) is timed apart from the run, and every clock stops
-after `block_until_ready`.  Prints a table and writes benchmarks/results/bench_simulate.json.
+compile time is honest; compile (trace + lower + XLA) is the first call minus a compiled call,
+and every clock stops after `block_until_ready`.  On a 2-core CPU run it under `taskset -c 0`
+(README, "Known limitations": vmapped XLA:CPU programs hung on two threads).  Prints a table and writes benchmarks/results/bench_simulate.json.
 """
 
 from __future__ import annotations
