@@ -22,8 +22,12 @@ $(STAMP): pyproject.toml constraints.txt | $(BIN)/python
 
 install: $(STAMP)
 
+# On a machine of <= 2 cores the demo runs on one core: there XLA:CPU (jaxlib 0.10.2) was seen to
+# hang in block_until_ready with every thread parked, and one core avoided it (README).
+PIN := $(shell [ "$$(nproc)" -le 2 ] && command -v taskset >/dev/null && echo "taskset -c 0")
+
 demo: $(STAMP) render-deps
-	$(BIN)/kdto demo --out $(OUT)
+	$(PIN) $(BIN)/kdto demo --out $(OUT)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
