@@ -39,6 +39,23 @@ def setup_jax(dtype: str = "float64"):
     return jax
 
 
+def block_ocp():
+    """The generic block move (tests/problems.py's `BLOCK`): x'' = u, rest at 0 to rest at 1 in
+    T = 1, min int u^2 (J* = 12)."""
+    import jax.numpy as jnp
+
+    from kdto import OCP
+
+    return OCP(
+        dynamics=lambda t, x, u, p: jnp.stack([x[1], u[0]]),
+        running_cost=lambda t, x, u, p: u[0] ** 2,
+        x0=[0.0, 0.0],
+        xT=[1.0, 0.0],
+        time_bounds=(1.0, 1.0),
+        num_controls=1,
+    )
+
+
 def cpu_model() -> str:
     try:
         out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout

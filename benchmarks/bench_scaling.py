@@ -32,19 +32,7 @@ METHODS = ("trapezoidal", "hermite_simpson")
 BLOCK_J = 12.0
 
 
-def block_ocp():
-    import jax.numpy as jnp
-
-    from kdto import OCP
-
-    return OCP(
-        dynamics=lambda t, x, u, p: jnp.stack([x[1], u[0]]),
-        running_cost=lambda t, x, u, p: u[0] ** 2,
-        x0=[0.0, 0.0],
-        xT=[1.0, 0.0],
-        time_bounds=(1.0, 1.0),
-        num_controls=1,
-    )
+block_ocp = C.block_ocp
 
 
 def block_ipopt(segments: int, method: str, repeats: int) -> dict:

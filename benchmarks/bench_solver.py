@@ -30,17 +30,12 @@ import jax.numpy as jnp  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
+import _common as C  # noqa: E402
+
 import kdto  # noqa: E402
 from kdto import _io  # noqa: E402
 
-BLOCK = kdto.OCP(
-    dynamics=lambda t, x, u, p: jnp.stack([x[1], u[0]]),
-    running_cost=lambda t, x, u, p: u[0] ** 2,
-    x0=[0.0, 0.0],
-    xT=[1.0, 0.0],
-    time_bounds=(1.0, 1.0),
-    num_controls=1,
-)
+BLOCK = C.block_ocp()
 MIN_TIME = kdto.OCP(
     dynamics=lambda t, x, u, p: jnp.stack([x[1], u[0]]),
     terminal_cost=lambda T, x0, xT, p: T,
