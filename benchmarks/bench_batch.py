@@ -145,7 +145,7 @@ def main(argv=None):
         choices=("random", "near-4.1"),
         help="problem family: random-B (default) or near-4.1-B (perturbations of paper-4.1)",
     )
-    ap.add_argument("--inner", default="newton", choices=("newton", "lbfgs"))
+    ap.add_argument("--inner", default="ipm", choices=("ipm", "newton", "lbfgs"))
     ap.add_argument("--constraint-tol", type=float, default=None)
     ap.add_argument("--optimality-tol", type=float, default=None)
     ap.add_argument("--repeats", type=int, default=None, help="timed calls (default 1 CPU, 2 GPU)")

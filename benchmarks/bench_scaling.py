@@ -115,7 +115,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--segments", type=int, nargs="+", default=[25, 50, 100, 200])
     ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
-    ap.add_argument("--inner", default="newton", choices=("newton", "lbfgs"))
+    ap.add_argument("--inner", default="ipm", choices=("ipm", "newton", "lbfgs"))
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--block", action="store_true", help="also the block move (J* = 12)")
     ap.add_argument("--no-paper", action="store_true", help="skip paper-4.1 (block move only)")

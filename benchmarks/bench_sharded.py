@@ -124,7 +124,7 @@ def main(argv=None):
         "--method", default="hermite_simpson", choices=("hermite_simpson", "trapezoidal")
     )
     ap.add_argument("--dtype", default="float64", choices=("float64", "float32"))
-    ap.add_argument("--inner", default="newton", choices=("newton", "lbfgs"))
+    ap.add_argument("--inner", default="ipm", choices=("ipm", "newton", "lbfgs"))
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument(
         "--distinct",

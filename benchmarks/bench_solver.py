@@ -80,7 +80,7 @@ def run_one(name, n, method, inner, repeats=3):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--segments", type=int, nargs="+", default=[25, 50, 100])
-    ap.add_argument("--inner", nargs="+", default=["newton", "lbfgs"])
+    ap.add_argument("--inner", nargs="+", default=["ipm", "newton", "lbfgs"])
     ap.add_argument("--method", default="hermite_simpson")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "bench_solver.json"))
     a = ap.parse_args()

@@ -113,6 +113,63 @@ def _safeguard(nu, s, mask, beta, kappa=1e10):
     return jnp.where(mask, jnp.clip(nu, beta / (kappa * s), kappa * beta / s), 0.0)
 
 
+def multiplier_step(slo, shi, d, nu_lo, nu_hi, beta, flo, fhi):
+    """The primal-dual step of the bound multipliers for a primal step `d` (IPOPT eq. 11),
+    and the largest step length in (0, 1] keeping tau of each multiplier's distance to zero."""
+    dnu_lo = jnp.where(flo, beta / slo - nu_lo - (nu_lo / slo) * d, 0.0)
+    dnu_hi = jnp.where(fhi, beta / shi - nu_hi + (nu_hi / shi) * d, 0.0)
+
+    def cap(nu, dnu):
+        return jnp.min(jnp.where(dnu < 0, -_TAU * nu / jnp.where(dnu < 0, dnu, -1.0), jnp.inf))
+
+    return dnu_lo, dnu_hi, jnp.minimum(1.0, jnp.minimum(cap(nu_lo, dnu_lo), cap(nu_hi, dnu_hi)))
+
+
+def regularized_step(nlp, system, sigma, hold, g, delta_prev, return_factor=False):
+    r"""Solve $(H + \Sigma + \delta I) d = -g$ on the stage-structured `system` with the smallest
+    shift $\delta$ (tried upwards eightfold from a third of `delta_prev`) for which the factor is
+    finite and $d$ a descent direction; `hold` marks variables kept fixed ($d = 0$ there).
+    Returns (d, delta, ok); with `ok` false, d is the steepest-descent direction $-g$.  With
+    `return_factor`, also a function solving the same regularized system for another vector."""
+    bZ, bT = nlp.split(sigma)
+    hZ, hT = nlp.split(hold)
+    system = eqx.tree_at(
+        lambda s: (s.P, s.D),
+        system,
+        (system.P + jax.vmap(jnp.diag)(bZ), system.D + (bT if nlp.free_time else 0.0)),
+    )
+    system = system.restricted(hZ, hT if nlp.free_time else True, jnp.ones_like(bZ), jnp.ones(()))
+    gZ, gT = nlp.split(g)
+
+    def body(t):
+        delta, _, _, k, _ = t
+        fac = system.factor(delta)
+        dZ, dT = fac.solve(-gZ, -gT)
+        d = jnp.where(hold, 0.0, nlp.join(dZ, dT))
+        ok = jnp.all(jnp.isfinite(d)) & (jnp.dot(g, d) < 0)
+        return jnp.where(ok, delta, jnp.maximum(8.0 * delta, _DELTA_MIN)), d, ok, k + 1, fac
+
+    delta0 = jnp.where(delta_prev > _DELTA_MIN, delta_prev / 3.0, 0.0)
+    fac0 = jax.tree_util.tree_map(
+        lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(system.factor, delta0)
+    )
+    delta, d, ok, _, fac = jax.lax.while_loop(
+        lambda t: ~t[2] & (t[3] < _TRIES),
+        body,
+        (delta0, jnp.zeros_like(g), jnp.bool_(False), jnp.zeros((), jnp.int32), fac0),
+    )
+
+    def resolve(r):
+        """Solve the same regularized system for another right-hand side: returns -K^-1 r."""
+        rZ, rT = nlp.split(r)
+        xZ, xT = fac.solve(-rZ, -rT)
+        return jnp.where(hold, 0.0, nlp.join(xZ, xT))
+
+    if return_factor:
+        return jnp.where(ok, d, -g), delta, ok, resolve
+    return jnp.where(ok, d, -g), delta, ok
+
+
 def barrier_newton(
     nlp, fun, z0, tol, mult, mu, beta, max_iter: int, hold=False, nu0=None
 ) -> InnerResult:
@@ -150,31 +207,7 @@ def barrier_newton(
         slo, shi = _slacks(c.z, lo, hi, flo, fhi)
         sigma = jnp.where(flo, c.nu_lo / slo, 0.0) + jnp.where(fhi, c.nu_hi / shi, 0.0)
         system = nlp.newton_system(c.z, mult, mu, bound_terms=False)
-        bZ, bT = nlp.split(sigma)
-        hZ, hT = nlp.split(hold)
-        system = eqx.tree_at(
-            lambda s: (s.P, s.D),
-            system,
-            (system.P + jax.vmap(jnp.diag)(bZ), system.D + (bT if nlp.free_time else 0.0)),
-        )
-        system = system.restricted(
-            hZ, hT if nlp.free_time else True, jnp.ones_like(bZ), jnp.ones(())
-        )
-        gZ, gT = nlp.split(g)
-
-        def inertia_body(t):
-            delta, _, _, k = t
-            dZ, dT = system.solve(-gZ, -gT, delta)
-            d = jnp.where(hold, 0.0, nlp.join(dZ, dT))
-            ok = jnp.all(jnp.isfinite(d)) & (jnp.dot(g, d) < 0)
-            return jnp.where(ok, delta, jnp.maximum(8.0 * delta, _DELTA_MIN)), d, ok, k + 1
-
-        delta0 = jnp.where(c.delta > _DELTA_MIN, c.delta / 3.0, 0.0)
-        delta, d, ok_dir, _ = jax.lax.while_loop(
-            lambda t: ~t[2] & (t[3] < _TRIES),
-            inertia_body,
-            (delta0, jnp.zeros_like(c.z), jnp.bool_(False), jnp.zeros((), jnp.int32)),
-        )
+        d, delta, ok_dir = regularized_step(nlp, system, sigma, hold, g, c.delta)
         d = jnp.where(ok_dir, d, -g)
         amax = _max_step(c.z, d, lo, hi, flo, fhi)
         slope = jnp.dot(g, d)
@@ -196,24 +229,7 @@ def barrier_newton(
         # Below the rounding level of the value, the gradient judges the step.
         tiny = jnp.abs(alpha * slope) < 1e3 * eps * jnp.maximum(1.0, jnp.abs(c.value))
         ok = (ok_ls | (tiny & (_maxabs(g1) < 0.9 * _maxabs(g)))) & jnp.isfinite(v1)
-        # Multiplier step (primal-dual) with its own fraction-to-boundary rule.
-        dnu_lo = jnp.where(flo, beta / slo - c.nu_lo - (c.nu_lo / slo) * d, 0.0)
-        dnu_hi = jnp.where(fhi, beta / shi - c.nu_hi + (c.nu_hi / shi) * d, 0.0)
-        a_nu = jnp.minimum(
-            1.0,
-            jnp.minimum(
-                jnp.min(
-                    jnp.where(
-                        dnu_lo < 0, -_TAU * c.nu_lo / jnp.where(dnu_lo < 0, dnu_lo, -1.0), jnp.inf
-                    )
-                ),
-                jnp.min(
-                    jnp.where(
-                        dnu_hi < 0, -_TAU * c.nu_hi / jnp.where(dnu_hi < 0, dnu_hi, -1.0), jnp.inf
-                    )
-                ),
-            ),
-        )
+        dnu_lo, dnu_hi, a_nu = multiplier_step(slo, shi, d, c.nu_lo, c.nu_hi, beta, flo, fhi)
         z1 = jnp.where(ok, zt, c.z)
         slo1, shi1 = _slacks(z1, lo, hi, flo, fhi)
         nu_lo1 = _safeguard(jnp.where(ok, c.nu_lo + a_nu * dnu_lo, c.nu_lo), slo1, flo, beta)

@@ -199,10 +199,21 @@ class CollocationNLP(eqx.Module):
 
     # -- the Newton system -----------------------------------------------------------------------
     def newton_system(
-        self, z, mult: Multipliers, mu, bound_terms: bool = True, path_linear: bool = False
+        self,
+        z,
+        mult: Multipliers,
+        mu,
+        bound_terms: bool = True,
+        path_linear: bool = False,
+        gauss_newton: bool = False,
+        constraints_only: bool = False,
     ) -> NewtonSystem:
         """The stage-structured Hessian of the merit at `z` (with `path_linear` and `mu = 0`: of
-        the Lagrangian, the path constraints entering as `nu . g`)."""
+        the Lagrangian, the path constraints entering as `nu . g`).  With `gauss_newton` the
+        constraint curvature is weighted by the multipliers alone and the penalty enters only as
+        $\\mu J^T J$: the condensed primal-dual KKT matrix $\\nabla^2 L + \\mu J^T J$ of
+        `kdto._interior_point`; with `constraints_only` as well, only $\\mu J^T J$ (for
+        least-squares multiplier estimates)."""
         n, m, M = self.n, self.m, self.M
         s = n + m
         zc = _clip(z, self.lower, self.upper)
@@ -215,7 +226,7 @@ class CollocationNLP(eqx.Module):
         Xt = jnp.where(mask, fixed, Z[:, :n])
         G = jax.vmap(self.point_G, in_axes=(0, None, 0, 0, 0))(Z, Tt, tau, mask, fixed)
         d = self._defects(Xt, G)
-        ybar = mult.lam[:nd].reshape(N, R, n) + mu * d
+        ybar = mult.lam[:nd].reshape(N, R, n) + (0.0 if gauss_newton else mu * d)
         # Pull the defect multipliers back to the points: wbar_j = sum cg[k,r,p] ybar[k,r].
         contrib = jnp.einsum("krp,krn->kpn", cg, ybar)
         wbar = jnp.zeros((M, n), z.dtype).at[sp].add(contrib)
@@ -233,7 +244,10 @@ class CollocationNLP(eqx.Module):
             return out
 
         V = jnp.concatenate([Z, jnp.broadcast_to(Tt, (M, 1))], axis=1)
-        Hp = jax.vmap(jax.hessian(psi))(V, tau, w, mask, fixed, wbar, nu_path)
+        if constraints_only:
+            Hp = jnp.zeros((M, s + 1, s + 1), z.dtype)
+        else:
+            Hp = jax.vmap(jax.hessian(psi))(V, tau, w, mask, fixed, wbar, nu_path)
         JG = jax.vmap(jax.jacfwd(lambda v, tj, mj, fj: self.point_G(v[:s], v[s], tj, mj, fj)))(
             V, tau, mask, fixed
         )  # (M, n, s+1)
@@ -272,14 +286,24 @@ class CollocationNLP(eqx.Module):
         if self.ocp.terminal_cost is not None or self.ocp.boundary_constraints is not None:
             lam_h = mult.lam[nd:]
 
-            def psiB(v):
+            def fixB(v):
                 x0t, xTt, tt = v[:n], v[n : 2 * n], v[2 * n]
                 x0t = jnp.where(mask[0], fixed[0], x0t)
                 xTt = jnp.where(mask[-1], fixed[-1], xTt)
-                f, h = self.boundary_terms(x0t, xTt, tt)
-                return f + jnp.dot(lam_h, h) + 0.5 * mu * jnp.dot(h, h)
+                return x0t, xTt, tt
 
-            HB = jax.hessian(psiB)(jnp.concatenate([Xt[0], Xt[-1], jnp.atleast_1d(Tt)]))
+            def hB(v):
+                return self.boundary_terms(*fixB(v))[1]
+
+            def psiB(v):
+                f, h = self.boundary_terms(*fixB(v))
+                return f + jnp.dot(lam_h, h) + (0.0 if gauss_newton else 0.5 * mu * jnp.dot(h, h))
+
+            vB = jnp.concatenate([Xt[0], Xt[-1], jnp.atleast_1d(Tt)])
+            HB = jnp.zeros((2 * n + 1,) * 2, z.dtype) if constraints_only else jax.hessian(psiB)(vB)
+            if gauss_newton and lam_h.size:
+                Jh = jax.jacfwd(hB)(vB)
+                HB = HB + mu * Jh.T @ Jh
             Pd = Pd.at[0, :n, :n].add(HB[:n, :n]).at[-1, :n, :n].add(HB[n : 2 * n, n : 2 * n])
             Cd = Cd.at[0, :n].add(HB[:n, 2 * n]).at[-1, :n].add(HB[n : 2 * n, 2 * n])
             Dd = Dd + HB[2 * n, 2 * n]
@@ -353,25 +377,23 @@ class NewtonSystem(eqx.Module):
         )
         return D, E, C.reshape(K, 2 * s)
 
+    def factor(self, delta) -> Factor:
+        """Factor H + delta I (block-banded Cholesky, then the Schur complement of the final
+        time); NaN in the factor means the matrix is not positive definite."""
+        Dblk, Eblk, Cblk = self.superblocks(delta)
+        L, F = _banded.factor(Dblk, Eblk)
+        M, s, _ = self.P.shape
+        if self.free_time:
+            Y = _banded.solve(L, F, Cblk)
+            schur = self.D + delta - jnp.sum(Cblk * Y)
+        else:
+            Y, schur = jnp.zeros_like(Cblk), jnp.ones((), Cblk.dtype)
+        return Factor(L=L, F=F, C=Cblk, Y=Y, schur=schur, num_points=M, free_time=self.free_time)
+
     def solve(self, rZ, rT, delta, frozen=False):
         """Solve (H + delta I) x = r; rZ (M, s) stage-ordered, rT scalar; with `frozen` the
         final time is held (its row and column dropped).  Returns (xZ, xT)."""
-        M, s = rZ.shape
-        Dblk, Eblk, Cblk = self.superblocks(delta)
-        K, b = Dblk.shape[0], Dblk.shape[1]
-        rpad = jnp.concatenate([rZ, jnp.zeros((K * b // s - M, s), rZ.dtype)], 0).reshape(K, b)
-        L, F = _banded.factor(Dblk, Eblk)
-        if self.free_time:
-            rhs = jnp.stack([rpad, Cblk], axis=-1)
-            sol = _banded.solve(L, F, rhs)
-            y, Y = sol[..., 0], sol[..., 1]
-            schur = self.D + delta - jnp.sum(Cblk * Y)
-            xT = jnp.where(frozen, 0.0, (rT - jnp.sum(Cblk * y)) / schur)
-            x = y - Y * xT
-        else:
-            x = _banded.solve(L, F, rpad)
-            xT = jnp.zeros((), rZ.dtype)
-        return x.reshape(-1, s)[:M], xT
+        return self.factor(delta).solve(rZ, rT, frozen)
 
     def dense(self):
         """The dense Hessian in stage order with T last (tests only)."""
@@ -387,3 +409,28 @@ class NewtonSystem(eqx.Module):
             H = H.at[j * s : (j + 1) * s, (j + 2) * s : (j + 3) * s].set(self.R2[j].T)
         H = H.at[: M * s, M * s].set(self.C.ravel()).at[M * s, : M * s].set(self.C.ravel())
         return H.at[M * s, M * s].set(self.D)
+
+
+class Factor(eqx.Module):
+    """A factored `NewtonSystem` (see `NewtonSystem.factor`), reusable for several right-hand
+    sides."""
+
+    L: jax.Array
+    F: jax.Array
+    C: jax.Array
+    Y: jax.Array
+    schur: jax.Array
+    num_points: int = eqx.field(static=True)
+    free_time: bool = eqx.field(static=True)
+
+    def solve(self, rZ, rT, frozen=False):
+        M, s = rZ.shape
+        K, b = self.C.shape
+        rpad = jnp.concatenate([rZ, jnp.zeros((K * b // s - M, s), rZ.dtype)], 0).reshape(K, b)
+        y = _banded.solve(self.L, self.F, rpad)
+        if self.free_time:
+            xT = jnp.where(frozen, 0.0, (rT - jnp.sum(self.C * y)) / self.schur)
+            x = y - self.Y * xT
+        else:
+            x, xT = y, jnp.zeros((), rZ.dtype)
+        return x.reshape(-1, s)[:M], xT

@@ -54,6 +54,11 @@ class SolverOptions(eqx.Module):
       (structured Newton on the same subproblem, block-banded Cholesky; see `kdto._newton`),
       with `max_newton` Newton iterations per outer iteration; its bounds are handled by a log
       barrier whose weight starts at `barrier_init` and falls superlinearly to `barrier_min`.
+    - `"ipm"`: instead of the augmented-Lagrangian loop, a primal-dual interior point (one
+      Newton step on the barrier KKT conditions per iteration, multipliers updated every step;
+      see `kdto._interior_point`), for problems without path inequalities: `max_iterations`
+      Newton steps at most, dual regularization `1 / ipm_dual_penalty`, and `ipm_stall`
+      iterations without a 10 % fall of the violation declare the problem infeasible.
     - `time_continuation`: for a free final time, hold T at its guess for up to this many outer
       iterations, until the scaled violation is below `time_release_violation` (0 disables).
     - `dtype`: `"float64"` (reference) or `"float32"`.
@@ -74,6 +79,10 @@ class SolverOptions(eqx.Module):
     max_newton: int = eqx.field(static=True, default=60)
     barrier_init: float = eqx.field(static=True, default=0.1)
     barrier_min: float = eqx.field(static=True, default=1e-9)
+    max_iterations: int = eqx.field(static=True, default=500)
+    ipm_dual_penalty: float = eqx.field(static=True, default=1e6)
+    ipm_stall: int = eqx.field(static=True, default=200)
+    ipm_time_hold: int = eqx.field(static=True, default=50)
     time_continuation: int = eqx.field(static=True, default=3)
     time_release_violation: float = eqx.field(static=True, default=1e-3)
     dtype: str = eqx.field(static=True, default="float64")
@@ -81,8 +90,10 @@ class SolverOptions(eqx.Module):
     control_scale: tuple | None = eqx.field(static=True, default=None)
 
     def __check_init__(self):
-        if self.inner not in ("lbfgs", "newton"):
-            raise ValueError(f"options.inner must be 'lbfgs' or 'newton'; got {self.inner!r}")
+        if self.inner not in ("lbfgs", "newton", "ipm"):
+            raise ValueError(
+                f"options.inner must be 'lbfgs', 'newton' or 'ipm'; got {self.inner!r}"
+            )
         if self.dtype not in ("float64", "float32"):
             raise ValueError(f"options.dtype must be 'float64' or 'float32'; got {self.dtype!r}")
         for name in ("constraint_tol", "optimality_tol", "inner_tol_init", "initial_penalty"):

@@ -180,6 +180,10 @@ def _build_nlp(ocp: OCP, tr: Transcription, p, scaling: Scaling) -> CollocationN
 def _optimize(p, ocp, tr, options, scaling, z0):
     """Run the augmented Lagrangian; differentiable in `p` by the implicit function theorem."""
     nlp = _build_nlp(ocp, tr, p, scaling)
+    if options.inner == "ipm":
+        from ._interior_point import InteriorPoint
+
+        return InteriorPoint(options).run(nlp, z0)
     return _auglag.AugmentedLagrangian(options).run(nlp, z0)
 
 

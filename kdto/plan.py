@@ -36,7 +36,9 @@ from ._solve import solve, solve_batch
 
 __all__ = ["Checks", "Plan", "plan", "plan_batch", "plan_json", "DEFAULT_OPTIONS", "replay"]
 
-DEFAULT_OPTIONS = SolverOptions(inner="newton")
+# The primal-dual interior point: it converges on detumbling problems where the augmented
+# Lagrangian stalls (benchmarks/RESULTS.md, "Solver").
+DEFAULT_OPTIONS = SolverOptions(inner="ipm")
 
 
 @dataclass
@@ -182,7 +184,9 @@ def plan(
         )
         if checks.ok or not refine or round_ == max_refinements:
             break
-        guess, n = sol, 2 * n
+        # A failed solve is a poor warm start (its final time may have drifted far): start the
+        # finer mesh from the default guess then.
+        guess, n = (sol if checks.converged else dt.default_guess(params)), 2 * n
     return Plan(label, params, config, sol, A, checks, history, t_total, compile_time)
 
 
@@ -245,7 +249,8 @@ def plan_batch(
         if not checks.ok and refine:
             again = plan(
                 p_i, config, label=labels[i], num_segments=2 * num_segments, method=method, options=options,
-                refine=True, max_refinements=max_refinements - 1, guess=s_i, per_segment=per_segment, measure_compile=False,
+                refine=True, max_refinements=max_refinements - 1, guess=s_i if checks.converged else None,
+                per_segment=per_segment, measure_compile=False,
             )  # fmt: skip
             again.history = hist + again.history
             pl = again

@@ -224,7 +224,7 @@ def test_bad_solve_arguments_raise():
         kdto.solve(BLOCK, mesh=[0.0, 0.6, 0.4, 1.0])
     with pytest.raises(ValueError, match="method must be one of"):
         kdto.solve(BLOCK, method="euler")
-    with pytest.raises(ValueError, match="options.inner must be 'lbfgs' or 'newton'"):
+    with pytest.raises(ValueError, match="options.inner must be 'lbfgs', 'newton' or 'ipm'"):
         SolverOptions(inner="gauss-newton")
     with pytest.raises(ValueError, match="options.dtype"):
         SolverOptions(dtype="float16")

@@ -1,0 +1,383 @@
+r"""Primal-dual interior point on the collocation NLP (`SolverOptions(inner="ipm")`).
+
+For the NLP $\min f(z)$ s.t. $c(z) = 0$, $l \le z \le u$ (no path inequalities), each iteration
+takes one Newton step on the barrier KKT conditions (Wächter & Biegler 2006, the IPOPT paper,
+eqs. 4-11) at barrier weight $\beta$,
+
+$$\begin{pmatrix} W + \Sigma + \delta I & J^T \\ J & -\rho^{-1} I \end{pmatrix}
+\begin{pmatrix} d_z \\ d_\lambda \end{pmatrix} =
+-\begin{pmatrix} \nabla\varphi_\beta + J^T\lambda \\ c \end{pmatrix},$$
+
+with $W = \nabla^2_{zz}(f + \lambda^T c)$ the Lagrangian Hessian, $\Sigma = \nu_l/(z-l) +
+\nu_u/(u-z)$ the primal-dual barrier curvature and $\varphi_\beta$ the barrier objective.  The
+small dual regularization $\rho^{-1}$ (IPOPT's $\delta_c$, here fixed) lets the multiplier block be
+eliminated exactly:
+
+$$(W + \Sigma + \delta I + \rho J^T J)\,d_z = -(\nabla\varphi_\beta + J^T(\lambda + \rho c)),
+\qquad d_\lambda = \rho\,(c + J d_z),$$
+
+a symmetric matrix with the stage structure of `CollocationNLP.newton_system` (`gauss_newton=
+True`), factored by the block-banded Cholesky of `kdto._banded`.  The KKT matrix has the correct
+inertia exactly when this matrix is positive definite (Sylvester), so IPOPT's inertia correction
+becomes: raise $\delta$ until the Cholesky factor is finite.  Unlike the augmented-Lagrangian
+loop, the multipliers move at every iteration and the penalty curvature $\rho\,c\,\nabla^2 c$
+never enters the matrix, so no inner subproblem is solved to completion.
+
+Globalization: a backtracking line search on the augmented-Lagrangian merit in $(z, \lambda)$
+(Schittkowski 1981/1983, the NLPQL merit; Gill, Murray, Saunders & Wright's NPSOL)
+
+$$\Psi(z, \lambda) = \varphi_\beta(z) + \lambda^T c(z) + \tfrac{\sigma}{2}|c(z)|^2$$
+
+along $(d_z, d_\lambda)$, with $\sigma$ raised whenever needed to make the direction one of
+sufficient descent, $D\Psi \le -\tfrac12 d_z^T(W + \Sigma + \delta I)d_z$; the step is first cut
+by the fraction-to-boundary rule ($\tau = 0.995$).  The bound multipliers take
+their own primal-dual step (IPOPT eq. 11) and safeguard (eq. 16).  The barrier weight falls
+superlinearly, $\beta \leftarrow \max(\beta_{min}, \min(0.2\beta, \beta^{1.5}))$, once the barrier
+problem's optimality error is below $10\beta$ (IPOPT's monotone rule).  Convergence: scaled dual
+residual, complementarity and constraint violation below their tolerances (IPOPT eq. 5-6).
+
+Each batch element carries its own status; a finished element is frozen.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+from ._auglag import NLP, Multipliers, Violation, _maxabs, violation
+from ._newton import (
+    _barrier_masks,
+    _max_step,
+    _safeguard,
+    _slacks,
+    barrier_terms,
+    interior_point,
+    multiplier_step,
+    regularized_step,
+)
+from ._solution import RESULTS, SolverOptions
+
+_KAPPA_EPS = 10.0
+_S_MAX = 100.0
+_ARMIJO = 1e-4
+_MERIT_MAX = 1e12
+# IPOPT's filter constants (Wächter & Biegler 2006, Sec. 2.3 and Table 1).
+_FILTER_SIZE = 64
+_GAMMA_THETA = 1e-5
+_GAMMA_PHI = 1e-8
+_S_THETA = 1.1
+_S_PHI = 2.3
+_ETA_PHI = 1e-8
+
+
+class IPState(eqx.Module):
+    """The interior-point iterate and its bookkeeping (field names shared with `ALState` where
+    they mean the same thing: `mu` is the condensing penalty $\\rho$)."""
+
+    z: Float[Array, " nz"]
+    mult: Multipliers
+    mu: Float[Array, ""]
+    sigma: Float[Array, ""]
+    barrier: Float[Array, ""]
+    delta: Float[Array, ""]
+    step_size: Float[Array, ""]
+    max_step: Float[Array, ""]
+    filter_theta: Float[Array, " K"]
+    filter_phi: Float[Array, " K"]
+    filter_count: Int[Array, ""]
+    theta_min: Float[Array, ""]
+    theta_max: Float[Array, ""]
+    viol: Violation
+    best_viol: Float[Array, ""]
+    stall: Int[Array, ""]
+    fails: Int[Array, ""]
+    outer: Int[Array, ""]
+    inner: Int[Array, ""]
+    kkt: Float[Array, ""]
+    status: Int[Array, ""]
+    done: Bool[Array, ""]
+    frozen: Bool[Array, ""]
+
+
+class InteriorPoint(eqx.Module):
+    """Primal-dual interior point with `init / step / terminate` (see the module docstring)."""
+
+    options: SolverOptions
+
+    def _masks(self, nlp: NLP, z):
+        hold = jnp.zeros(z.shape, bool)
+        if hasattr(nlp, "fixed_mask"):
+            # Eliminated boundary components: their entries of z are never read.
+            fm = jnp.asarray(nlp.fixed_mask()).ravel()
+            hold = hold.at[: fm.size].set(fm)
+        return _barrier_masks(nlp.lower, nlp.upper, hold)
+
+    def init(self, nlp: NLP, z0) -> IPState:
+        o = self.options
+        dtype = z0.dtype
+        flo, fhi, hold = self._masks(nlp, z0)
+        z0 = jnp.where(hold, z0, interior_point(z0, nlp.lower, nlp.upper))
+        viol, (f, c, g) = violation(nlp, z0)
+        if g.size:
+            raise ValueError(
+                "options.inner='ipm' handles equality constraints and bounds only; this problem "
+                "has path inequality constraints: use inner='newton' or 'lbfgs'"
+            )
+        beta = jnp.asarray(o.barrier_init, dtype)
+        slo, shi = _slacks(z0, nlp.lower, nlp.upper, flo, fhi)
+        mult = Multipliers(
+            lam=jnp.zeros_like(c),
+            nu=jnp.zeros_like(g),
+            nu_lo=jnp.where(flo, beta / slo, 0.0),
+            nu_hi=jnp.where(fhi, beta / shi, 0.0),
+        )
+        rho = jnp.asarray(o.ipm_dual_penalty, dtype)
+        mult = eqx.tree_at(
+            lambda m: m.lam, mult, self._least_squares_multipliers(nlp, z0, mult, rho, hold)
+        )
+        finite = jnp.isfinite(f) & jnp.all(jnp.isfinite(c))
+        zero = jnp.zeros((), jnp.int32)
+        return IPState(
+            z=z0,
+            mult=mult,
+            mu=rho,
+            sigma=jnp.ones((), dtype),
+            barrier=beta,
+            delta=jnp.zeros((), dtype),
+            step_size=jnp.zeros((), dtype),
+            max_step=jnp.zeros((), dtype),
+            filter_theta=jnp.full((_FILTER_SIZE,), jnp.inf, dtype),
+            filter_phi=jnp.full((_FILTER_SIZE,), jnp.inf, dtype),
+            filter_count=zero,
+            theta_min=1e-4 * jnp.maximum(1.0, jnp.sum(jnp.abs(c))),
+            theta_max=1e4 * jnp.maximum(1.0, jnp.sum(jnp.abs(c))),
+            viol=viol,
+            best_viol=viol.total,
+            stall=zero,
+            fails=zero,
+            outer=zero,
+            inner=zero,
+            kkt=jnp.asarray(jnp.inf, dtype),
+            status=jnp.where(finite, RESULTS.max_iterations, RESULTS.diverged).astype(jnp.int32),
+            done=~finite,
+            frozen=jnp.asarray(o.time_continuation > 0 and getattr(nlp, "free_time", False)),
+        )
+
+    def _least_squares_multipliers(self, nlp, z, mult, rho, hold):
+        r"""$\lambda = \arg\min |\nabla f + J^T\lambda - \nu_l + \nu_u|$ (IPOPT's initial
+        multipliers), from $(I + \rho J^T J) w = -(\nabla f - \nu_l + \nu_u)$, $\lambda = \rho J w$
+        (the regularized augmented system); discarded (zero) when larger than 1e3."""
+        grad_f = jax.grad(lambda zz: nlp.evaluate(zz)[0])(z)
+        r = jnp.where(hold, 0.0, grad_f - mult.nu_lo + mult.nu_hi)
+        system = nlp.newton_system(
+            z, mult, rho, bound_terms=False, gauss_newton=True, constraints_only=True
+        )
+        w, _, ok = regularized_step(nlp, system, jnp.ones_like(z), hold, r, jnp.zeros((), z.dtype))
+        _, jw = jax.jvp(lambda zz: nlp.evaluate(zz)[1], (z,), (w,))
+        lam = rho * jw
+        return jnp.where(ok & (_maxabs(lam) <= 1e3) & jnp.all(jnp.isfinite(lam)), lam, 0.0)
+
+    def _errors(self, nlp, z, lam, nu_lo, nu_hi, grad_lag, viol_c, beta, flo, fhi, hold):
+        """Scaled dual residual and complementarity of the barrier problem (IPOPT eq. 5)."""
+        slo, shi = _slacks(z, nlp.lower, nlp.upper, flo, fhi)
+        rd = jnp.where(hold, 0.0, grad_lag - nu_lo + nu_hi)
+        n_mult = lam.size + jnp.sum(flo) + jnp.sum(fhi)
+        s_d = (
+            jnp.maximum(
+                _S_MAX,
+                (jnp.sum(jnp.abs(lam)) + jnp.sum(nu_lo) + jnp.sum(nu_hi)) / jnp.maximum(n_mult, 1),
+            )
+            / _S_MAX
+        )
+        comp = jnp.maximum(
+            _maxabs(jnp.where(flo, nu_lo * slo - beta, 0.0)),
+            _maxabs(jnp.where(fhi, nu_hi * shi - beta, 0.0)),
+        )
+        return _maxabs(rd) / s_d, comp / s_d, viol_c
+
+    def step(self, nlp: NLP, st: IPState) -> IPState:
+        o = self.options
+        lo, hi = nlp.lower, nlp.upper
+        z, lam, rho = st.z, st.mult.lam, st.mu
+        flo, fhi, hold = self._masks(nlp, z)
+        # Time continuation: while `frozen`, the final time stays at its guess, so the first
+        # steps (taken with rough multipliers) cannot buy a shorter time with infeasibility.
+        if hasattr(nlp, "continuation_mask"):
+            held = hold | (nlp.continuation_mask() & st.frozen)
+        else:
+            held = hold
+        (f, c, g), vjp = jax.vjp(nlp.evaluate, z)
+        zero_g = jnp.zeros_like(g)
+        (grad_lag,) = vjp((jnp.ones_like(f), lam, zero_g))
+        (jtc,) = vjp((jnp.zeros_like(f), c, zero_g))
+        grad_lag = jnp.where(hold, 0.0, grad_lag)
+        jtc = jnp.where(hold, 0.0, jtc)
+
+        # Optimality tests before the step: of the NLP (convergence) and of the barrier problem
+        # (barrier decrease).
+        e_d, e_c, _ = self._errors(
+            nlp, z, lam, st.mult.nu_lo, st.mult.nu_hi, grad_lag, 0.0, 0.0, flo, fhi, hold
+        )
+        feasible = st.viol.total <= o.constraint_tol
+        converged = feasible & (e_d <= o.optimality_tol) & (e_c <= o.optimality_tol) & ~st.frozen
+        e_bd, e_bc, _ = self._errors(
+            nlp, z, lam, st.mult.nu_lo, st.mult.nu_hi, grad_lag, 0.0, st.barrier, flo, fhi, hold
+        )
+        e_b = jnp.maximum(jnp.maximum(e_bd, e_bc), st.viol.equality)
+        # IPOPT's mu_min: below the tolerance, so complementarity can meet it.
+        beta_min = min(o.barrier_min, o.optimality_tol / (_KAPPA_EPS + 1))
+        beta = jnp.where(
+            e_b <= _KAPPA_EPS * st.barrier,
+            jnp.maximum(beta_min, jnp.minimum(0.2 * st.barrier, st.barrier**1.5)),
+            st.barrier,
+        )
+
+        # The condensed Newton step (module docstring).
+        slo, shi = _slacks(z, lo, hi, flo, fhi)
+        nu_lo = _safeguard(st.mult.nu_lo, slo, flo, beta)
+        nu_hi = _safeguard(st.mult.nu_hi, shi, fhi, beta)
+        _, bgrad, _ = barrier_terms(z, lo, hi, beta, flo, fhi)
+        bgrad = jnp.where(held, 0.0, bgrad)
+        rhs = jnp.where(held, 0.0, grad_lag + rho * jtc) + bgrad
+        sig = jnp.where(flo, nu_lo / slo, 0.0) + jnp.where(fhi, nu_hi / shi, 0.0)
+        system = nlp.newton_system(
+            z, eqx.tree_at(lambda m: m.lam, st.mult, lam), rho, bound_terms=False,
+            gauss_newton=True,
+        )  # fmt: skip
+        dz, delta, ok_dir, resolve = regularized_step(
+            nlp, system, sig, held, rhs, st.delta, return_factor=True
+        )
+        c_fun = lambda zz: nlp.evaluate(zz)[1]
+        _, jdz = jax.jvp(c_fun, (z,), (dz,))
+        dlam = jnp.where(ok_dir, rho * (c + jdz), 0.0)
+
+        # Filter line search (IPOPT Sec. 2.3) on theta = |c|_1 and phi = barrier objective.
+        (grad_f,) = vjp((jnp.ones_like(f), jnp.zeros_like(c), zero_g))
+        bval = barrier_terms(z, lo, hi, beta, flo, fhi)[0]
+        theta0 = jnp.sum(jnp.abs(c))
+        phi0 = f + bval
+        gphi = jnp.dot(jnp.where(held, 0.0, grad_f) + bgrad, dz)
+        reset = beta != st.barrier
+        f_theta = jnp.where(reset, jnp.inf, st.filter_theta)
+        f_phi = jnp.where(reset, jnp.inf, st.filter_phi)
+        f_type = (gphi < 0) & (theta0 <= st.theta_min)
+
+        def acceptable(zt, alpha):
+            ft, ct, _ = nlp.evaluate(zt)
+            th = jnp.sum(jnp.abs(ct))
+            ph = ft + barrier_terms(zt, lo, hi, beta, flo, fhi)[0]
+            blocked = jnp.any((th >= f_theta) & (ph >= f_phi)) | ~(th <= st.theta_max)
+            switching = f_type & (alpha * (-gphi) ** _S_PHI > theta0**_S_THETA)
+            armijo = ph <= phi0 + _ETA_PHI * alpha * gphi
+            progress = (th <= (1 - _GAMMA_THETA) * theta0) | (ph <= phi0 - _GAMMA_PHI * theta0)
+            ok = jnp.isfinite(ph) & ~blocked & jnp.where(switching, armijo, progress)
+            return ok, switching, ct, th
+
+        amax = _max_step(z, dz, lo, hi, flo, fhi)
+        ok_full, sw_full, c_full, th_full = acceptable(z + amax * dz, amax)
+        # Second-order correction (IPOPT Sec. 2.4) when the full step is rejected for its
+        # infeasibility: same matrix, constraint right-hand side amax c(z) + c(z + amax dz).
+        c_soc = amax * c + c_full
+        (jt_soc,) = vjp((jnp.zeros_like(f), c_soc, zero_g))
+        d_soc = resolve(jnp.where(held, 0.0, grad_lag + rho * jt_soc) + bgrad)
+        a_soc = _max_step(z, d_soc, lo, hi, flo, fhi)
+        ok_soc, sw_soc, _, _ = acceptable(z + a_soc * d_soc, amax)
+        use_soc = ~ok_full & (th_full >= theta0) & ok_soc & jnp.all(jnp.isfinite(d_soc))
+        _, jd_soc = jax.jvp(c_fun, (z,), (d_soc,))
+
+        def ls_body(t):
+            alpha, k, _, _ = t
+            alpha = 0.5 * alpha
+            ok, sw, _, _ = acceptable(z + alpha * dz, alpha)
+            return alpha, k + 1, ok, sw
+
+        alpha, _, ok_ls, switched = jax.lax.while_loop(
+            lambda t: ~t[2] & (t[1] < o.max_linesearch),
+            ls_body,
+            (amax, jnp.zeros((), jnp.int32), ok_full | use_soc, sw_full),
+        )
+        switched = jnp.where(use_soc, sw_soc, switched)
+        d_used = jnp.where(use_soc, d_soc, dz)
+        alpha = jnp.where(use_soc, a_soc, alpha)
+        dlam = jnp.where(use_soc, rho * (c_soc + jd_soc), dlam)
+        ok = ok_ls & ~converged
+        # An h-type step (not a switching/Armijo one) enters the filter.
+        grow = ok & ~switched
+        slot = st.filter_count % _FILTER_SIZE
+        f_theta = jnp.where(grow, f_theta.at[slot].set((1 - _GAMMA_THETA) * theta0), f_theta)
+        f_phi = jnp.where(grow, f_phi.at[slot].set(phi0 - _GAMMA_PHI * theta0), f_phi)
+        filter_count = jnp.where(reset, 0, st.filter_count) + grow.astype(jnp.int32)
+        sigma = st.sigma
+        z1 = jnp.where(ok, z + alpha * d_used, z)
+        lam1 = jnp.where(ok, lam + alpha * dlam, lam)
+        dnu_lo, dnu_hi, a_nu = multiplier_step(slo, shi, d_used, nu_lo, nu_hi, beta, flo, fhi)
+        slo1, shi1 = _slacks(z1, lo, hi, flo, fhi)
+        nu_lo1 = _safeguard(jnp.where(ok, nu_lo + a_nu * dnu_lo, nu_lo), slo1, flo, beta)
+        nu_hi1 = _safeguard(jnp.where(ok, nu_hi + a_nu * dnu_hi, nu_hi), shi1, fhi, beta)
+
+        viol, (f1, c1, _) = violation(nlp, z1)
+        v = viol.total
+        finite = jnp.isfinite(f1) & jnp.all(jnp.isfinite(c1)) & jnp.all(jnp.isfinite(lam1))
+        improved = v < 0.9 * st.best_viol
+        stall = jnp.where(improved | (v <= o.constraint_tol), 0, st.stall + 1)
+        fails = jnp.where(ok | converged, 0, st.fails + 1)
+        # A failed line search regularizes the next step towards steepest descent.
+        delta1 = jnp.where(ok | converged, delta, jnp.maximum(1e2 * delta, 1e-4))
+        outer = st.outer + jnp.where(converged, 0, 1)
+        infeasible = (((sigma >= _MERIT_MAX) | (stall >= o.ipm_stall)) & (v > o.constraint_tol)) | (
+            (fails >= 5) & (v > o.constraint_tol)
+        )
+        stalled = fails >= 5
+        status = jnp.select(
+            [~finite, converged, infeasible, stalled],
+            [RESULTS.diverged, RESULTS.converged, RESULTS.infeasible, RESULTS.max_iterations],
+            RESULTS.max_iterations,
+        ).astype(jnp.int32)
+        done = ~finite | converged | infeasible | stalled | (outer >= o.max_iterations)
+        mult = Multipliers(lam=lam1, nu=st.mult.nu, nu_lo=nu_lo1, nu_hi=nu_hi1)
+        frozen = st.frozen & (outer < o.ipm_time_hold) & (v > o.time_release_violation)
+        # Releasing the final time changes the problem: the filter starts afresh.
+        f_theta = jnp.where(frozen != st.frozen, jnp.inf, f_theta)
+        f_phi = jnp.where(frozen != st.frozen, jnp.inf, f_phi)
+        infeasible = infeasible & ~st.frozen
+        new = IPState(
+            z=z1,
+            mult=mult,
+            mu=rho,
+            sigma=sigma,
+            barrier=beta,
+            delta=delta1,
+            step_size=jnp.where(ok, jnp.where(use_soc, -alpha, alpha), 0.0),
+            max_step=amax,
+            filter_theta=f_theta,
+            filter_phi=f_phi,
+            filter_count=filter_count,
+            theta_min=st.theta_min,
+            theta_max=st.theta_max,
+            viol=viol,
+            best_viol=jnp.minimum(st.best_viol, v),
+            stall=stall,
+            fails=fails,
+            outer=outer,
+            inner=outer,
+            kkt=e_d,
+            status=status,
+            done=done,
+            frozen=frozen,
+        )
+        # A non-finite trial keeps the last finite iterate for inspection.
+        keep = eqx.tree_at(
+            lambda s: (s.status, s.done, s.outer, s.inner), st, (status, done, outer, outer)
+        )
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), new, keep)
+
+    def terminate(self, nlp: NLP, st: IPState) -> Bool[Array, ""]:
+        return st.done
+
+    def run(self, nlp: NLP, z0) -> IPState:
+        st = self.init(nlp, z0)
+        return jax.lax.while_loop(
+            lambda s: ~self.terminate(nlp, s), lambda s: self.step(nlp, s), st
+        )

@@ -1,0 +1,178 @@
+"""Tests of the primal-dual interior point (`SolverOptions(inner="ipm")`, `kdto._interior_point`):
+closed-form optima, agreement with the augmented-Lagrangian solver on a problem with every term
+(its optimum and its multipliers), batch isolation of an infeasible member, gradients through
+the optimum against the analytic derivative, the factor reuse of the second-order correction,
+and the refusal of path inequalities."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from problems import BLOCK, BLOCK_P, BLOCK_PATH, LQ, LQ_COST, MIN_TIME, MIN_TIME_T, block_u
+from test_newton import rich_boundary, rich_dynamics, rich_running, rich_terminal
+
+import kdto
+from kdto import OCP, RESULTS, SolverOptions, _newton, _solve
+
+IPM = SolverOptions(inner="ipm")
+# The defaults stop the block move at J - 12 = -2.6e-5 (scaled defects below 1e-7 summed with
+# their multipliers); three more digits in both tolerances make it exact to 1e-8.
+IPM_TIGHT = SolverOptions(inner="ipm", constraint_tol=1e-10, optimality_tol=1e-9)
+NEWTON_TIGHT = SolverOptions(inner="newton", constraint_tol=1e-10, optimality_tol=1e-9)
+N_SEG = 40
+
+
+@functools.cache
+def _solved(name, options=IPM, num_segments=N_SEG):
+    ocp = {"block": BLOCK, "min_time": MIN_TIME, "lq": LQ, "rich": RICH}[name]
+    return kdto.solve(ocp, num_segments=num_segments, options=options)
+
+
+# Every term of the generic layer except path inequalities: nonlinear time-varying dynamics, a
+# running and a terminal cost, a boundary equality, state and control boxes, a free final time.
+RICH = OCP(
+    dynamics=rich_dynamics,
+    running_cost=rich_running,
+    terminal_cost=rich_terminal,
+    boundary_constraints=rich_boundary,
+    x0=[0.0, 0.0],
+    xT=[1.0, np.nan],
+    state_bounds=([-2.0, -3.0], [2.0, 3.0]),
+    control_bounds=([-3.0, -1.0], [3.0, 1.0]),
+    time_bounds=(0.5, 4.0),
+)
+
+
+def test_block_move_is_exact():
+    sol = _solved("block", IPM_TIGHT)
+    assert int(sol.status) == RESULTS.converged
+    np.testing.assert_allclose(float(sol.cost), 12.0, atol=1e-8)
+    np.testing.assert_allclose(np.asarray(sol.u[:, 0]), block_u(np.asarray(sol.t)), atol=1e-4)
+
+
+def test_min_time_is_bang_bang_with_T_2():
+    sol = _solved("min_time")
+    assert int(sol.status) == RESULTS.converged
+    np.testing.assert_allclose(float(sol.T), MIN_TIME_T, atol=2e-3)
+    # Bang-bang: the control sits at its bounds away from the switch at t = T/2.
+    t, u = np.asarray(sol.t), np.asarray(sol.u[:, 0])
+    away = np.abs(t - float(sol.T) / 2) > 0.1
+    np.testing.assert_allclose(np.abs(u[away]), 1.0, atol=1e-3)
+
+
+def test_lq_matches_the_euler_lagrange_solution():
+    sol = _solved("lq", IPM_TIGHT)
+    assert int(sol.status) == RESULTS.converged
+    # 40 Hermite-Simpson segments leave a discretization error of 1.3e-6 relative ...
+    np.testing.assert_allclose(float(sol.cost), LQ_COST, rtol=1e-5)
+    # ... which the augmented Lagrangian sees identically on the same grid.
+    al = _solved("lq", NEWTON_TIGHT)
+    np.testing.assert_allclose(float(sol.cost), float(al.cost), rtol=1e-9)
+
+
+def test_same_optimum_and_multipliers_as_the_augmented_lagrangian():
+    ip, al = _solved("rich", IPM_TIGHT), _solved("rich", NEWTON_TIGHT)
+    assert int(ip.status) == RESULTS.converged and int(al.status) == RESULTS.converged
+    np.testing.assert_allclose(float(ip.cost), float(al.cost), rtol=1e-6)
+    np.testing.assert_allclose(float(ip.T), float(al.T), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(ip.x), np.asarray(al.x), atol=1e-4)
+    # Multipliers are what gradients through the optimum are built from: they must agree too.
+    np.testing.assert_allclose(
+        np.asarray(ip.multipliers.defects), np.asarray(al.multipliers.defects), atol=1e-3, rtol=1e-3
+    )
+    np.testing.assert_allclose(
+        np.asarray(ip.multipliers.boundary), np.asarray(al.multipliers.boundary), atol=1e-4
+    )
+
+
+def test_far_fewer_newton_iterations_than_the_augmented_lagrangian():
+    """The reason the interior point exists: one Newton step per iteration, multipliers updated
+    every step, instead of a penalty subproblem solved to completion per outer iteration."""
+    ip, al = _solved("rich", IPM_TIGHT), _solved("rich", NEWTON_TIGHT)
+    assert int(ip.iterations.inner) < int(al.iterations.inner)
+
+
+def _batch_params():
+    return {"xf": jnp.linspace(0.5, 1.5, 8), "umax": jnp.full(8, 10.0)}
+
+
+def test_batch_with_an_infeasible_member_leaves_the_others_unchanged():
+    bad = 3
+    p = _batch_params()
+    p_bad = {"xf": p["xf"], "umax": p["umax"].at[bad].set(3.0)}  # covers only 3/4 < xf
+    assert float(p["xf"][bad]) > 0.75
+    good = kdto.solve_batch(BLOCK_P, p, num_segments=N_SEG, options=IPM)
+    mixed = kdto.solve_batch(BLOCK_P, p_bad, num_segments=N_SEG, options=IPM)
+    np.testing.assert_array_equal(np.asarray(good.status), RESULTS.converged)
+    np.testing.assert_allclose(np.asarray(good.cost), 12 * np.asarray(p["xf"]) ** 2, rtol=1e-5)
+    status = np.asarray(mixed.status)
+    assert status[bad] in (RESULTS.max_iterations, RESULTS.infeasible)
+    assert float(mixed.max_defect[bad]) > 1e-4
+    others = np.arange(8) != bad
+    np.testing.assert_array_equal(status[others], RESULTS.converged)
+    for field in ("cost", "T", "x", "u"):
+        np.testing.assert_allclose(
+            np.asarray(getattr(mixed, field))[others],
+            np.asarray(getattr(good, field))[others],
+            rtol=1e-10,
+            atol=1e-10,
+            err_msg=field,
+        )
+    # ... and one member solved alone gives the batch's answer.
+    one = kdto.solve(BLOCK_P, jax.tree_util.tree_map(lambda v: v[5], p), num_segments=N_SEG,
+                     options=IPM)  # fmt: skip
+    np.testing.assert_allclose(float(one.cost), float(good.cost[5]), rtol=1e-8)
+
+
+def test_gradient_through_the_optimum_matches_the_analytic_derivative():
+    """J*(xf) = 12 xf^2 for the block move: dJ*/dxf = 24 xf, by implicit differentiation of
+    the interior point's KKT point."""
+    xf = 0.8
+
+    def cost(x):
+        p = {"xf": x, "umax": jnp.asarray(10.0)}
+        return kdto.solve(BLOCK_P, p, num_segments=N_SEG, options=IPM).cost
+
+    g = jax.grad(cost)(jnp.asarray(xf))
+    np.testing.assert_allclose(float(g), 24 * xf, rtol=1e-4)
+
+
+def test_factor_reuse_solves_the_same_system():
+    """The second-order correction reuses the factor of the Newton step (`regularized_step`'s
+    `resolve`): its answer equals a fresh solve of the same regularized matrix."""
+    ocp = RICH
+    options = IPM
+    tr = _solve._transcription(10, "hermite_simpson", None, jnp.float64)
+    r = ocp.resolve({}, jnp.float64)
+    X0, U0, T0 = _solve._initial_guess(ocp, r, tr, None)
+    T0 = jnp.clip(T0, r.T_min, r.T_max)
+    nlp = _solve._build_nlp(ocp, tr, {}, _solve._scaling(ocp, r, tr, X0, U0, T0, {}, options))
+    z = _newton.interior_point(nlp.pack(X0, U0, T0), nlp.lower, nlp.upper)
+    mult = kdto._auglag.Multipliers(
+        lam=jnp.linspace(-1, 1, nlp.evaluate(z)[1].size),
+        nu=jnp.zeros(0),
+        nu_lo=jnp.zeros_like(z),
+        nu_hi=jnp.zeros_like(z),
+    )
+    system = nlp.newton_system(z, mult, 1e3, bound_terms=False, gauss_newton=True)
+    hold = jnp.zeros(z.shape, bool)
+    sigma = jnp.full(z.shape, 0.5)
+    g1 = jnp.cos(jnp.arange(z.size, dtype=z.dtype))
+    g2 = jnp.sin(jnp.arange(z.size, dtype=z.dtype))
+    d1, delta, ok, resolve = _newton.regularized_step(nlp, system, sigma, hold, g1, 0.0, True)
+    d2, _, ok2 = _newton.regularized_step(nlp, system, sigma, hold, g2, 3.0 * delta)
+    assert bool(ok) and bool(ok2)
+    np.testing.assert_allclose(np.asarray(resolve(g2)), np.asarray(d2), rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(resolve(g1)), np.asarray(d1), rtol=1e-12, atol=1e-14)
+
+
+def test_path_inequalities_are_refused_with_a_clear_error():
+    with pytest.raises(ValueError, match="path inequality"):
+        kdto.solve(BLOCK_PATH, num_segments=10, options=IPM)
+
+
+def test_unknown_inner_method_is_refused():
+    with pytest.raises(ValueError, match="ipm"):
+        SolverOptions(inner="sqp")
