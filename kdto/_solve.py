@@ -284,7 +284,8 @@ def _check_guess(ocp: OCP, guess):
     if guess.t is None:
         if guess.x is not None or guess.u is not None:
             raise ValueError("guess: give t, x and u together (or only T)")
-        if not np.all(np.asarray(guess.T) > 0):
+        # Traced values (a guess built inside the caller's jit) cannot be checked here.
+        if not isinstance(guess.T, jax.core.Tracer) and not np.all(np.asarray(guess.T) > 0):
             raise ValueError("guess.T must be positive")
         return guess
     t, x, u = (np.asarray(v) for v in (guess.t, guess.x, guess.u))
