@@ -382,13 +382,12 @@ class NewtonSystem(eqx.Module):
         time); NaN in the factor means the matrix is not positive definite."""
         Dblk, Eblk, Cblk = self.superblocks(delta)
         L, F = _banded.factor(Dblk, Eblk)
-        M, s, _ = self.P.shape
         if self.free_time:
             Y = _banded.solve(L, F, Cblk)
             schur = self.D + delta - jnp.sum(Cblk * Y)
         else:
             Y, schur = jnp.zeros_like(Cblk), jnp.ones((), Cblk.dtype)
-        return Factor(L=L, F=F, C=Cblk, Y=Y, schur=schur, num_points=M, free_time=self.free_time)
+        return Factor(L=L, F=F, C=Cblk, Y=Y, schur=schur, free_time=self.free_time)
 
     def solve(self, rZ, rT, delta, frozen=False):
         """Solve (H + delta I) x = r; rZ (M, s) stage-ordered, rT scalar; with `frozen` the
@@ -420,7 +419,6 @@ class Factor(eqx.Module):
     C: jax.Array
     Y: jax.Array
     schur: jax.Array
-    num_points: int = eqx.field(static=True)
     free_time: bool = eqx.field(static=True)
 
     def solve(self, rZ, rT, frozen=False):
