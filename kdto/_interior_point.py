@@ -23,13 +23,11 @@ becomes: raise $\delta$ until the Cholesky factor is finite.  Unlike the augment
 loop, the multipliers move at every iteration and the penalty curvature $\rho\,c\,\nabla^2 c$
 never enters the matrix, so no inner subproblem is solved to completion.
 
-Globalization: a backtracking line search on the augmented-Lagrangian merit in $(z, \lambda)$
-(Schittkowski 1981/1983, the NLPQL merit; Gill, Murray, Saunders & Wright's NPSOL)
-
-$$\Psi(z, \lambda) = \varphi_\beta(z) + \lambda^T c(z) + \tfrac{\sigma}{2}|c(z)|^2$$
-
-along $(d_z, d_\lambda)$, with $\sigma$ raised whenever needed to make the direction one of
-sufficient descent, $D\Psi \le -\tfrac12 d_z^T(W + \Sigma + \delta I)d_z$; the step is first cut
+Globalization: IPOPT's filter line search (Sec. 2.3) on $\theta = |c|_1$ and the barrier
+objective $\varphi_\beta$, with one second-order correction (Sec. 2.4) when the full step is
+rejected for its infeasibility (same factor, constraint term $\alpha_{max} c(z) + c(z +
+\alpha_{max} d_z)$); a failed line search raises the regularization $\delta$ of the next step
+(there is no restoration phase).  The step is first cut
 by the fraction-to-boundary rule ($\tau = 0.995$).  The bound multipliers take
 their own primal-dual step (IPOPT eq. 11) and safeguard (eq. 16).  The barrier weight falls
 superlinearly, $\beta \leftarrow \max(\beta_{min}, \min(0.2\beta, \beta^{1.5}))$, once the barrier
@@ -61,8 +59,6 @@ from ._solution import RESULTS, SolverOptions
 
 _KAPPA_EPS = 10.0
 _S_MAX = 100.0
-_ARMIJO = 1e-4
-_MERIT_MAX = 1e12
 # IPOPT's filter constants (Wächter & Biegler 2006, Sec. 2.3 and Table 1).
 _FILTER_SIZE = 64
 _GAMMA_THETA = 1e-5
@@ -79,7 +75,6 @@ class IPState(eqx.Module):
     z: Float[Array, " nz"]
     mult: Multipliers
     mu: Float[Array, ""]
-    sigma: Float[Array, ""]
     barrier: Float[Array, ""]
     delta: Float[Array, ""]
     step_size: Float[Array, ""]
@@ -143,7 +138,6 @@ class InteriorPoint(eqx.Module):
             z=z0,
             mult=mult,
             mu=rho,
-            sigma=jnp.ones((), dtype),
             barrier=beta,
             delta=jnp.zeros((), dtype),
             step_size=jnp.zeros((), dtype),
@@ -309,7 +303,6 @@ class InteriorPoint(eqx.Module):
         f_theta = jnp.where(grow, f_theta.at[slot].set((1 - _GAMMA_THETA) * theta0), f_theta)
         f_phi = jnp.where(grow, f_phi.at[slot].set(phi0 - _GAMMA_PHI * theta0), f_phi)
         filter_count = jnp.where(reset, 0, st.filter_count) + grow.astype(jnp.int32)
-        sigma = st.sigma
         z1 = jnp.where(ok, z + alpha * d_used, z)
         lam1 = jnp.where(ok, lam + alpha * dlam, lam)
         dnu_lo, dnu_hi, a_nu = multiplier_step(slo, shi, d_used, nu_lo, nu_hi, beta, flo, fhi)
@@ -326,7 +319,7 @@ class InteriorPoint(eqx.Module):
         # A failed line search regularizes the next step towards steepest descent.
         delta1 = jnp.where(ok | converged, delta, jnp.maximum(1e2 * delta, 1e-4))
         outer = st.outer + jnp.where(converged, 0, 1)
-        infeasible = (((sigma >= _MERIT_MAX) | (stall >= o.ipm_stall)) & (v > o.constraint_tol)) | (
+        infeasible = ((stall >= o.ipm_stall) & (v > o.constraint_tol)) | (
             (fails >= 5) & (v > o.constraint_tol)
         )
         stalled = fails >= 5
@@ -346,7 +339,6 @@ class InteriorPoint(eqx.Module):
             z=z1,
             mult=mult,
             mu=rho,
-            sigma=sigma,
             barrier=beta,
             delta=delta1,
             step_size=jnp.where(ok, jnp.where(use_soc, -alpha, alpha), 0.0),
