@@ -41,15 +41,16 @@ def _stage_permutation(nlp) -> np.ndarray:
 
 
 def active_sets(nlp, z, mult: Multipliers, tol):
-    """Bounds and inequalities taken as active: a multiplier above `tol` and, for bounds, above
-    the distance to the bound (an interior-point solution leaves every bound a multiplier
+    """Bounds and inequalities taken as active: a multiplier above `tol` and above the distance
+    to the bound (an interior-point solution leaves every bound and inequality a multiplier
     beta / slack; an active one has slack ~ beta / nu << nu)."""
     flo, fhi = jnp.isfinite(nlp.lower), jnp.isfinite(nlp.upper)
     slo = jnp.where(flo, z - jnp.where(flo, nlp.lower, 0.0), jnp.inf)
     shi = jnp.where(fhi, jnp.where(fhi, nlp.upper, 0.0) - z, jnp.inf)
     lo_act = flo & (mult.nu_lo > tol) & (slo < mult.nu_lo)
     hi_act = fhi & (mult.nu_hi > tol) & (shi < mult.nu_hi)
-    g_act = mult.nu > tol
+    g = nlp.evaluate(z)[2]
+    g_act = (mult.nu > tol) & (-g < mult.nu)
     return lo_act, hi_act, g_act
 
 

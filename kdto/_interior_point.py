@@ -1,8 +1,10 @@
 r"""Primal-dual interior point on the collocation NLP (`SolverOptions(inner="ipm")`).
 
-For the NLP $\min f(z)$ s.t. $c(z) = 0$, $l \le z \le u$ (no path inequalities), each iteration
-takes one Newton step on the barrier KKT conditions (Wächter & Biegler 2006, the IPOPT paper,
-eqs. 4-11) at barrier weight $\beta$,
+For the NLP $\min f(z)$ s.t. $c(z) = 0$, $g(z) \le 0$, $l \le z \le u$, each iteration takes
+one Newton step on the barrier KKT conditions (Wächter & Biegler 2006, the IPOPT paper,
+eqs. 4-11) at barrier weight $\beta$.  Path inequalities get slacks, $g(z) + s = 0$, $s \ge 0$
+(IPOPT's $d$-slacks, Sec. 3.1), with an equality multiplier $y$ and a bound multiplier $v$; the
+slack step is eliminated point by point (below).  Without path inequalities the step is
 
 $$\begin{pmatrix} W + \Sigma + \delta I & J^T \\ J & -\rho^{-1} I \end{pmatrix}
 \begin{pmatrix} d_z \\ d_\lambda \end{pmatrix} =
@@ -17,14 +19,23 @@ $$(W + \Sigma + \delta I + \rho J^T J)\,d_z = -(\nabla\varphi_\beta + J^T(\lambd
 \qquad d_\lambda = \rho\,(c + J d_z),$$
 
 a symmetric matrix with the stage structure of `CollocationNLP.newton_system` (`gauss_newton=
-True`), factored by the block-banded Cholesky of `kdto._banded`.  The KKT matrix has the correct
+True`), factored by the block-banded Cholesky of `kdto._banded`.  With slacks ($\Sigma_s = v/s$,
+$r_g = g + s$, $G = \partial g/\partial z$ block-diagonal over the collocation points), the slack
+and multiplier rows eliminate to
+
+$$(W + \Sigma + \delta I + \rho J^T J + G^T\Sigma_s G)\,d_z = -(\nabla\varphi_\beta +
+J^T(\lambda + \rho c) + G^T(\Sigma_s r_g + \beta/s)),$$
+$$d_s = -(r_g + G d_z), \qquad d_y = \Sigma_s (r_g + G d_z) + \beta/s - y, \qquad
+d_v = \beta/s - v - \Sigma_s d_s,$$
+
+where $W$ now includes $y^T\nabla^2 g$; $G^T\Sigma_s G$ adds to the point blocks only.  The KKT matrix has the correct
 inertia exactly when this matrix is positive definite (Sylvester), so IPOPT's inertia correction
 becomes: raise $\delta$ until the Cholesky factor is finite.  Unlike the augmented-Lagrangian
 loop, the multipliers move at every iteration and the penalty curvature $\rho\,c\,\nabla^2 c$
 never enters the matrix, so no inner subproblem is solved to completion.
 
-Globalization: IPOPT's filter line search (Sec. 2.3) on $\theta = |c|_1$ and the barrier
-objective $\varphi_\beta$, with one second-order correction (Sec. 2.4) when the full step is
+Globalization: IPOPT's filter line search (Sec. 2.3) on $\theta = |c|_1 + |g + s|_1$ and the
+barrier objective $\varphi_\beta$ (its barrier includes $-\beta\sum\log s$), with one second-order correction (Sec. 2.4) when the full step is
 rejected for its infeasibility (same factor, constraint term $\alpha_{max} c(z) + c(z +
 \alpha_{max} d_z)$); a failed line search raises the regularization $\delta$ of the next step
 (there is no restoration phase).  The step is first cut
@@ -46,6 +57,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from ._auglag import NLP, Multipliers, Violation, _maxabs, violation
 from ._newton import (
+    _TAU,
     _barrier_masks,
     _max_step,
     _safeguard,
@@ -58,6 +70,8 @@ from ._newton import (
 from ._solution import RESULTS, SolverOptions
 
 _KAPPA_EPS = 10.0
+_SLACK_PUSH = 1e-2
+_FAR = 1e-3
 _S_MAX = 100.0
 # IPOPT's filter constants (Wächter & Biegler 2006, Sec. 2.3 and Table 1).
 _FILTER_SIZE = 64
@@ -74,6 +88,8 @@ class IPState(eqx.Module):
 
     z: Float[Array, " nz"]
     mult: Multipliers
+    slack: Float[Array, " ng"]
+    nu_s: Float[Array, " ng"]
     mu: Float[Array, ""]
     barrier: Float[Array, ""]
     delta: Float[Array, ""]
@@ -115,16 +131,13 @@ class InteriorPoint(eqx.Module):
         flo, fhi, hold = self._masks(nlp, z0)
         z0 = jnp.where(hold, z0, interior_point(z0, nlp.lower, nlp.upper))
         viol, (f, c, g) = violation(nlp, z0)
-        if g.size:
-            raise ValueError(
-                "options.inner='ipm' handles equality constraints and bounds only; this problem "
-                "has path inequality constraints: use inner='newton' or 'lbfgs'"
-            )
         beta = jnp.asarray(o.barrier_init, dtype)
         slo, shi = _slacks(z0, nlp.lower, nlp.upper, flo, fhi)
+        # Slacks start at the constraint values, pushed inside (IPOPT's bound push).
+        s0 = jnp.maximum(-g, _SLACK_PUSH * jnp.maximum(1.0, jnp.abs(g)))
         mult = Multipliers(
             lam=jnp.zeros_like(c),
-            nu=jnp.zeros_like(g),
+            nu=beta / s0,
             nu_lo=jnp.where(flo, beta / slo, 0.0),
             nu_hi=jnp.where(fhi, beta / shi, 0.0),
         )
@@ -132,11 +145,14 @@ class InteriorPoint(eqx.Module):
         mult = eqx.tree_at(
             lambda m: m.lam, mult, self._least_squares_multipliers(nlp, z0, mult, rho, hold)
         )
-        finite = jnp.isfinite(f) & jnp.all(jnp.isfinite(c))
+        finite = jnp.isfinite(f) & jnp.all(jnp.isfinite(c)) & jnp.all(jnp.isfinite(g))
         zero = jnp.zeros((), jnp.int32)
+        theta0 = jnp.maximum(1.0, jnp.sum(jnp.abs(c)) + jnp.sum(jnp.abs(g + s0)))
         return IPState(
             z=z0,
             mult=mult,
+            slack=s0,
+            nu_s=beta / s0,
             mu=rho,
             barrier=beta,
             delta=jnp.zeros((), dtype),
@@ -145,8 +161,8 @@ class InteriorPoint(eqx.Module):
             filter_theta=jnp.full((_FILTER_SIZE,), jnp.inf, dtype),
             filter_phi=jnp.full((_FILTER_SIZE,), jnp.inf, dtype),
             filter_count=zero,
-            theta_min=1e-4 * jnp.maximum(1.0, jnp.sum(jnp.abs(c))),
-            theta_max=1e4 * jnp.maximum(1.0, jnp.sum(jnp.abs(c))),
+            theta_min=1e-4 * theta0,
+            theta_max=1e4 * theta0,
             viol=viol,
             best_viol=viol.total,
             stall=zero,
@@ -173,28 +189,34 @@ class InteriorPoint(eqx.Module):
         lam = rho * jw
         return jnp.where(ok & (_maxabs(lam) <= 1e3) & jnp.all(jnp.isfinite(lam)), lam, 0.0)
 
-    def _errors(self, nlp, z, lam, nu_lo, nu_hi, grad_lag, viol_c, beta, flo, fhi, hold):
-        """Scaled dual residual and complementarity of the barrier problem (IPOPT eq. 5)."""
+    def _errors(self, nlp, z, mult, st, grad_lag, beta, flo, fhi, hold):
+        """Scaled dual residual and complementarity of the barrier problem (IPOPT eq. 5);
+        `grad_lag` includes the path term $G^T y$."""
+        lam, nu_lo, nu_hi = mult.lam, mult.nu_lo, mult.nu_hi
         slo, shi = _slacks(z, nlp.lower, nlp.upper, flo, fhi)
-        rd = jnp.where(hold, 0.0, grad_lag - nu_lo + nu_hi)
-        n_mult = lam.size + jnp.sum(flo) + jnp.sum(fhi)
-        s_d = (
-            jnp.maximum(
-                _S_MAX,
-                (jnp.sum(jnp.abs(lam)) + jnp.sum(nu_lo) + jnp.sum(nu_hi)) / jnp.maximum(n_mult, 1),
-            )
-            / _S_MAX
+        rd = jnp.maximum(
+            _maxabs(jnp.where(hold, 0.0, grad_lag - nu_lo + nu_hi)), _maxabs(mult.nu - st.nu_s)
         )
+        n_mult = lam.size + 2 * mult.nu.size + jnp.sum(flo) + jnp.sum(fhi)
+        total = (
+            jnp.sum(jnp.abs(lam)) + jnp.sum(jnp.abs(mult.nu)) + jnp.sum(st.nu_s)
+            + jnp.sum(nu_lo) + jnp.sum(nu_hi)
+        )  # fmt: skip
+        s_d = jnp.maximum(_S_MAX, total / jnp.maximum(n_mult, 1)) / _S_MAX
         comp = jnp.maximum(
-            _maxabs(jnp.where(flo, nu_lo * slo - beta, 0.0)),
-            _maxabs(jnp.where(fhi, nu_hi * shi - beta, 0.0)),
+            jnp.maximum(
+                _maxabs(jnp.where(flo, nu_lo * slo - beta, 0.0)),
+                _maxabs(jnp.where(fhi, nu_hi * shi - beta, 0.0)),
+            ),
+            _maxabs(st.nu_s * st.slack - beta),
         )
-        return _maxabs(rd) / s_d, comp / s_d, viol_c
+        return rd / s_d, comp / s_d
 
     def step(self, nlp: NLP, st: IPState) -> IPState:
         o = self.options
         lo, hi = nlp.lower, nlp.upper
         z, lam, rho = st.z, st.mult.lam, st.mu
+        y, s = st.mult.nu, st.slack
         flo, fhi, hold = self._masks(nlp, z)
         # Time continuation: while `frozen`, the final time stays at its guess, so the first
         # steps (taken with rough multipliers) cannot buy a shorter time with infeasibility.
@@ -203,23 +225,18 @@ class InteriorPoint(eqx.Module):
         else:
             held = hold
         (f, c, g), vjp = jax.vjp(nlp.evaluate, z)
-        zero_g = jnp.zeros_like(g)
-        (grad_lag,) = vjp((jnp.ones_like(f), lam, zero_g))
-        (jtc,) = vjp((jnp.zeros_like(f), c, zero_g))
+        rg = g + s
+        (grad_lag,) = vjp((jnp.ones_like(f), lam, y))
         grad_lag = jnp.where(hold, 0.0, grad_lag)
-        jtc = jnp.where(hold, 0.0, jtc)
 
         # Optimality tests before the step: of the NLP (convergence) and of the barrier problem
         # (barrier decrease).
-        e_d, e_c, _ = self._errors(
-            nlp, z, lam, st.mult.nu_lo, st.mult.nu_hi, grad_lag, 0.0, 0.0, flo, fhi, hold
-        )
-        feasible = st.viol.total <= o.constraint_tol
+        e_d, e_c = self._errors(nlp, z, st.mult, st, grad_lag, 0.0, flo, fhi, hold)
+        e_p = jnp.maximum(st.viol.total, _maxabs(rg))
+        feasible = e_p <= o.constraint_tol
         converged = feasible & (e_d <= o.optimality_tol) & (e_c <= o.optimality_tol) & ~st.frozen
-        e_bd, e_bc, _ = self._errors(
-            nlp, z, lam, st.mult.nu_lo, st.mult.nu_hi, grad_lag, 0.0, st.barrier, flo, fhi, hold
-        )
-        e_b = jnp.maximum(jnp.maximum(e_bd, e_bc), st.viol.equality)
+        e_bd, e_bc = self._errors(nlp, z, st.mult, st, grad_lag, st.barrier, flo, fhi, hold)
+        e_b = jnp.maximum(jnp.maximum(e_bd, e_bc), jnp.maximum(st.viol.equality, _maxabs(rg)))
         # IPOPT's mu_min: below the tolerance, so complementarity can meet it.
         beta_min = min(o.barrier_min, o.optimality_tol / (_KAPPA_EPS + 1))
         beta = jnp.where(
@@ -232,59 +249,82 @@ class InteriorPoint(eqx.Module):
         slo, shi = _slacks(z, lo, hi, flo, fhi)
         nu_lo = _safeguard(st.mult.nu_lo, slo, flo, beta)
         nu_hi = _safeguard(st.mult.nu_hi, shi, fhi, beta)
+        ones_s = jnp.ones(s.shape, bool)
+        nu_s = _safeguard(st.nu_s, s, ones_s, beta)
+        sig_s = nu_s / s
         _, bgrad, _ = barrier_terms(z, lo, hi, beta, flo, fhi)
         bgrad = jnp.where(held, 0.0, bgrad)
-        rhs = jnp.where(held, 0.0, grad_lag + rho * jtc) + bgrad
+
+        def kkt_rhs(c_vec, rg_vec):
+            (r,) = vjp((jnp.ones_like(f), lam + rho * c_vec, sig_s * rg_vec + beta / s))
+            return jnp.where(held, 0.0, r) + bgrad
+
         sig = jnp.where(flo, nu_lo / slo, 0.0) + jnp.where(fhi, nu_hi / shi, 0.0)
         system = nlp.newton_system(
             z, eqx.tree_at(lambda m: m.lam, st.mult, lam), rho, bound_terms=False,
-            gauss_newton=True,
+            gauss_newton=True, path_linear=True, path_sigma=sig_s if s.size else None,
         )  # fmt: skip
         dz, delta, ok_dir, resolve = regularized_step(
-            nlp, system, sig, held, rhs, st.delta, return_factor=True
+            nlp, system, sig, held, kkt_rhs(c, rg), st.delta, return_factor=True
         )
-        c_fun = lambda zz: nlp.evaluate(zz)[1]
-        _, jdz = jax.jvp(c_fun, (z,), (dz,))
-        dlam = jnp.where(ok_dir, rho * (c + jdz), 0.0)
 
-        # Filter line search (IPOPT Sec. 2.3) on theta = |c|_1 and phi = barrier objective.
-        (grad_f,) = vjp((jnp.ones_like(f), jnp.zeros_like(c), zero_g))
-        bval = barrier_terms(z, lo, hi, beta, flo, fhi)[0]
-        theta0 = jnp.sum(jnp.abs(c))
-        phi0 = f + bval
-        gphi = jnp.dot(jnp.where(held, 0.0, grad_f) + bgrad, dz)
+        def duals(d, c_vec, rg_vec):
+            """(d_lambda, d_s, d_y) of the primal step `d` (module docstring)."""
+            _, (_, jd, gd) = jax.jvp(nlp.evaluate, (z,), (d,))
+            lin = rg_vec + gd
+            return rho * (c_vec + jd), -lin, sig_s * lin + beta / s - y
+
+        def slack_step(ds):
+            a = jnp.where(ds < 0, -_TAU * s / jnp.where(ds < 0, ds, -1.0), jnp.inf)
+            return jnp.minimum(1.0, jnp.min(a, initial=jnp.inf))
+
+        dlam, ds, dy = duals(dz, c, rg)
+        dlam = jnp.where(ok_dir, dlam, 0.0)
+
+        # Filter line search (IPOPT Sec. 2.3) on theta = |c|_1 + |g + s|_1 and phi = barrier
+        # objective.
+        (grad_f,) = vjp((jnp.ones_like(f), jnp.zeros_like(c), jnp.zeros_like(g)))
+
+        def phi_of(ft, zt, st_):
+            return ft + barrier_terms(zt, lo, hi, beta, flo, fhi)[0] - beta * jnp.sum(jnp.log(st_))
+
+        theta0 = jnp.sum(jnp.abs(c)) + jnp.sum(jnp.abs(rg))
+        phi0 = phi_of(f, z, s)
+        gphi = jnp.dot(jnp.where(held, 0.0, grad_f) + bgrad, dz) - beta * jnp.sum(ds / s)
         reset = beta != st.barrier
         f_theta = jnp.where(reset, jnp.inf, st.filter_theta)
         f_phi = jnp.where(reset, jnp.inf, st.filter_phi)
         f_type = (gphi < 0) & (theta0 <= st.theta_min)
 
-        def acceptable(zt, alpha):
-            ft, ct, _ = nlp.evaluate(zt)
-            th = jnp.sum(jnp.abs(ct))
-            ph = ft + barrier_terms(zt, lo, hi, beta, flo, fhi)[0]
+        def acceptable(zt, st_, alpha):
+            ft, ct, gt = nlp.evaluate(zt)
+            rgt = gt + st_
+            th = jnp.sum(jnp.abs(ct)) + jnp.sum(jnp.abs(rgt))
+            ph = phi_of(ft, zt, st_)
             blocked = jnp.any((th >= f_theta) & (ph >= f_phi)) | ~(th <= st.theta_max)
             switching = f_type & (alpha * (-gphi) ** _S_PHI > theta0**_S_THETA)
             armijo = ph <= phi0 + _ETA_PHI * alpha * gphi
             progress = (th <= (1 - _GAMMA_THETA) * theta0) | (ph <= phi0 - _GAMMA_PHI * theta0)
             ok = jnp.isfinite(ph) & ~blocked & jnp.where(switching, armijo, progress)
-            return ok, switching, ct, th
+            return ok, switching, ct, rgt, th
 
-        amax = _max_step(z, dz, lo, hi, flo, fhi)
-        ok_full, sw_full, c_full, th_full = acceptable(z + amax * dz, amax)
+        amax = jnp.minimum(_max_step(z, dz, lo, hi, flo, fhi), slack_step(ds))
+        ok_full, sw_full, c_full, rg_full, th_full = acceptable(z + amax * dz, s + amax * ds, amax)
         # Second-order correction (IPOPT Sec. 2.4) when the full step is rejected for its
-        # infeasibility: same matrix, constraint right-hand side amax c(z) + c(z + amax dz).
+        # infeasibility: same matrix, constraint right-hand sides amax c(z) + c(z + amax dz)
+        # (and likewise for g + s).
         c_soc = amax * c + c_full
-        (jt_soc,) = vjp((jnp.zeros_like(f), c_soc, zero_g))
-        d_soc = resolve(jnp.where(held, 0.0, grad_lag + rho * jt_soc) + bgrad)
-        a_soc = _max_step(z, d_soc, lo, hi, flo, fhi)
-        ok_soc, sw_soc, _, _ = acceptable(z + a_soc * d_soc, amax)
+        rg_soc = amax * rg + rg_full
+        d_soc = resolve(kkt_rhs(c_soc, rg_soc))
+        dlam_soc, ds_soc, dy_soc = duals(d_soc, c_soc, rg_soc)
+        a_soc = jnp.minimum(_max_step(z, d_soc, lo, hi, flo, fhi), slack_step(ds_soc))
+        ok_soc, sw_soc, _, _, _ = acceptable(z + a_soc * d_soc, s + a_soc * ds_soc, amax)
         use_soc = ~ok_full & (th_full >= theta0) & ok_soc & jnp.all(jnp.isfinite(d_soc))
-        _, jd_soc = jax.jvp(c_fun, (z,), (d_soc,))
 
         def ls_body(t):
             alpha, k, _, _ = t
             alpha = 0.5 * alpha
-            ok, sw, _, _ = acceptable(z + alpha * dz, alpha)
+            ok, sw, _, _, _ = acceptable(z + alpha * dz, s + alpha * ds, alpha)
             return alpha, k + 1, ok, sw
 
         alpha, _, ok_ls, switched = jax.lax.while_loop(
@@ -294,8 +334,10 @@ class InteriorPoint(eqx.Module):
         )
         switched = jnp.where(use_soc, sw_soc, switched)
         d_used = jnp.where(use_soc, d_soc, dz)
+        ds_used = jnp.where(use_soc, ds_soc, ds)
+        dy = jnp.where(use_soc, dy_soc, dy)
         alpha = jnp.where(use_soc, a_soc, alpha)
-        dlam = jnp.where(use_soc, rho * (c_soc + jd_soc), dlam)
+        dlam = jnp.where(use_soc, dlam_soc, dlam)
         ok = ok_ls & ~converged
         # An h-type step (not a switching/Armijo one) enters the filter.
         grow = ok & ~switched
@@ -304,24 +346,35 @@ class InteriorPoint(eqx.Module):
         f_phi = jnp.where(grow, f_phi.at[slot].set(phi0 - _GAMMA_PHI * theta0), f_phi)
         filter_count = jnp.where(reset, 0, st.filter_count) + grow.astype(jnp.int32)
         z1 = jnp.where(ok, z + alpha * d_used, z)
+        s1 = jnp.where(ok, s + alpha * ds_used, s)
         lam1 = jnp.where(ok, lam + alpha * dlam, lam)
+        y1 = jnp.where(ok, y + alpha * dy, y)
+        # Bound multipliers (of z and of the slacks): one step length (IPOPT eq. 15).
         dnu_lo, dnu_hi, a_nu = multiplier_step(slo, shi, d_used, nu_lo, nu_hi, beta, flo, fhi)
+        dnu_s, _, a_s = multiplier_step(s, s, ds_used, nu_s, nu_s, beta, ones_s, ~ones_s)
+        a_nu = jnp.minimum(a_nu, a_s)
         slo1, shi1 = _slacks(z1, lo, hi, flo, fhi)
         nu_lo1 = _safeguard(jnp.where(ok, nu_lo + a_nu * dnu_lo, nu_lo), slo1, flo, beta)
         nu_hi1 = _safeguard(jnp.where(ok, nu_hi + a_nu * dnu_hi, nu_hi), shi1, fhi, beta)
+        nu_s1 = _safeguard(jnp.where(ok, nu_s + a_nu * dnu_s, nu_s), s1, ones_s, beta)
 
-        viol, (f1, c1, _) = violation(nlp, z1)
-        v = viol.total
-        finite = jnp.isfinite(f1) & jnp.all(jnp.isfinite(c1)) & jnp.all(jnp.isfinite(lam1))
+        viol, (f1, c1, g1) = violation(nlp, z1)
+        v = jnp.maximum(viol.total, _maxabs(g1 + s1))
+        finite = (
+            jnp.isfinite(f1) & jnp.all(jnp.isfinite(c1)) & jnp.all(jnp.isfinite(lam1))
+            & jnp.all(jnp.isfinite(g1)) & jnp.all(jnp.isfinite(y1))
+        )  # fmt: skip
         improved = v < 0.9 * st.best_viol
         stall = jnp.where(improved | (v <= o.constraint_tol), 0, st.stall + 1)
         fails = jnp.where(ok | converged, 0, st.fails + 1)
         # A failed line search regularizes the next step towards steepest descent.
         delta1 = jnp.where(ok | converged, delta, jnp.maximum(1e2 * delta, 1e-4))
         outer = st.outer + jnp.where(converged, 0, 1)
-        infeasible = ((stall >= o.ipm_stall) & (v > o.constraint_tol)) | (
-            (fails >= 5) & (v > o.constraint_tol)
-        )
+        # Infeasible: stuck far from feasibility (no 10 % decrease of the violation for
+        # `ipm_stall` iterations, or five failed line searches, and never below 1e-3).  An
+        # iterate that has been nearly feasible runs on (its objective is still improving).
+        far = jnp.minimum(st.best_viol, v) > jnp.maximum(o.constraint_tol, _FAR)
+        infeasible = ((stall >= o.ipm_stall) | (fails >= 5)) & far
         stalled = fails >= 5
         status = jnp.select(
             [~finite, converged, infeasible, stalled],
@@ -329,7 +382,7 @@ class InteriorPoint(eqx.Module):
             RESULTS.max_iterations,
         ).astype(jnp.int32)
         done = ~finite | converged | infeasible | stalled | (outer >= o.max_iterations)
-        mult = Multipliers(lam=lam1, nu=st.mult.nu, nu_lo=nu_lo1, nu_hi=nu_hi1)
+        mult = Multipliers(lam=lam1, nu=y1, nu_lo=nu_lo1, nu_hi=nu_hi1)
         frozen = st.frozen & (outer < o.ipm_time_hold) & (v > o.time_release_violation)
         # Releasing the final time changes the problem: the filter starts afresh.
         f_theta = jnp.where(frozen != st.frozen, jnp.inf, f_theta)
@@ -338,6 +391,8 @@ class InteriorPoint(eqx.Module):
         new = IPState(
             z=z1,
             mult=mult,
+            slack=s1,
+            nu_s=nu_s1,
             mu=rho,
             barrier=beta,
             delta=delta1,

@@ -120,7 +120,9 @@ def multiplier_step(slo, shi, d, nu_lo, nu_hi, beta, flo, fhi):
     dnu_hi = jnp.where(fhi, beta / shi - nu_hi + (nu_hi / shi) * d, 0.0)
 
     def cap(nu, dnu):
-        return jnp.min(jnp.where(dnu < 0, -_TAU * nu / jnp.where(dnu < 0, dnu, -1.0), jnp.inf))
+        return jnp.min(
+            jnp.where(dnu < 0, -_TAU * nu / jnp.where(dnu < 0, dnu, -1.0), jnp.inf), initial=jnp.inf
+        )
 
     return dnu_lo, dnu_hi, jnp.minimum(1.0, jnp.minimum(cap(nu_lo, dnu_lo), cap(nu_hi, dnu_hi)))
 

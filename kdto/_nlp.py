@@ -207,13 +207,16 @@ class CollocationNLP(eqx.Module):
         path_linear: bool = False,
         gauss_newton: bool = False,
         constraints_only: bool = False,
+        path_sigma=None,
     ) -> NewtonSystem:
         """The stage-structured Hessian of the merit at `z` (with `path_linear` and `mu = 0`: of
         the Lagrangian, the path constraints entering as `nu . g`).  With `gauss_newton` the
         constraint curvature is weighted by the multipliers alone and the penalty enters only as
         $\\mu J^T J$: the condensed primal-dual KKT matrix $\\nabla^2 L + \\mu J^T J$ of
         `kdto._interior_point`; with `constraints_only` as well, only $\\mu J^T J$ (for
-        least-squares multiplier estimates)."""
+        least-squares multiplier estimates).  `path_sigma` (M * ng,) adds
+        $G_j^T \\mathrm{diag}(\\sigma_j) G_j$ per point, $G_j$ the path-constraint Jacobian: the
+        interior point's eliminated slacks (`kdto._interior_point`)."""
         n, m, M = self.n, self.m, self.M
         s = n + m
         zc = _clip(z, self.lower, self.upper)
@@ -248,6 +251,11 @@ class CollocationNLP(eqx.Module):
             Hp = jnp.zeros((M, s + 1, s + 1), z.dtype)
         else:
             Hp = jax.vmap(jax.hessian(psi))(V, tau, w, mask, fixed, wbar, nu_path)
+        if ng and path_sigma is not None:
+            Jp = jax.vmap(
+                jax.jacfwd(lambda v, tj, mj, fj: self.point_path(v[:s], v[s], tj, mj, fj))
+            )(V, tau, mask, fixed)  # (M, ng, s+1)
+            Hp = Hp + jnp.einsum("mai,ma,maj->mij", Jp, path_sigma.reshape(M, ng), Jp)
         JG = jax.vmap(jax.jacfwd(lambda v, tj, mj, fj: self.point_G(v[:s], v[s], tj, mj, fj)))(
             V, tau, mask, fixed
         )  # (M, n, s+1)

@@ -56,9 +56,9 @@ class SolverOptions(eqx.Module):
       barrier whose weight starts at `barrier_init` and falls superlinearly to `barrier_min`.
     - `"ipm"`: instead of the augmented-Lagrangian loop, a primal-dual interior point (one
       Newton step on the barrier KKT conditions per iteration, multipliers updated every step;
-      see `kdto._interior_point`), for problems without path inequalities: `max_iterations`
-      Newton steps at most, dual regularization `1 / ipm_dual_penalty`, and `ipm_stall`
-      iterations without a 10 % fall of the violation declare the problem infeasible.
+      see `kdto._interior_point`; path inequalities get slacks): `max_iterations` Newton steps
+      at most, dual regularization `1 / ipm_dual_penalty`, and `ipm_stall` iterations without
+      a 10 % fall of a violation above 1e-3 declare the problem infeasible.
     - `time_continuation`: for a free final time, hold T at its guess for up to this many outer
       iterations, until the scaled violation is below `time_release_violation` (0 disables).
     - `dtype`: `"float64"` (reference) or `"float32"`.

@@ -21,6 +21,13 @@ Only the target's trajectory is optimized.  State $s = (p, \psi, v, \dot\psi)$ i
   the forces are otherwise free and a coarse grid optimum chatters and exploits the quadrature.
   It adds well under 0.1 % to the `paper-4.1` cost (measured; `benchmarks/RESULTS.md`).
 
+Workspace.  Table 3's box approximates the workspace (the paper's words); this robot's S-R-S
+arms reach a wrist-centre distance $|W_k - S_k| \le L_1 + L_2$ from the shoulder
+(`kdto.robot.arm_reach`), and part of the box lies beyond it.  So the exact reach is a path
+inequality, $|W_k(p, R) - S_k| \le \eta\,(L_1 + L_2)$ for both arms at every collocation
+point, $\eta$ = `reach_fraction` (default 0.9, which keeps the elbow at least 52 deg from
+straight); `DetumbleConfig(reach_limit=False)` drops it (the box alone, as in the paper).
+
 The Euler map is singular at $\beta = \pm\pi/2$ ($\det N = -\cos\beta$), so $|\beta|$ is bounded
 by $\pi/2 - $ `beta_margin` (default 0.35 rad, i.e. $|\beta| \le 1.22$); every plan reports
 its smallest $\cos\beta$.  `attitude="quaternion"` uses the singularity-free state
@@ -87,6 +94,7 @@ class DetumbleParams(eqx.Module):
       $|\\beta| \\le \\pi/2 - $ margin.
     - `f_max`, `tau_max` (3,): per-component, per-arm limits (eq. 28).
     - `T_min`, `T_max`: final-time bounds (s).
+    - `reach_fraction`: $\\eta$ of the workspace constraint (module docstring).
     """
 
     robot: RobotModel
@@ -108,6 +116,7 @@ class DetumbleParams(eqx.Module):
     tau_max: Float[Array, "3"]
     T_min: Float[Array, ""]
     T_max: Float[Array, ""]
+    reach_fraction: Float[Array, ""]
 
 
 def make_params(
@@ -131,18 +140,20 @@ def make_params(
     tau_max=(10.0, 10.0, 10.0),
     T_min=0.5,
     T_max=60.0,
+    reach_fraction=0.9,
 ) -> DetumbleParams:
     """Parameters with Table 3's bounds and the paper's Section 4.1 weights as defaults.
 
     Checked here (a `ValueError` names the field): shapes, finite values, positive masses and
-    limits, `pos_lo <= pos_hi`, `0 < T_min <= T_max`, and `s_ini` / `s_fin` inside the boxes.
+    limits, `pos_lo <= pos_hi`, `0 < T_min <= T_max`, `0 < reach_fraction <= 1`, and `s_ini` /
+    `s_fin` inside the boxes and within the arms' reach.
     """
     dtype = robot.base_mass.dtype
     a = lambda v: jnp.asarray(v, dtype)
     vals = dict(
         s_ini=s_ini, s_fin=s_fin, w1=w1, w2=w2, w3=w3, wf=wf, wt=wt, w_force=w_force, rho=rho,
         pos_lo=pos_lo, pos_hi=pos_hi, angle_max=angle_max, beta_margin=beta_margin,
-        f_max=f_max, tau_max=tau_max, T_min=T_min, T_max=T_max,
+        f_max=f_max, tau_max=tau_max, T_min=T_min, T_max=T_max, reach_fraction=reach_fraction,
     )  # fmt: skip
     shapes = dict(
         s_ini=(12,), s_fin=(12,), pos_lo=(3,), pos_hi=(3,), angle_max=(3,), f_max=(3,), tau_max=(3,)
@@ -167,6 +178,10 @@ def make_params(
         raise ValueError("detumble parameter 'beta_margin' must be in [0, pi/2)")
     if np.any(np.asarray(pos_lo) > np.asarray(pos_hi)):
         raise ValueError(f"detumble bounds: pos_lo > pos_hi ({pos_lo} > {pos_hi})")
+    if not 0 < reach_fraction <= 1:
+        raise ValueError(
+            f"detumble parameter 'reach_fraction' must be in (0, 1]; got {reach_fraction}"
+        )
     if not 0 < T_min <= T_max:
         raise ValueError(f"detumble bounds: need 0 < T_min <= T_max; got ({T_min}, {T_max})")
     for name in ("s_ini", "s_fin"):
@@ -181,6 +196,14 @@ def make_params(
         if np.any(np.abs(s[3:6]) > bmax):
             raise ValueError(
                 f"detumble '{name}' Euler angles {s[3:6].tolist()} exceed the bounds {bmax.tolist()}"
+            )
+        ratio = np.asarray(
+            rb.reach_ratios(robot, jnp.asarray(s[:3]), rot.euler_zyx_to_matrix(jnp.asarray(s[3:6])))
+        )
+        if np.any(ratio > reach_fraction):
+            raise ValueError(
+                f"detumble '{name}' pose is beyond the arms' reach: |W - S| / (L1 + L2) = "
+                f"{np.round(ratio, 4).tolist()} > reach_fraction = {reach_fraction}"
             )
     for what, m in (("target", robot.target.mass), ("base", robot.base_mass)):
         if not float(m) > 0:
@@ -199,12 +222,14 @@ class DetumbleConfig(eqx.Module):
     - `joints`: collocate the joint angles (needed for $w_3 \\ne 0$; see the module docstring).
     - `closure_gain`: $K_c$ (1/s) of the closure feedback; `pinv_damping`: damping of $J_m^+$
       (0: the Moore-Penrose pseudoinverse of eq. 18).
+    - `reach_limit`: impose the arms' reach as a path inequality (module docstring).
     """
 
     attitude: str = eqx.field(static=True, default="euler")
     joints: bool = eqx.field(static=True, default=False)
     closure_gain: float = eqx.field(static=True, default=5.0)
     pinv_damping: float = eqx.field(static=True, default=1e-4)
+    reach_limit: bool = eqx.field(static=True, default=True)
 
     def __check_init__(self):
         if self.attitude not in ("euler", "quaternion"):
@@ -342,6 +367,10 @@ def _detumble_ocp(config: DetumbleConfig) -> OCP:
         hi = jnp.concatenate([p.f_max, p.tau_max, p.f_max, p.tau_max])
         return -hi, hi
 
+    def reach(t, x, u, p: DetumbleParams):
+        pos, R, _, _, _ = split_state(config, x)
+        return rb.reach_ratios(p.robot, pos, R) ** 2 - p.reach_fraction**2
+
     return OCP(
         dynamics=dynamics,
         running_cost=running_cost,
@@ -351,6 +380,7 @@ def _detumble_ocp(config: DetumbleConfig) -> OCP:
         xT_fixed=(True,) * nt + (False,) * nq,
         state_bounds=state_bounds,
         control_bounds=control_bounds,
+        path_constraints=reach if config.reach_limit else None,
         time_bounds=lambda p: (p.T_min, p.T_max),
         num_states=nt + nq,
         num_controls=12,

@@ -41,6 +41,9 @@ __all__ = [
     "DiffIK",
     "differential_ik",
     "closure_correction",
+    "ArmReach",
+    "arm_reach",
+    "reach_ratios",
 ]
 
 
@@ -426,3 +429,43 @@ def closure_correction(
         return q + joint_rates(model, q, e, damping)
 
     return jax.lax.fori_loop(0, iterations, body, q)
+
+
+class ArmReach(eqx.Module):
+    r"""The position workspace of each S-R-S arm (see `arm_reach`): `shoulder` (2, 3) centres in
+    $\Sigma_0$, `wrist` (2, 3) wrist centres in the target frame (where the closed chain puts
+    them), `reach` (2,) $L_1 + L_2$ (m)."""
+
+    shoulder: Float[Array, "2 3"]
+    wrist: Float[Array, "2 3"]
+    reach: Float[Array, "2"]
+
+
+def arm_reach(model: RobotModel) -> ArmReach:
+    r"""The reachable set of an S-R-S arm (paper Sec. 2.1: adjacent axes perpendicular, no
+    offsets).  Joints 1-3 meet at the shoulder centre $S$ (anchor of joint 2), joints 5-7 at the
+    wrist centre $W$ (anchor of joint 6), joint 4 is the elbow $E$.  $S$ is fixed to the base,
+    $W$ fixed to the tool tip, and $|W - S|$ depends on the elbow angle alone, so (no joint
+    limits) a tool pose is reachable iff $|L_1 - L_2| \le |W - S| \le L_1 + L_2$,
+    $L_1 = |E - S|$, $L_2 = |W - E|$; the spherical wrist then sets any orientation.  With the
+    tool tip welded to the grasp frame, $W = p_t + R\,{}^t w_k$: a function of the target pose.
+    Everything is read from the forward kinematics at `q_initial` (the lengths and offsets are
+    rigid, so any configuration gives the same)."""
+    shoulder, wrist, reach = [], [], []
+    for k, kin in enumerate(_kinematics(model, model.q_initial)):
+        S, E, W = kin.joint_pos[1], kin.joint_pos[3], kin.joint_pos[5]
+        w_tool = kin.ee_rot.T @ (W - kin.ee_pos)
+        shoulder.append(S)
+        wrist.append(model.target.grasp_points[k] + model.grasp_rot[k] @ w_tool)
+        reach.append(jnp.linalg.norm(E - S) + jnp.linalg.norm(W - E))
+    return ArmReach(jnp.stack(shoulder), jnp.stack(wrist), jnp.stack(reach))
+
+
+def reach_ratios(
+    model: RobotModel, pos: Float[Array, "3"], R: Float[Array, "3 3"]
+) -> Float[Array, "2"]:
+    """$|W_k - S_k| / (L_1 + L_2)$ for both arms at target pose (pos, R): above 1 the closed
+    chain cannot be closed (see `arm_reach`)."""
+    a = arm_reach(model)
+    W = pos + a.wrist @ R.T
+    return jnp.linalg.norm(W - a.shoulder, axis=-1) / a.reach

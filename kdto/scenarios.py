@@ -29,6 +29,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import detumble as dt
+from . import robot as rb
+from . import rotations as rot
 from .robot import RobotModel
 
 __all__ = ["Scenario", "get", "names", "stack_params", "random_params", "near_41_params"]
@@ -69,13 +71,19 @@ def stack_params(ps: list[dt.DetumbleParams]) -> dt.DetumbleParams:
 def random_params(model: RobotModel, n: int, seed: int = 0, **kw) -> dt.DetumbleParams:
     """`n` random tumbling states: position within 0.15 m of (0, 0, 0.4), small Euler angles,
     linear velocity up to 0.15 m/s per axis, Euler rates up to 0.05 rad/s; the paper's 4.1
-    weights and s_fin.  Batched along the leading axis."""
+    weights and s_fin.  A pose is drawn again while an arm would be stretched beyond 0.85 of
+    its reach (`kdto.robot.reach_ratios`), so every start lies inside the workspace constraint
+    with room to stop.  Batched along the leading axis."""
     rng = np.random.default_rng(seed)
     ps = []
     for _ in range(n):
         s = np.zeros(12)
-        s[:3] = np.array([0.0, 0.0, 0.4]) + rng.uniform(-0.15, 0.15, 3)
-        s[3:6] = rng.uniform(-0.2, 0.2, 3)
+        while True:
+            s[:3] = np.array([0.0, 0.0, 0.4]) + rng.uniform(-0.15, 0.15, 3)
+            s[3:6] = rng.uniform(-0.2, 0.2, 3)
+            R = rot.euler_zyx_to_matrix(jnp.asarray(s[3:6]))
+            if float(jnp.max(rb.reach_ratios(model, jnp.asarray(s[:3]), R))) <= 0.85:
+                break
         s[6:9] = rng.uniform(-0.15, 0.15, 3)
         s[9:12] = rng.uniform(-0.05, 0.05, 3)
         ps.append(dt.make_params(model, s, S_FIN, **kw))

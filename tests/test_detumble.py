@@ -52,7 +52,9 @@ def test_dynamics_and_integrands_match_eq_20_22_by_hand(model):
     rng = np.random.default_rng(3)
     s = np.concatenate([[0.05, -0.1, 0.35], rng.uniform(-0.5, 0.5, 3), rng.normal(0, 0.1, 6)])
     u = rng.normal(0, 5.0, 12)
-    p = dt.make_params(model, s, S_FIN, wf=0.3, wt=0.7, w2=1.5, w_force=0.2, rho=0.01)
+    p = dt.make_params(
+        model, s, S_FIN, wf=0.3, wt=0.7, w2=1.5, w_force=0.2, rho=0.01, reach_fraction=1.0
+    )
     ocp = dt.detumble_ocp(dt.DetumbleConfig())
     xdot = np.asarray(ocp.dynamics(0.0, jnp.asarray(s), jnp.asarray(u), p))
 
@@ -135,6 +137,22 @@ def test_state_boxes_follow_table_3_and_keep_beta_off_the_singularity(p41):
     np.testing.assert_allclose(ulo, -uhi)
 
 
+def test_workspace_rows_are_the_arms_reach_ratios(p41):
+    """The path inequality of the workspace is |W_k - S_k|^2 / (L1 + L2)^2 - eta^2 per arm, in
+    both attitude forms, and `reach_limit=False` leaves the paper's box alone."""
+    s = np.array(S_INI)
+    s[:6] = (0.1, -0.05, 0.45, 0.2, -0.3, 0.1)
+    R = kdto.rotations.euler_zyx_to_matrix(jnp.asarray(s[3:6]))
+    ratio = np.asarray(kdto.robot.reach_ratios(p41.robot, jnp.asarray(s[:3]), R))
+    u = jnp.zeros(12)
+    g = dt.detumble_ocp(dt.DetumbleConfig()).path_constraints(0.0, jnp.asarray(s), u, p41)
+    np.testing.assert_allclose(np.asarray(g), ratio**2 - 0.9**2, rtol=1e-12)
+    sq = kdto.target.euler_to_quat_state(jnp.asarray(s))
+    gq = dt.detumble_ocp(dt.DetumbleConfig(attitude="quaternion")).path_constraints(0.0, sq, u, p41)
+    np.testing.assert_allclose(np.asarray(gq), np.asarray(g), rtol=1e-10)
+    assert dt.detumble_ocp(dt.DetumbleConfig(reach_limit=False)).path_constraints is None
+
+
 def test_quaternion_dynamics_agree_with_euler(model):
     """The singularity-free state (p, q, v, omega) and the Euler state describe the same motion:
     mapping the Euler derivative to the quaternion state equals the quaternion derivative."""
@@ -188,6 +206,8 @@ def test_joint_states_follow_eq_18(model):
         (dict(f_max=(30, 0, 30)), "f_max"),
         (dict(s_fin=(0.0,) * 11), "s_fin"),
         (dict(q_ini=np.zeros(13)), "q_ini"),
+        (dict(s_ini=(0.3, 0.3, 0.45) + (0,) * 9), "s_ini.*reach"),
+        (dict(reach_fraction=0.0), "reach_fraction"),
     ],
 )
 def test_bad_parameters_raise_naming_the_field(model, kwargs, field):

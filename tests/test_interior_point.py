@@ -2,7 +2,7 @@
 closed-form optima, agreement with the augmented-Lagrangian solver on a problem with every term
 (its optimum and its multipliers), batch isolation of an infeasible member, gradients through
 the optimum against the analytic derivative, the factor reuse of the second-order correction,
-and the refusal of path inequalities."""
+and path inequalities (slacks) against the same limit as a state bound."""
 
 import functools
 
@@ -10,7 +10,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from problems import BLOCK, BLOCK_P, BLOCK_PATH, LQ, LQ_COST, MIN_TIME, MIN_TIME_T, block_u
+from problems import (
+    BLOCK,
+    BLOCK_P,
+    BLOCK_PATH,
+    BLOCK_PATH_COST,
+    LQ,
+    LQ_COST,
+    MIN_TIME,
+    MIN_TIME_T,
+    block_u,
+    double_integrator,
+    effort,
+)
 from test_newton import rich_boundary, rich_dynamics, rich_running, rich_terminal
 
 import kdto
@@ -30,7 +42,7 @@ def _solved(name, options=IPM, num_segments=N_SEG):
     return kdto.solve(ocp, num_segments=num_segments, options=options)
 
 
-# Every term of the generic layer except path inequalities: nonlinear time-varying dynamics, a
+# Every term of the generic layer except path inequalities (tested on their own below): nonlinear time-varying dynamics, a
 # running and a terminal cost, a boundary equality, state and control boxes, a free final time.
 RICH = OCP(
     dynamics=rich_dynamics,
@@ -168,9 +180,65 @@ def test_factor_reuse_solves_the_same_system():
     np.testing.assert_allclose(np.asarray(resolve(g1)), np.asarray(d1), rtol=1e-12, atol=1e-14)
 
 
-def test_path_inequalities_are_refused_with_a_clear_error():
-    with pytest.raises(ValueError, match="path inequality"):
-        kdto.solve(BLOCK_PATH, num_segments=10, options=IPM)
+def test_path_inequality_gives_the_optimum_of_the_same_limit_as_a_state_bound():
+    """v <= 1.2 as a path inequality (slacks) and as a state bound are the same discrete problem:
+    same optimum and trajectory, the closed-form cost 15.36 (the kinks t = 1/4, 3/4 are mesh
+    nodes), and path multipliers equal to the augmented Lagrangian's."""
+    box = OCP(
+        dynamics=double_integrator,
+        running_cost=effort,
+        x0=[0.0, 0.0],
+        xT=[1.0, 0.0],
+        state_bounds=([-np.inf, -np.inf], [np.inf, 1.2]),
+        time_bounds=(1.0, 1.0),
+        num_controls=1,
+    )
+    path = kdto.solve(BLOCK_PATH, num_segments=N_SEG, options=IPM_TIGHT)
+    bound = kdto.solve(box, num_segments=N_SEG, options=IPM_TIGHT)
+    al = kdto.solve(BLOCK_PATH, num_segments=N_SEG, options=NEWTON_TIGHT)
+    for sol in (path, bound, al):
+        assert int(sol.status) == RESULTS.converged
+    np.testing.assert_allclose(float(path.cost), float(bound.cost), rtol=1e-8)
+    np.testing.assert_allclose(np.asarray(path.x), np.asarray(bound.x), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(path.u), np.asarray(bound.u), atol=1e-5)
+    assert BLOCK_PATH_COST - 2e-4 < float(path.cost) <= BLOCK_PATH_COST + 1e-6
+    assert float(path.max_path_violation) <= 1e-9
+    t = np.asarray(path.t)
+    nu, nu_al = np.asarray(path.multipliers.path[:, 0]), np.asarray(al.multipliers.path[:, 0])
+    on_arc = (t > 0.3) & (t < 0.7)
+    np.testing.assert_allclose(nu[on_arc], nu_al[on_arc], rtol=1e-3)
+    off_arc = (t < 0.2) | (t > 0.8)
+    assert np.all(np.abs(nu[off_arc]) < 1e-6)
+
+
+def _limited_block(vmax):
+    return kdto.solve(
+        OCP(
+            dynamics=double_integrator,
+            running_cost=effort,
+            path_constraints=lambda t, x, u, p: x[1] - p["vmax"],
+            x0=[0.0, 0.0],
+            xT=[1.0, 0.0],
+            time_bounds=(1.0, 1.0),
+            num_controls=1,
+        ),
+        {"vmax": vmax},
+        num_segments=N_SEG,
+        options=IPM_TIGHT,
+    )
+
+
+def test_gradient_through_an_active_path_inequality_matches_finite_differences():
+    """J*(v_max) for the block move under v <= v_max: implicit differentiation with the active
+    path rows (positive multiplier, zero slack) against central differences of re-solves, and
+    against the continuous-time optimum J = 16 v^3 / (9 (v - 1)) (dJ/dv = -30.34 at v = 1.3,
+    whose kinks t = 0.346, 0.654 lie between mesh points)."""
+    v = 1.3
+    g = jax.grad(lambda vm: _limited_block(vm).cost)(jnp.asarray(v))
+    h = 1e-4
+    fd = (float(_limited_block(v + h).cost) - float(_limited_block(v - h).cost)) / (2 * h)
+    np.testing.assert_allclose(float(g), fd, rtol=1e-4)
+    np.testing.assert_allclose(float(g), 16 / 9 * v**2 * (2 * v - 3) / (v - 1) ** 2, rtol=1e-2)
 
 
 def test_unknown_inner_method_is_refused():

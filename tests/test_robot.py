@@ -26,6 +26,7 @@ _diff_ik = jax.jit(rb.differential_ik)
 _closure_correction = jax.jit(rb.closure_correction, static_argnames=("iterations",))
 _manip_jac = jax.jit(rb.manipulator_jacobian)
 _joint_rates = jax.jit(rb.joint_rates)
+_reach_ratios = jax.jit(rb.reach_ratios)
 _fk = jax.jit(lambda arm, q: (rb.arm_kinematics(arm, q).ee_pos, rb.arm_kinematics(arm, q).ee_rot))
 
 
@@ -364,3 +365,62 @@ def test_bad_joint_vector_shape_raises(model):
         rb.end_effector_poses(model, jnp.zeros(13))
     with pytest.raises(ValueError, match="shape"):
         rb.manipulator_jacobian(model.arms[0], jnp.zeros(6))
+
+
+# ---------------------------------------------------------------- workspace (arm reach)
+
+
+def test_arm_reach_agrees_with_mujoco_anchors(model, mj_model):
+    """At random configurations MuJoCo's joint anchors put the shoulder centre where
+    `arm_reach` says (fixed to the base), the wrist centre at a fixed offset in the tool-tip
+    frame, and |W - S| <= L1 + L2, with equality for a straight elbow."""
+    a = rb.arm_reach(model)
+    rng = np.random.default_rng(11)
+    qs = random_q(rng, 6)
+    qs[0, 3] = qs[0, 10] = 0.0  # straight elbows
+    for q in qs:
+        d = _mujoco_state(mj_model, q)
+        for k, arm in enumerate(("left", "right")):
+            jid = lambda i: mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_JOINT, f"{arm}_j{i}")
+            S, W = d.xanchor[jid(2)], d.xanchor[jid(6)]
+            np.testing.assert_allclose(d.xanchor[jid(3)], S, atol=1e-12)
+            np.testing.assert_allclose(d.xanchor[jid(7)], W, atol=1e-12)
+            np.testing.assert_allclose(S, a.shoulder[k], atol=1e-12)
+            sid = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_SITE, f"{arm}_ee")
+            R_ee, p_ee = d.site_xmat[sid].reshape(3, 3), d.site_xpos[sid]
+            # The wrist in the tool frame, mapped through the weld into the target frame.
+            w_target = model.target.grasp_points[k] + model.grasp_rot[k] @ (R_ee.T @ (W - p_ee))
+            np.testing.assert_allclose(w_target, a.wrist[k], atol=1e-12)
+            dist = np.linalg.norm(W - S)
+            assert dist <= float(a.reach[k]) + 1e-12
+            if q[3 + 7 * k] == 0.0:
+                np.testing.assert_allclose(dist, float(a.reach[k]), rtol=1e-12)
+
+
+def _ik_along(model, pos_fin, steps=40):
+    """Closure residual left by damped Newton IK that follows the target from its initial pose
+    (0, 0, 0.4) to `pos_fin` (zero attitude), a continuation that avoids a far jump."""
+    q = model.q_initial
+    for lam in np.linspace(0.0, 1.0, steps + 1)[1:]:
+        s = jnp.asarray(
+            np.concatenate([lam * pos_fin + (1 - lam) * np.array([0, 0, 0.4]), np.zeros(9)])
+        )
+        q = _closure_correction(model, q, s, iterations=30, damping=1e-3)
+    return float(np.max(np.abs(np.asarray(_closure(model, q, s)))))
+
+
+@pytest.mark.parametrize("ratio", [0.95, 1.05])
+def test_reach_ratio_decides_whether_the_chain_closes(model, ratio):
+    """An independent inverse-kinematics solve closes the chain for a target pose whose reach
+    ratio is 0.95 and cannot for 1.05 (the wrist centre would be out of the arm's reach)."""
+    direction = np.array([0.6, 0.3, 0.35]) / np.linalg.norm([0.6, 0.3, 0.35])
+    r = lambda d: float(np.max(_reach_ratios(model, jnp.asarray(d * direction), jnp.eye(3))))
+    lo, hi = 0.0, 2.0
+    for _ in range(60):  # bisection for the distance with the wanted ratio
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if r(mid) < ratio else (lo, mid)
+    residual = _ik_along(model, lo * direction)
+    if ratio < 1:
+        assert residual < 1e-8
+    else:
+        assert residual > 1e-3
