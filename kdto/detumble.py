@@ -31,7 +31,8 @@ straight); `DetumbleConfig(reach_limit=False)` drops it (the box alone, as in th
 The Euler map is singular at $\beta = \pm\pi/2$ ($\det N = -\cos\beta$), so $|\beta|$ is bounded
 by $\pi/2 - $ `beta_margin` (default 0.35 rad, i.e. $|\beta| \le 1.22$); every plan reports
 its smallest $\cos\beta$.  `attitude="quaternion"` uses the singularity-free state
-$(p, q, v, \omega)$ instead (13 states; the angle boxes are dropped).
+$(p, q, v, \omega)$ instead (13 states; the angle boxes are dropped, the quaternion's
+components get a loose box of +-1.5).
 
 Manipulability ($w_3 \ne 0$).  $M_{J_g} = -\sqrt{\det(J_g J_g^T)}$ (eq. 30) needs the joint
 angles that the closed chain implies.  They are not chosen by the optimizer: with
@@ -355,7 +356,9 @@ def _detumble_ocp(config: DetumbleConfig) -> OCP:
             lo = jnp.concatenate([p.pos_lo, -amax, -inf, -inf])
             hi = jnp.concatenate([p.pos_hi, amax, inf, inf])
         else:
-            one = jnp.ones(4, p.pos_lo.dtype)
+            # A loose box: the dynamics conserve |q| = 1, and a +-1 box held w ~ 1 against its
+            # bound (the interior point then converged only linearly).
+            one = jnp.full(4, 1.5, p.pos_lo.dtype)
             lo = jnp.concatenate([p.pos_lo, -one, -inf, -inf])
             hi = jnp.concatenate([p.pos_hi, one, inf, inf])
         if config.joints:
