@@ -87,7 +87,9 @@ class DetumbleParams(eqx.Module):
 
     - `robot`: the `RobotModel` (base, arms, target mass properties and grasp points).
     - `s_ini`, `s_fin` (12,): boundary states (p, psi, v, psidot) of eq. 26, m / rad / s.
-    - `q_ini` (14,): the arms' joint angles at t = 0 (rad).
+    - `q_ini` (14,): the arms' joint angles at t = 0 (rad); by default (`make_params`) the
+      configuration that closes the chain on `s_ini`'s pose (`kdto.robot.closing_configuration`;
+      the MJCF keyframe for the paper's initial pose).
     - `w1, w2, w3`: weights of time, base disturbance and manipulability (eq. 31); `wf, wt`:
       force and torque weights inside $W$; `w_force`: the min-force term of ref. [21];
       `rho`: the regularization (see the module docstring).
@@ -198,9 +200,7 @@ def make_params(
             raise ValueError(
                 f"detumble '{name}' Euler angles {s[3:6].tolist()} exceed the bounds {bmax.tolist()}"
             )
-        ratio = np.asarray(
-            rb.reach_ratios(robot, jnp.asarray(s[:3]), rot.euler_zyx_to_matrix(jnp.asarray(s[3:6])))
-        )
+        ratio = np.asarray(reach_ratios(robot, jnp.asarray(s, dtype)))
         if np.any(ratio > reach_fraction):
             raise ValueError(
                 f"detumble '{name}' pose is beyond the arms' reach: |W - S| / (L1 + L2) = "
@@ -210,10 +210,30 @@ def make_params(
         if not float(m) > 0:
             raise ValueError(f"{what} mass must be positive; got {float(m)}")
     if q_ini is None:
+        s0 = jnp.asarray(vals["s_ini"], dtype)
+        close = lambda q: float(jnp.max(jnp.abs(_closure_residual(robot, q, s0))))
+        # The keyframe itself where it closes the chain (the paper's initial pose), exactly.
         q_ini = robot.q_initial
+        residual = close(q_ini)
+        if residual > 1e-12:
+            q_ini = _closing_configuration(robot, s0)
+            residual = close(q_ini)
+        if not residual <= 1e-9:
+            raise ValueError(
+                f"detumble 's_ini': the arms cannot be closed on its pose (closure residual "
+                f"{residual:.2e} after inverse kinematics from the keyframe); pass q_ini"
+            )
     if np.shape(q_ini) != (robot.num_joints,):
         raise ValueError(f"q_ini must have shape ({robot.num_joints},)")
     return DetumbleParams(robot=robot, q_ini=a(q_ini), **{k: a(v) for k, v in vals.items()})
+
+
+# Build-time checks run these once per parameter set: jitted (an eager scan compiles per call).
+_closing_configuration = jax.jit(rb.closing_configuration)
+_closure_residual = jax.jit(rb.closure_residual)
+reach_ratios = jax.jit(
+    lambda robot, s: rb.reach_ratios(robot, s[:3], rot.euler_zyx_to_matrix(s[3:6]))
+)
 
 
 class DetumbleConfig(eqx.Module):

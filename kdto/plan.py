@@ -14,8 +14,11 @@ checks it in continuous time:
 
 A plan that fails a check is re-solved on a mesh with twice the segments, warm-started from the
 last solution, up to `max_refinements` times (the recovery that removed the spurious optimum
-seen with IPOPT on `paper-fig10` at 50 segments).  `plan_batch` solves a batch in one `vmap`
-and recovers failing members one by one.
+seen with IPOPT on `paper-fig10` at 50 segments).  A solve that stops at the iteration limit
+close to feasibility (defects below 1e-3) is first restarted once from its own iterate on the
+same mesh (a fresh barrier sequence; on the fastest `paper-fig10` case this converged, to a
+shorter T*, where the first run wandered).  `plan_batch` solves a batch in one `vmap` and
+recovers failing members one by one.
 """
 
 from __future__ import annotations
@@ -34,7 +37,16 @@ from . import detumble as dt
 from ._solution import RESULTS, Solution, SolverOptions
 from ._solve import solve, solve_batch
 
-__all__ = ["Checks", "Plan", "plan", "plan_batch", "plan_json", "DEFAULT_OPTIONS", "replay"]
+__all__ = [
+    "Checks",
+    "Plan",
+    "plan",
+    "plan_batch",
+    "plan_json",
+    "make_checks",
+    "DEFAULT_OPTIONS",
+    "replay",
+]
 
 # The primal-dual interior point: it converges on detumbling problems where the augmented
 # Lagrangian stalls (benchmarks/RESULTS.md, "Solver").
@@ -126,6 +138,14 @@ def make_checks(p, sol, A, gap_tol=0.01, resim_tol=1e-3, closure_tol=1e-6) -> Ch
     )
 
 
+def _restartable(sol) -> bool:
+    return int(sol.status) == RESULTS.max_iterations and float(sol.max_defect) < 1e-3
+
+
+def _entry(n, status, sol, elapsed) -> dict:
+    return {"segments": n, "status": status, "T_s": float(sol.T), "solve_time_s": elapsed}
+
+
 def _solve_one(ocp, p, n, method, options, guess):
     t0 = time.perf_counter()
     sol = solve(ocp, p, num_segments=n, method=method, guess=guess, options=options)
@@ -169,6 +189,12 @@ def plan(
             elapsed = elapsed2
             sol = sol2
         t_total += elapsed
+        if refine and _restartable(sol):
+            # Stopped at the iteration limit close to feasibility: one restart from its own
+            # iterate (a fresh barrier sequence) before refining the mesh.
+            history.append(_entry(n, "max_iterations (restarted)", sol, elapsed))
+            sol, elapsed = _solve_one(ocp, params, n, method, options, sol)
+            t_total += elapsed
         A = an.analyze_jit(config, ocp, params, sol, per_segment)
         checks = make_checks(params, sol, A)
         history.append(

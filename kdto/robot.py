@@ -41,6 +41,8 @@ __all__ = [
     "DiffIK",
     "differential_ik",
     "closure_correction",
+    "keyframe_target_pose",
+    "closing_configuration",
     "ArmReach",
     "arm_reach",
     "reach_ratios",
@@ -429,6 +431,39 @@ def closure_correction(
         return q + joint_rates(model, q, e, damping)
 
     return jax.lax.fori_loop(0, iterations, body, q)
+
+
+def keyframe_target_pose(model: RobotModel) -> Float[Array, "6"]:
+    r"""The target pose (position, z-y-x Euler angles) on which `q_initial` closes the chain:
+    read through the left weld, $R_t = R_{e,l} R_{grasp,l}^T$, $p_t = p_{e,l} - R_t\,{}^t r_{el}$."""
+    pos, R = end_effector_poses(model, model.q_initial)
+    Rt = R[0] @ model.grasp_rot[0].T
+    return jnp.concatenate(
+        [pos[0] - Rt @ model.target.grasp_points[0], rot.matrix_to_euler_zyx(Rt)]
+    )
+
+
+def closing_configuration(
+    model: RobotModel,
+    s: Float[Array, "12"],
+    steps: int = 20,
+    iterations: int = 10,
+    damping: float = 1e-4,
+) -> Float[Array, "14"]:
+    """Joint angles that close the chain (eq. 14) on the pose of target state `s`: continuation
+    from `q_initial` on the keyframe pose (`keyframe_target_pose`) along the straight line to
+    the pose of `s`, with `closure_correction` at every one of `steps` stations.  On the
+    keyframe pose itself it returns `q_initial` unchanged (zero error, zero correction).  Check
+    `closure_residual` of the result: a pose beyond the arms' reach cannot be closed."""
+    s = jnp.asarray(s)
+    start = keyframe_target_pose(model)
+
+    def station(k, q):
+        lam = (k + 1) / steps
+        pose = start + lam * (s[:6] - start)
+        return closure_correction(model, q, jnp.concatenate([pose, s[6:]]), iterations, damping)
+
+    return jax.lax.fori_loop(0, steps, station, model.q_initial)
 
 
 class ArmReach(eqx.Module):

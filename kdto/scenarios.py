@@ -29,8 +29,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import detumble as dt
-from . import robot as rb
-from . import rotations as rot
 from .robot import RobotModel
 
 __all__ = ["Scenario", "get", "names", "stack_params", "random_params", "near_41_params"]
@@ -81,8 +79,7 @@ def random_params(model: RobotModel, n: int, seed: int = 0, **kw) -> dt.Detumble
         while True:
             s[:3] = np.array([0.0, 0.0, 0.4]) + rng.uniform(-0.15, 0.15, 3)
             s[3:6] = rng.uniform(-0.2, 0.2, 3)
-            R = rot.euler_zyx_to_matrix(jnp.asarray(s[3:6]))
-            if float(jnp.max(rb.reach_ratios(model, jnp.asarray(s[:3]), R))) <= 0.85:
+            if float(jnp.max(dt.reach_ratios(model, jnp.asarray(s)))) <= 0.85:
                 break
         s[6:9] = rng.uniform(-0.15, 0.15, 3)
         s[9:12] = rng.uniform(-0.05, 0.05, 3)

@@ -153,6 +153,19 @@ def test_workspace_rows_are_the_arms_reach_ratios(p41):
     assert dt.detumble_ocp(dt.DetumbleConfig(reach_limit=False)).path_constraints is None
 
 
+def test_default_joint_angles_close_the_chain_on_the_initial_pose(model):
+    """`make_params` without q_ini: the MJCF keyframe on the paper's initial pose, and an
+    inverse-kinematics configuration that closes the chain on any other (reachable) pose."""
+    assert np.array_equal(
+        np.asarray(dt.make_params(model, S_INI).q_ini), np.asarray(model.q_initial)
+    )
+    s = np.array(S_INI)
+    s[:6] = (0.06, -0.04, 0.42, 0.15, -0.1, 0.1)
+    p = dt.make_params(model, s)
+    res = kdto.robot.closure_residual(model, p.q_ini, jnp.asarray(s))
+    assert float(jnp.max(jnp.abs(res))) < 1e-10
+
+
 def test_quaternion_dynamics_agree_with_euler(model):
     """The singularity-free state (p, q, v, omega) and the Euler state describe the same motion:
     mapping the Euler derivative to the quaternion state equals the quaternion derivative."""

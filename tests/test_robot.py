@@ -424,3 +424,14 @@ def test_reach_ratio_decides_whether_the_chain_closes(model, ratio):
         assert residual < 1e-8
     else:
         assert residual > 1e-3
+
+
+def test_closing_configuration_closes_the_chain_on_a_moved_pose(model):
+    """Continuation IK from the keyframe: zero closure residual on a moved, turned target pose,
+    and the keyframe itself (unchanged) on the keyframe pose."""
+    key = np.asarray(rb.keyframe_target_pose(model))
+    np.testing.assert_allclose(key, [0, 0, 0.4, 0, 0, 0], atol=1e-12)
+    s = jnp.asarray(np.concatenate([[0.08, -0.05, 0.47], [0.15, -0.1, 0.2], np.zeros(6)]))
+    q = jax.jit(rb.closing_configuration)(model, s)
+    assert np.abs(np.asarray(_closure(model, model.q_initial, s))).max() > 1e-2
+    assert np.abs(np.asarray(_closure(model, q, s))).max() < 1e-10
