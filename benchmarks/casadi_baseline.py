@@ -21,6 +21,9 @@ a timing baseline and a reference optimum.
 - Boundary states $s(0) = s_{ini}$, $s(T) = s_{fin}$ are *eliminated* (the first and last
   point are CasADi parameters, as kdto overwrites them on unpacking), so re-solving for a new
   $s_{ini}$ reuses the same graph and IPOPT instance.  The weights are parameters too.
+- The arms' reach (kdto's default workspace constraint; numbers from `kdto.robot.arm_reach`
+  passed as `reach=(shoulder (2, 3), wrist (2, 3), reach (2,), fraction)`):
+  $|p + R\,w_k - S_k|^2 / L_k^2 \le \eta^2$ at every other point.  Without `reach`, the box alone.
 - Boxes on every other point: Table 3 positions, $|\alpha|, |\gamma| \le \pi$,
   $|\beta| \le \pi/2 - 0.35$, $|f| \le 30$, $|\tau| \le 10$ per component and arm,
   $T \in [0.5, 60]$.
@@ -192,21 +195,27 @@ def min_force_closed_form(
 
 
 # -- the CasADi model -----------------------------------------------------------------------------
+def _euler_matrix(ca, psi):
+    """R(psi) for z-y-x Euler angles (SX)."""
+    ca_, sa, cb, sb = ca.cos(psi[0]), ca.sin(psi[0]), ca.cos(psi[1]), ca.sin(psi[1])
+    cg, sg = ca.cos(psi[2]), ca.sin(psi[2])
+    return ca.vertcat(
+        ca.horzcat(ca_ * cb, ca_ * sb * sg - sa * cg, ca_ * sb * cg + sa * sg),
+        ca.horzcat(sa * cb, sa * sb * sg + ca_ * cg, sa * sb * cg - ca_ * sg),
+        ca.horzcat(-sb, cb * sg, cb * cg),
+    )
+
+
 def _model_functions(ca, mass, inertia, grasp_points):
     """CasADi Functions f(x, u) -> xdot and L(x, u, w) -> running cost (SX)."""
     x, u, w = ca.SX.sym("x", 12), ca.SX.sym("u", 12), ca.SX.sym("w", len(WEIGHT_NAMES))
     _, w2, wf, wt, w_force, rho = (w[i] for i in range(len(WEIGHT_NAMES)))
     p, psi, v, psid = x[0:3], x[3:6], x[6:9], x[9:12]
     f_l, tau_l, f_r, tau_r = u[0:3], u[3:6], u[6:9], u[9:12]
-    a, b, g = psi[0], psi[1], psi[2]
+    a, b = psi[0], psi[1]
     ad, bd = psid[0], psid[1]
     ca_, sa, cb, sb = ca.cos(a), ca.sin(a), ca.cos(b), ca.sin(b)
-    cg, sg = ca.cos(g), ca.sin(g)
-    R = ca.vertcat(
-        ca.horzcat(ca_ * cb, ca_ * sb * sg - sa * cg, ca_ * sb * cg + sa * sg),
-        ca.horzcat(sa * cb, sa * sb * sg + ca_ * cg, sa * sb * cg - ca_ * sg),
-        ca.horzcat(-sb, cb * sg, cb * cg),
-    )
+    R = _euler_matrix(ca, psi)
     N = ca.vertcat(ca.horzcat(0, -sa, ca_ * cb), ca.horzcat(0, ca_, sa * cb), ca.horzcat(1, 0, -sb))
     tb = sb / cb
     Ninv = ca.vertcat(
@@ -273,6 +282,7 @@ class CasadiDetumble:
         tol=1e-8,
         max_iter=3000,
         ipopt_options=None,
+        reach=None,
     ):
         ca = _casadi()
         t0 = time.perf_counter()
@@ -337,6 +347,18 @@ class CasadiDetumble:
             for k in range(Ns):
                 defects.append(X[:, k + 1] - X[:, k] - h[k] / 2 * (Fd[k] + Fd[k + 1]))
         g = ca.vertcat(*defects)
+        n_eq = g.numel()
+        if reach is not None:
+            S, wr, L, eta = (np.asarray(a, float) for a in reach)
+            rows = []
+            for j in range(1, M - 1):
+                psi = X[3:6, j]
+                for k in range(2):
+                    W_k = X[0:3, j] + _euler_matrix(ca, psi) @ ca.DM(wr[k]) - ca.DM(S[k])
+                    rows.append(ca.sumsqr(W_k) / L[k] ** 2 - eta**2)
+            g = ca.vertcat(g, *rows)
+        self.lbg = np.concatenate([np.zeros(n_eq), np.full(g.numel() - n_eq, -np.inf)])
+        self.ubg = np.zeros(g.numel())
         J = W[0] * T + T * sum(float(qw[j]) * Lj[j] for j in range(M))
         z = ca.vertcat(T, ca.vec(Xi), ca.vec(U))
         p = ca.vertcat(P_ini, P_fin, W)
@@ -352,7 +374,7 @@ class CasadiDetumble:
         }
         opts.update({f"ipopt.{k}": v for k, v in (ipopt_options or {}).items()})
         self.solver = ca.nlpsol("detumble", "ipopt", {"x": z, "p": p, "f": J, "g": g}, opts)
-        self._defects = ca.Function("defects", [z, p], [g])
+        self._defects = ca.Function("defects", [z, p], [g[:n_eq]])
         self._points = ca.Function("points", [z, p], [X, U, ca.horzcat(*Fd)])
         self.lbx = np.concatenate([[self.T_min], np.tile(self.x_lo, M - 2), np.tile(self.u_lo, M)])
         self.ubx = np.concatenate([[self.T_max], np.tile(self.x_hi, M - 2), np.tile(self.u_hi, M)])
@@ -392,7 +414,7 @@ class CasadiDetumble:
         z0 = np.clip(z0, self.lbx, self.ubx)
         p = np.concatenate([s_ini, s_fin, [self.weights[k] for k in WEIGHT_NAMES]])
         t0 = time.perf_counter()
-        sol = self.solver(x0=z0, p=p, lbx=self.lbx, ubx=self.ubx, lbg=0.0, ubg=0.0)
+        sol = self.solver(x0=z0, p=p, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg)
         wall = time.perf_counter() - t0
         st = self.solver.stats()
         z = np.asarray(sol["x"]).ravel()
@@ -435,16 +457,29 @@ def build(
     wt=1.0,
     w_force=0.0,
     rho=1e-4,
+    reach="kdto",
     **kwargs,
 ) -> CasadiDetumble:
     """Build the CasADi NLP + IPOPT solver; call `.solve(s_ini=None)` on the result.
 
     Keyword-only extras (see `CasadiDetumble`): bounds (`pos_lo`, `pos_hi`, `angle_max`,
     `beta_margin`, `f_max`, `tau_max`, `T_min`, `T_max`), target (`mass`, `inertia`,
-    `grasp_points`) and IPOPT (`mu_strategy`, `tol`, `max_iter`, `ipopt_options`)."""
+    `grasp_points`), IPOPT (`mu_strategy`, `tol`, `max_iter`, `ipopt_options`) and the arms'
+    reach (`reach`: "kdto" for kdto's default, `reach_numbers()`; None for the box alone)."""
+    if isinstance(reach, str):
+        reach = reach_numbers()
     return CasadiDetumble(
-        num_segments, method, s_ini, s_fin, w1, w2, wf, wt, w_force, rho, **kwargs
+        num_segments, method, s_ini, s_fin, w1, w2, wf, wt, w_force, rho, reach=reach, **kwargs
     )
+
+
+def reach_numbers(fraction=0.9):
+    """(shoulder, wrist, reach, fraction) of kdto's workspace constraint for the MJCF robot: the
+    only numbers this baseline takes from kdto (`kdto.robot.arm_reach`)."""
+    import kdto
+
+    a = kdto.robot.arm_reach(kdto.models.load())
+    return np.asarray(a.shoulder), np.asarray(a.wrist), np.asarray(a.reach), fraction
 
 
 # -- CLI ------------------------------------------------------------------------------------------
