@@ -476,6 +476,13 @@ def build(
 def reach_numbers(fraction=0.9):
     """(shoulder, wrist, reach, fraction) of kdto's workspace constraint for the MJCF robot: the
     only numbers this baseline takes from kdto (`kdto.robot.arm_reach`)."""
+    import os
+    import sys
+
+    if "jax" not in sys.modules:
+        # An IPOPT worker process: read the numbers on the CPU and leave the GPU to kdto (on
+        # the H100 every worker grabbing the card ran it out of memory).
+        os.environ.setdefault("JAX_PLATFORMS", "cpu")
     import kdto
 
     a = kdto.robot.arm_reach(kdto.models.load())

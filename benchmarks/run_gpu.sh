@@ -19,7 +19,7 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
   --target /tmp/site .whl/*.whl || exit 1
 tar xJf .whl/casadi-min.tar.xz -C /tmp/site || exit 1
 export PYTHONPATH=/tmp/site:$PWD
-export MUJOCO_GL=egl
+export MUJOCO_GL=${MUJOCO_GL:-egl}
 nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm --format=csv >"$OUT/nvidia-smi.txt" 2>&1
 lscpu | grep -E "Model name|^CPU\(s\)" >>"$OUT/nvidia-smi.txt"
 cat "$OUT/nvidia-smi.txt"
