@@ -1,7 +1,7 @@
 """Plot solves/s vs batch size (kdto on each device, IPOPT serial and one process per core)
 from benchmarks/results/bench_batch.json into benchmarks/figures/solves_per_s.png.
 
-    .venv/bin/python benchmarks/plot_results.py [--segments 50] [--inner newton]
+    .venv/bin/python benchmarks/plot_results.py [--segments 50] [--inner ipm]
 
 Each kdto series is one device / dtype / mesh size; dotted: converged solves only (a member
 that stopped unconverged counts for nothing), with "k/B conv." at each point.
@@ -21,7 +21,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", default=str(HERE / "results" / "bench_batch.json"))
     ap.add_argument("--segments", type=int, default=None, help="default: every mesh size")
-    ap.add_argument("--inner", default="newton")
+    ap.add_argument("--inner", default="ipm")
     ap.add_argument("--out", default=str(HERE / "figures" / "solves_per_s.png"))
     a = ap.parse_args(argv)
 
@@ -42,7 +42,8 @@ def main(argv=None):
     for r in rows:
         short = r["device"].split(" (")[0].upper()
         name = r["device"].split("(", 1)[-1].rstrip(")")
-        label = f"kdto {short} {r['dtype']} N={r['segments']} ({name})"
+        mode = ", lax.map" if r.get("batch_mode") == "map" else ""
+        label = f"kdto {short} {r['dtype']} N={r['segments']}{mode} ({name})"
         series[(label, r["device"])].append(r)
         if r.get("ipopt_solves_per_s"):
             ipopt[(r["device"], r["segments"])].append(r)

@@ -3,7 +3,8 @@
 #
 #   bash benchmarks/run_gpu.sh STEP:SECONDS...
 #     STEP: batch64 batch32 roofline sharded simulate; each gets at most SECONDS and at most
-#     what is left of DEADLINE (default 560 s from the start).
+#     what is left of DEADLINE (default 560 s from the start).  BATCH_ARGS: extra flags for the
+#     float64 bench_batch step (e.g. --no-check).
 #
 # Expects the wheels in .whl/ (carried): equinox, optax, jaxtyping, wadler_lindig, mujoco,
 # mujoco-mjx, trimesh, glfw, PyOpenGL, websockets, etils, absl-py, and casadi-min.tar.xz (the
@@ -38,7 +39,7 @@ for arg in "$@"; do
   case $step in
     batch64)
       timeout "$t" python3 benchmarks/bench_batch.py --batches ${BATCHES:-1 64 512 4096} \
-        --family ${FAMILY:-random} --repeats ${REPEATS:-1} --ipopt-problems ${IPN:-32} 2>&1 | quiet | log ;;
+        --family ${FAMILY:-random} --repeats ${REPEATS:-1} --ipopt-problems ${IPN:-32} ${BATCH_ARGS:-} 2>&1 | quiet | log ;;
     batch32)
       timeout "$t" python3 benchmarks/bench_batch.py --dtype float32 --batches ${BATCHES32:-4096} \
         --family ${FAMILY:-random} --repeats ${REPEATS:-1} --no-check --ipopt-problems 16 2>&1 | quiet | log ;;

@@ -63,6 +63,10 @@ class SolverOptions(eqx.Module):
       iterations, until the scaled violation is below `time_release_violation` (0 disables).
     - `dtype`: `"float64"` (reference) or `"float32"`.
     - `state_scale`, `control_scale`: override the automatic scales (tuples or None).
+    - `batch` (`solve_batch` only): `"vmap"` (default; every member steps together until the
+      slowest is done, the fast path on a GPU) or `"map"` (`lax.map`: one member after the
+      other, each stopping at its own iteration count; on a CPU, where vmap brings no
+      parallelism, a batch then costs the sum of its single solves, not B times its slowest).
     """
 
     constraint_tol: float = eqx.field(static=True, default=1e-7)
@@ -88,6 +92,7 @@ class SolverOptions(eqx.Module):
     dtype: str = eqx.field(static=True, default="float64")
     state_scale: tuple | None = eqx.field(static=True, default=None)
     control_scale: tuple | None = eqx.field(static=True, default=None)
+    batch: str = eqx.field(static=True, default="vmap")
 
     def __check_init__(self):
         if self.inner not in ("lbfgs", "newton", "ipm"):

@@ -362,6 +362,18 @@ def solve(
 
 
 def _batched_solve(ocp, p_batch, guess, tr, options, guess_batched):
+    if options.batch == "map":
+        # The Solution's static fields ride outside lax.map's carry (only arrays are scanned).
+        static = {}
+
+        def one(args):
+            p, g = args if guess_batched else (args, guess)
+            sol = _solve_impl(ocp, p, g, tr, options)
+            dyn, static["tree"] = eqx.partition(sol, eqx.is_array)
+            return dyn
+
+        dyn = jax.lax.map(one, (p_batch, guess) if guess_batched else p_batch)
+        return eqx.combine(dyn, static["tree"])
     fn = eqx.filter_vmap(
         lambda p, g: _solve_impl(ocp, p, g, tr, options), in_axes=(0, 0 if guess_batched else None)
     )
@@ -405,6 +417,8 @@ def solve_batch(
         )  # fmt: skip
     _check_ocp(ocp)
     options = options or SolverOptions()
+    if options.batch not in ("vmap", "map"):
+        raise ValueError(f"SolverOptions.batch must be 'vmap' or 'map'; got {options.batch!r}")
     dtype = _dtype(options)
     validate_parameters(ocp, p_batch, batched=True)
     if not jax.tree_util.tree_leaves(p_batch):

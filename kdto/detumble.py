@@ -43,7 +43,10 @@ $$\dot\Theta^{(k)} = (J_m^{(k)})^+\left(G_k^T\dot x_t + K_c\, e_k(\Theta, s)\rig
 
 ($e_k$ the closure error of eq. 14, $K_c$ = `closure_gain`), so collocation integrates eq. 18
 along the nodes, the feedback is the closure correction, and $q(t)$ is a differentiable function
-of the target trajectory (its defects pin it down; it has no freedom of its own).
+of the target trajectory (its defects pin it down; it has no freedom of its own).  The paper
+does not give $M_{J_g}$ a unit; `manip_scale` $m_s$ is one ($w_3\int M_{J_g}/m_s\,dt$, default
+1: the raw value).  Beware that the term is negative, so a large $w_3/m_s$ rewards a longer
+manoeuvre; `kdto.scenarios` (`paper-4.2`) says which unit it uses and why.
 """
 
 from __future__ import annotations
@@ -98,6 +101,9 @@ class DetumbleParams(eqx.Module):
     - `f_max`, `tau_max` (3,): per-component, per-arm limits (eq. 28).
     - `T_min`, `T_max`: final-time bounds (s).
     - `reach_fraction`: $\\eta$ of the workspace constraint (module docstring).
+    - `manip_scale`: the manipulability's unit in eq. 31, $w_3 \\int M_{J_g} / m_s\\,dt$; 1
+      is the paper's raw $M_{J_g}$; `make_params(manip_scale="initial")` takes $m_s$ = the
+      manipulability at `q_ini`, so the term is dimensionless (see the module docstring).
     """
 
     robot: RobotModel
@@ -120,6 +126,7 @@ class DetumbleParams(eqx.Module):
     T_min: Float[Array, ""]
     T_max: Float[Array, ""]
     reach_fraction: Float[Array, ""]
+    manip_scale: Float[Array, ""]
 
 
 def make_params(
@@ -144,12 +151,13 @@ def make_params(
     T_min=0.5,
     T_max=60.0,
     reach_fraction=0.9,
+    manip_scale=1.0,
 ) -> DetumbleParams:
     """Parameters with Table 3's bounds and the paper's Section 4.1 weights as defaults.
 
     Checked here (a `ValueError` names the field): shapes, finite values, positive masses and
     limits, `pos_lo <= pos_hi`, `0 < T_min <= T_max`, `0 < reach_fraction <= 1`, and `s_ini` /
-    `s_fin` inside the boxes and within the arms' reach.
+    `s_fin` inside the boxes and within the arms' reach, `manip_scale > 0` (or "initial").
     """
     dtype = robot.base_mass.dtype
     a = lambda v: jnp.asarray(v, dtype)
@@ -218,19 +226,32 @@ def make_params(
         if residual > 1e-12:
             q_ini = _closing_configuration(robot, s0)
             residual = close(q_ini)
-        if not residual <= 1e-9:
+        # 1e-9 in float64; a few hundred ulps in float32 (x64 off), where 1e-9 is unreachable.
+        if not residual <= max(1e-9, 100 * float(jnp.finfo(s0.dtype).eps)):
             raise ValueError(
                 f"detumble 's_ini': the arms cannot be closed on its pose (closure residual "
                 f"{residual:.2e} after inverse kinematics from the keyframe); pass q_ini"
             )
     if np.shape(q_ini) != (robot.num_joints,):
         raise ValueError(f"q_ini must have shape ({robot.num_joints},)")
+    if isinstance(manip_scale, str):
+        if manip_scale != "initial":
+            raise ValueError(
+                f"detumble 'manip_scale' must be a number or 'initial'; got {manip_scale!r}"
+            )
+        manip_scale = float(_manipulability(robot, jnp.asarray(q_ini, dtype)))
+    if not (np.isfinite(manip_scale) and manip_scale > 0):
+        raise ValueError(
+            f"detumble parameter 'manip_scale' must be finite and > 0; got {manip_scale}"
+        )
+    vals["manip_scale"] = manip_scale
     return DetumbleParams(robot=robot, q_ini=a(q_ini), **{k: a(v) for k, v in vals.items()})
 
 
 # Build-time checks run these once per parameter set: jitted (an eager scan compiles per call).
 _closing_configuration = jax.jit(rb.closing_configuration)
 _closure_residual = jax.jit(rb.closure_residual)
+_manipulability = jax.jit(rb.manipulability)
 reach_ratios = jax.jit(
     lambda robot, s: rb.reach_ratios(robot, s[:3], rot.euler_zyx_to_matrix(s[3:6]))
 )
@@ -315,7 +336,9 @@ def _terms(config: DetumbleConfig, x, u, p: DetumbleParams):
     Fd = tgt.disturbance_wrench(pos, F_t)
     dis = p.wf * jnp.dot(Fd[:3], Fd[:3]) + p.wt * jnp.dot(Fd[3:], Fd[3:])
     force = jnp.dot(u, u)
-    sing = -rb.manipulability(p.robot, q) if config.joints else jnp.zeros((), x.dtype)
+    sing = (
+        -rb.manipulability(p.robot, q) / p.manip_scale if config.joints else jnp.zeros((), x.dtype)
+    )
     return dis, sing, force
 
 

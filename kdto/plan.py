@@ -13,7 +13,8 @@ checks it in continuous time:
   flagged).
 
 A plan that fails a check is re-solved on a mesh with twice the segments, warm-started from the
-last solution, up to `max_refinements` times (the recovery that removed the spurious optimum
+last solution, up to `max_refinements` times (a solve that did not converge is first retried
+once from a converged solve on half the mesh, when there is one) (the recovery that removed the spurious optimum
 seen with IPOPT on `paper-fig10` at 50 segments).  A solve that stops at the iteration limit
 close to feasibility (defects below 1e-3) is first restarted once from its own iterate on the
 same mesh (a fresh barrier sequence; on the fastest `paper-fig10` case this converged, to a
@@ -180,6 +181,7 @@ def plan(
     n = num_segments
     t_total = 0.0
     compile_time = math.nan
+    coarse_tried = False
     for round_ in range(max_refinements + 1):
         sol, elapsed = _solve_one(ocp, params, n, method, options, guess)
         if round_ == 0 and measure_compile:
@@ -210,6 +212,20 @@ def plan(
         )
         if checks.ok or not refine or round_ == max_refinements:
             break
+        if not checks.converged and not coarse_tried and n >= 20:
+            # Not converged: solve the same problem on half the mesh from the default guess and,
+            # if that converges, start this mesh again from it (a continuation in the mesh; the
+            # fastest paper-fig10 case fails at 50 segments from the default guess and
+            # converges from a 25-segment solution).
+            coarse_tried = True
+            coarse, el = _solve_one(ocp, params, n // 2, method, options, dt.default_guess(params))
+            t_total += el
+            history.append(
+                _entry(n // 2, f"coarse start ({RESULTS.describe(coarse.status)})", coarse, el)
+            )
+            if int(coarse.status) == RESULTS.converged:
+                guess = coarse
+                continue
         # A failed solve is a poor warm start (its final time may have drifted far): start the
         # finer mesh from the default guess then.
         guess, n = (sol if checks.converged else dt.default_guess(params)), 2 * n

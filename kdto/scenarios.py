@@ -1,4 +1,4 @@
-"""Named detumbling scenarios from the paper (Section 4, Tables 3-4, Figs. 5-16).
+r"""Named detumbling scenarios from the paper (Section 4, Tables 3-4, Figs. 5-16).
 
 Each scenario is a set of `kdto.detumble.DetumbleParams` (a batch is a leading axis on every
 leaf, solved with one `vmap`), the static `DetumbleConfig`, and labels.
@@ -16,7 +16,15 @@ leaf, solved with one `vmap`), the static `DetumbleConfig`, and labels.
   "paper-4.1-sized" batch of the GPU throughput goal.
 
 Note on `paper-4.2`: the paper gives the initial velocity as a 6-vector (0.15, 0.10, 0, 0.05,
-0.04, 0.03); its last three entries are read as Euler-angle rates (the state of eq. 21).
+0.04, 0.03); its last three entries are read as Euler-angle rates (the state of eq. 21).  The
+paper does not say in what unit $M_{J_g}$ enters eq. 31.  This robot's raw manipulability is
+~1e-3 (1.02e-3 at the start), so with w3 = 1 on the raw value the term is ~1e-3 of the cost
+and changes nothing (measured: the minimum along the manoeuvre stays at 4.1e-5).  In units of
+its initial value the term rewards time itself ($w_1 T + w_3\int -M/M_0\,dt$ falls with T
+while $M > M_0 w_1/w_3$): with w3 = 1 the final time runs to T_max = 60 s.  So `paper-4.2`
+measures $M_{J_g}$ in units of `MANIP_UNIT` = 10 times its initial value (`manip_scale`), where
+the manipulability term can never pay for a longer manoeuvre on its own and w3 = 1 raises the
+minimum manipulability 1.6-fold (benchmarks/RESULTS.md).
 """
 
 from __future__ import annotations
@@ -29,10 +37,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import detumble as dt
+from . import robot as rb
 from .robot import RobotModel
 
 __all__ = ["Scenario", "get", "names", "stack_params", "random_params", "near_41_params"]
 
+# The unit of M_Jg in `paper-4.2`, as a multiple of its value at the start (module docstring).
+MANIP_UNIT = 10.0
 S_INI_41 = (0.0, 0.0, 0.4, 0.0, 0.0, 0.0, 0.1, 0.05, 0.0, 0.0, 0.0, 0.0)
 S_FIN = (0.0, 0.0, 0.3, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
@@ -66,6 +77,24 @@ def stack_params(ps: list[dt.DetumbleParams]) -> dt.DetumbleParams:
     return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *ps)
 
 
+def _params_of_states(model: RobotModel, states, **kw) -> dt.DetumbleParams:
+    """`make_params` for many initial states, with the chain-closing joint angles of all of them
+    from one vmapped inverse-kinematics call (one call per member took minutes at N = 1024)."""
+    S = jnp.asarray(np.stack(states), model.base_mass.dtype)
+    Q = _closing_batch(model, S)
+    res = np.asarray(jnp.max(jnp.abs(_closure_batch(model, Q, S)), axis=(1, 2)))
+    tol = max(1e-9, 100 * float(jnp.finfo(S.dtype).eps))
+    ps = []
+    for i, s in enumerate(states):
+        q = None if res[i] > tol else Q[i]  # make_params then retries and names the failure
+        ps.append(dt.make_params(model, s, S_FIN, q_ini=q, **kw))
+    return stack_params(ps)
+
+
+_closing_batch = jax.jit(jax.vmap(rb.closing_configuration, in_axes=(None, 0)))
+_closure_batch = jax.jit(jax.vmap(rb.closure_residual, in_axes=(None, 0, 0)))
+
+
 def random_params(model: RobotModel, n: int, seed: int = 0, **kw) -> dt.DetumbleParams:
     """`n` random tumbling states: position within 0.15 m of (0, 0, 0.4), small Euler angles,
     linear velocity up to 0.15 m/s per axis, Euler rates up to 0.05 rad/s; the paper's 4.1
@@ -73,7 +102,7 @@ def random_params(model: RobotModel, n: int, seed: int = 0, **kw) -> dt.Detumble
     its reach (`kdto.robot.reach_ratios`), so every start lies inside the workspace constraint
     with room to stop.  Batched along the leading axis."""
     rng = np.random.default_rng(seed)
-    ps = []
+    states = []
     for _ in range(n):
         s = np.zeros(12)
         while True:
@@ -83,8 +112,8 @@ def random_params(model: RobotModel, n: int, seed: int = 0, **kw) -> dt.Detumble
                 break
         s[6:9] = rng.uniform(-0.15, 0.15, 3)
         s[9:12] = rng.uniform(-0.05, 0.05, 3)
-        ps.append(dt.make_params(model, s, S_FIN, **kw))
-    return stack_params(ps)
+        states.append(s)
+    return _params_of_states(model, states, **kw)
 
 
 def near_41_params(model: RobotModel, n: int, seed: int = 0, **kw) -> dt.DetumbleParams:
@@ -92,7 +121,7 @@ def near_41_params(model: RobotModel, n: int, seed: int = 0, **kw) -> dt.Detumbl
     linear velocity (0.1, 0.05, 0) scaled per component by U(0.5, 1.5) plus U(-0.01, 0.01) in z,
     Euler angles within 0.05 rad, Euler rates within 0.01 rad/s; the 4.1 weights and s_fin."""
     rng = np.random.default_rng(seed)
-    ps = []
+    states = []
     for _ in range(n):
         s = np.array(S_INI_41)
         s[:3] += rng.uniform(-0.05, 0.05, 3)
@@ -100,8 +129,8 @@ def near_41_params(model: RobotModel, n: int, seed: int = 0, **kw) -> dt.Detumbl
         s[6:8] *= rng.uniform(0.5, 1.5, 2)
         s[8] = rng.uniform(-0.01, 0.01)
         s[9:12] = rng.uniform(-0.01, 0.01, 3)
-        ps.append(dt.make_params(model, s, S_FIN, **kw))
-    return stack_params(ps)
+        states.append(s)
+    return _params_of_states(model, states, **kw)
 
 
 def names() -> list[str]:
@@ -166,7 +195,10 @@ def get(name: str, model: RobotModel | None = None, attitude: str = "euler") -> 
     if name == "paper-4.2":
         s = np.array(S_INI_41)
         s[6:12] = (0.15, 0.10, 0.0, 0.05, 0.04, 0.03)
-        cases = [dt.make_params(model, s, S_FIN, w3=w3) for w3 in (0.0, 1.0)]
+        # M_Jg in units of MANIP_UNIT x its value at the start (module docstring).
+        m0 = float(dt.make_params(model, s, S_FIN, manip_scale="initial").manip_scale)
+        unit = MANIP_UNIT * m0
+        cases = [dt.make_params(model, s, S_FIN, w3=w3, manip_scale=unit) for w3 in (0.0, 1.0)]
         config = dt.DetumbleConfig(attitude=attitude, joints=True)
         return Scenario(
             name, "singularity avoidance: w3 = 0 and w3 = 1 (Sec. 4.2, Figs. 11-16)",

@@ -121,6 +121,13 @@ def test_manipulability_integrand_is_the_generalized_jacobian_one(model):
     Jg = np.asarray(kdto.robot.generalized_jacobian(model, jnp.asarray(q)))
     assert d == pytest.approx(-math.sqrt(np.linalg.det(Jg @ Jg.T)), rel=1e-9)
     assert d < 0
+    # manip_scale="initial": the same integrand in units of the manipulability at q_ini.
+    pn = dt.make_params(model, S_INI, S_FIN, w3=1.0, manip_scale="initial")
+    Jg0 = np.asarray(kdto.robot.generalized_jacobian(model, pn.q_ini))
+    m0 = math.sqrt(np.linalg.det(Jg0 @ Jg0.T))
+    assert float(pn.manip_scale) == pytest.approx(m0, rel=1e-9)
+    dn = float(ocp.running_cost(0.0, x, u, pn) - ocp.running_cost(0.0, x, u, p0))
+    assert dn == pytest.approx(d / m0, rel=1e-9)
 
 
 def test_state_boxes_follow_table_3_and_keep_beta_off_the_singularity(p41):
@@ -164,6 +171,11 @@ def test_default_joint_angles_close_the_chain_on_the_initial_pose(model):
     p = dt.make_params(model, s)
     res = kdto.robot.closure_residual(model, p.q_ini, jnp.asarray(s))
     assert float(jnp.max(jnp.abs(res))) < 1e-10
+    # In float32 the same closes to float32 accuracy (1e-9 is out of its reach).
+    m32 = kdto.models.load(dtype=jnp.float32)
+    p32 = dt.make_params(m32, s)
+    assert p32.q_ini.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(p32.q_ini), np.asarray(p.q_ini), atol=1e-4)
 
 
 def test_quaternion_dynamics_agree_with_euler(model):
@@ -221,6 +233,8 @@ def test_joint_states_follow_eq_18(model):
         (dict(q_ini=np.zeros(13)), "q_ini"),
         (dict(s_ini=(0.3, 0.3, 0.45) + (0,) * 9), "s_ini.*reach"),
         (dict(reach_fraction=0.0), "reach_fraction"),
+        (dict(manip_scale=0.0), "manip_scale"),
+        (dict(manip_scale="final"), "manip_scale"),
     ],
 )
 def test_bad_parameters_raise_naming_the_field(model, kwargs, field):
@@ -249,6 +263,10 @@ def test_scenarios_are_parameter_batches(model):
     np.testing.assert_allclose(f10.params.s_ini[:, 6], [0.20, 0.22, 0.24])
     r = scenarios.get("random-5", model)
     assert r.size == 5 and r.params.s_ini.shape == (5, 12)
+    # Their joint angles (one vmapped IK for the batch) close each member's chain.
+    for i in range(5):
+        res = kdto.robot.closure_residual(model, r.params.q_ini[i], r.params.s_ini[i])
+        assert float(jnp.max(jnp.abs(res))) < 1e-9
     # near-4.1-N: perturbations of paper-4.1's initial state within the documented ranges.
     near = scenarios.get("near-4.1-40", model)
     s0 = np.asarray(near.params.s_ini)

@@ -21,7 +21,9 @@ import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 NOTEBOOKS = ROOT / "notebooks"
-CELL_TIMEOUT_S = 900
+# The Sec. 4.2 cell of notebook 02 compiles the 26-state solver (~10 min on 2 cores) and plans
+# two cases: ~16 min in all there.
+CELL_TIMEOUT_S = 2400
 
 
 def run_notebook(path: pathlib.Path, workdir: pathlib.Path) -> float:

@@ -223,6 +223,30 @@ def test_batch_with_an_infeasible_member_leaves_the_others_unchanged():
     )
 
 
+def test_batch_map_mode_equals_vmap_with_per_member_iterations():
+    """`SolverOptions(batch="map")` (lax.map, each member stops on its own) returns what the
+    vmapped batch returns, bad member included, with a shared and with a batched guess."""
+    p = _batch_params()
+    p_bad = {"xf": p["xf"], "umax": p["umax"].at[5].set(3.0)}
+    opts = SolverOptions(inner="newton", batch="map")
+    g = kdto.Guess(T=jnp.linspace(1.0, 2.0, 16))
+    for guess, batched in ((None, False), (g, True)):
+        kw = dict(num_segments=N_SEG, guess=guess, guess_batched=batched)
+        vm = kdto.solve_batch(BLOCK_P, p_bad, options=NEWTON, **kw)
+        mp = kdto.solve_batch(BLOCK_P, p_bad, options=opts, **kw)
+        np.testing.assert_array_equal(np.asarray(mp.status), np.asarray(vm.status))
+        assert int(mp.status[5]) != RESULTS.converged
+        np.testing.assert_array_equal(
+            np.asarray(mp.iterations.outer), np.asarray(vm.iterations.outer)
+        )
+        for field in ("cost", "T", "x", "u"):
+            np.testing.assert_allclose(
+                np.asarray(getattr(mp, field)), np.asarray(getattr(vm, field)), rtol=1e-8, atol=1e-8
+            )
+    with pytest.raises(ValueError, match="batch"):
+        kdto.solve_batch(BLOCK_P, p, num_segments=N_SEG, options=SolverOptions(batch="pmap"))
+
+
 def test_solve_under_outer_jit_and_vmap_equals_eager_and_solve_batch():
     """`solve` with traced parameters: inside a user's `jax.jit` (validation is skipped for
     tracers) and under `jax.vmap` (one compile covers both)."""
