@@ -181,7 +181,6 @@ def plan(
     n = num_segments
     t_total = 0.0
     compile_time = math.nan
-    coarse_tried = False
     for round_ in range(max_refinements + 1):
         sol, elapsed = _solve_one(ocp, params, n, method, options, guess)
         if round_ == 0 and measure_compile:
@@ -212,12 +211,11 @@ def plan(
         )
         if checks.ok or not refine or round_ == max_refinements:
             break
-        if not checks.converged and not coarse_tried and n >= 20:
-            # Not converged: solve the same problem on half the mesh from the default guess and,
-            # if that converges, start this mesh again from it (a continuation in the mesh; the
-            # fastest paper-fig10 case fails at 50 segments from the default guess and
-            # converges from a 25-segment solution).
-            coarse_tried = True
+        if not checks.converged and round_ == 0 and n >= 20:
+            # Not converged on the first mesh: solve on half the mesh from the default guess and,
+            # if that converges, start this mesh again from it (a continuation in the mesh: the
+            # fastest paper-fig10 case stopped at the iteration limit on 100 segments and
+            # converged there from a 50-segment solution).
             coarse, el = _solve_one(ocp, params, n // 2, method, options, dt.default_guess(params))
             t_total += el
             history.append(
