@@ -37,11 +37,16 @@ import time
 import _common as C
 import numpy as np
 
-KEYS = ("batch", "device", "dtype", "inner", "batch_mode", "segments", "method", "family")
+KEYS = (
+    "batch", "device", "dtype", "inner", "batch_mode", "max_iterations", "segments", "method",
+    "family",
+)  # fmt: skip
 
 
 def solver_options(kdto, a):
     kw = dict(inner=a.inner, dtype=a.dtype, batch=a.batch_mode)
+    if getattr(a, "max_iterations", None) is not None:
+        kw["max_iterations"] = a.max_iterations
     if a.constraint_tol is not None:
         kw["constraint_tol"] = a.constraint_tol
     if a.optimality_tol is not None:
@@ -170,6 +175,14 @@ def main(argv=None):
         choices=("vmap", "map"),
         help="SolverOptions.batch: vmap (members step together) or map (one after the other)",
     )
+    ap.add_argument(
+        "--max-iterations",
+        type=int,
+        default=None,
+        help="SolverOptions.max_iterations (interior point; default 500): a vmapped batch "
+        "runs until its slowest member stops, so a cap near the converged members' worst "
+        "count trades a few marginal members for throughput",
+    )
     ap.add_argument("--constraint-tol", type=float, default=None)
     ap.add_argument("--optimality-tol", type=float, default=None)
     ap.add_argument("--repeats", type=int, default=None, help="timed calls (default 1 CPU, 2 GPU)")
@@ -263,6 +276,7 @@ def main(argv=None):
             "dtype": a.dtype,
             "inner": a.inner,
             "batch_mode": a.batch_mode,
+            "max_iterations": options.max_iterations,
             "segments": a.segments,
             "method": a.method,
             "family": a.family,

@@ -284,9 +284,7 @@ def _check_guess(ocp: OCP, guess):
     if guess.t is None:
         if guess.x is not None or guess.u is not None:
             raise ValueError("guess: give t, x and u together (or only T)")
-        # Traced values (a guess built inside the caller's jit) cannot be checked here.
-        if not isinstance(guess.T, jax.core.Tracer) and not np.all(np.asarray(guess.T) > 0):
-            raise ValueError("guess.T must be positive")
+        _check_guess_T(guess.T)
         return guess
     t, x, u = (np.asarray(v) for v in (guess.t, guess.x, guess.u))
     if t.ndim != 1 or x.shape != (t.size, ocp.num_states) or u.shape != (t.size, ocp.num_controls):
@@ -296,7 +294,32 @@ def _check_guess(ocp: OCP, guess):
         )
     if np.any(np.diff(t) <= 0) or t[0] != 0:
         raise ValueError("guess.t must start at 0 and increase strictly")
+    _check_guess_T(guess.T)
     return guess
+
+
+def _check_batched_guess(guess, p_batch):
+    if guess is None:
+        raise ValueError("guess_batched=True needs a guess")
+    b = jax.tree_util.tree_leaves(p_batch)[0].shape[0]
+    leaves = jax.tree_util.tree_leaves(guess)
+    bad = [np.shape(v) for v in leaves if np.ndim(v) == 0 or np.shape(v)[0] != b]
+    if bad:
+        raise ValueError(
+            f"guess_batched=True: every leaf of guess needs the batch axis of size {b} first; "
+            f"got shapes {bad}"
+        )
+
+
+def _check_guess_T(T):
+    if np.ndim(T) != 0:
+        raise ValueError(
+            f"guess.T must be a scalar; got shape {np.shape(T)} (a guess with a batch axis "
+            "needs solve_batch(..., guess_batched=True))"
+        )
+    # Traced values (a guess built inside the caller's jit) cannot be checked here.
+    if not isinstance(T, jax.core.Tracer) and not np.all(np.asarray(T) > 0):
+        raise ValueError("guess.T must be positive")
 
 
 def _transcription(num_segments, method, mesh, dtype) -> Transcription:
@@ -423,7 +446,10 @@ def solve_batch(
     validate_parameters(ocp, p_batch, batched=True)
     if not jax.tree_util.tree_leaves(p_batch):
         raise ValueError("p_batch has no arrays to batch over")
-    guess = guess if guess_batched else _check_guess(ocp, guess)
+    if guess_batched:
+        _check_batched_guess(guess, p_batch)
+    else:
+        guess = _check_guess(ocp, guess)
     tr = _transcription(num_segments, method, mesh, dtype)
     return _solve_batch_jit(
         _cast(ocp, dtype), _cast(p_batch, dtype), _cast(guess, dtype), tr, options, guess_batched

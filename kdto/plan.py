@@ -335,10 +335,25 @@ def _base_json(B: an.BaseResponse, wp=1.0, wo=1.0):
     }
 
 
+def _reach_json(p, node_states, dense_states) -> dict:
+    """Wrist-centre distance over the arm's reach, |W - S| / (L1 + L2) per arm (left, right),
+    at the nodes (where the workspace constraint is imposed) and along the dense interpolant."""
+    ratios = jax.vmap(dt.reach_ratios, in_axes=(None, 0))
+    rn = np.asarray(ratios(p.robot, jnp.asarray(node_states)))
+    rd = np.asarray(ratios(p.robot, jnp.asarray(dense_states)))
+    return {
+        "fraction": float(p.reach_fraction),
+        "max_ratio_nodes": rn.max(axis=0).tolist(),
+        "max_ratio_dense": rd.max(axis=0).tolist(),
+        "ratio_dense": rd,
+    }
+
+
 def plan_json(pl: Plan, scenario: str, method: str | None = None) -> dict:
     """The result of one case as plain data.  Stable keys (other tools read them): `scenario`,
     `status`, `converged`, `T_s`, `cost_grid`, `cost_continuous`, `terms`, `nodes`, `dense`,
-    `joints`, `closure_residual_m`, `manipulability`."""
+    `joints`, `closure_residual_m`, `manipulability`; `reach` holds the arms' wrist-centre
+    distance over their reach, |W - S| / (L1 + L2), against the constraint's `fraction`."""
     sol, A, p, c = pl.solution, pl.analysis, pl.params, pl.checks
     tg, tc, _, _ = _costs(A, sol, p)
     t_n, x_n, u_n = sol.nodes
@@ -400,6 +415,7 @@ def plan_json(pl: Plan, scenario: str, method: str | None = None) -> dict:
         "closure_residual_m": float(np.max(np.asarray(A.closure_position))),
         "closure_residual_rad": float(np.max(np.asarray(A.closure_orientation))),
         "manipulability": A.manipulability,
+        "reach": _reach_json(p, dt.euler_states(cfg, x_n), A.states),
         "disturbance_wrench": {
             "t_s": A.t,
             "force_N": A.disturbance[:, :3],

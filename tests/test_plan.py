@@ -212,6 +212,13 @@ def test_plan_json_has_the_stable_keys(single):
     assert np.asarray(d["joints"]["q_rad"]).shape[1] == 14
     assert d["status"] == "ok" and d["converged"] is True
     assert d["closure_residual_m"] < 1e-6
+    # the workspace constraint holds at the nodes, and nearly so between them
+    r = d["reach"]
+    rn, rd = np.asarray(r["max_ratio_nodes"]), np.asarray(r["max_ratio_dense"])
+    assert rn.shape == rd.shape == (2,)
+    assert np.all(rn <= r["fraction"] + 1e-6)
+    assert np.all(rd >= rn - 1e-12) and np.all(rd <= r["fraction"] + 0.02)
+    assert np.asarray(r["ratio_dense"]).shape == (np.asarray(d["dense"]["t_s"]).shape[0], 2)
 
 
 # ---------------------------------------------------------------------------------- the quaternion

@@ -247,6 +247,21 @@ def test_batch_map_mode_equals_vmap_with_per_member_iterations():
         kdto.solve_batch(BLOCK_P, p, num_segments=N_SEG, options=SolverOptions(batch="pmap"))
 
 
+def test_batch_guess_shapes_are_checked():
+    """A guess with a batch axis passed as a shared one, a batched guess whose axis does not
+    match the batch, or guess_batched without a guess: a ValueError before anything compiles."""
+    p = _batch_params()
+    kw = dict(num_segments=N_SEG, options=NEWTON)
+    with pytest.raises(ValueError, match="guess_batched=True"):
+        kdto.solve_batch(BLOCK_P, p, guess=kdto.Guess(T=jnp.ones(16)), **kw)
+    with pytest.raises(ValueError, match="batch axis of size 16"):
+        kdto.solve_batch(BLOCK_P, p, guess=kdto.Guess(T=jnp.ones(3)), guess_batched=True, **kw)
+    with pytest.raises(ValueError, match="needs a guess"):
+        kdto.solve_batch(BLOCK_P, p, guess_batched=True, **kw)
+    with pytest.raises(ValueError, match="scalar"):
+        kdto.solve(BLOCK_P, {k: v[0] for k, v in p.items()}, guess={"T": jnp.ones(2)}, **kw)
+
+
 def test_solve_under_outer_jit_and_vmap_equals_eager_and_solve_batch():
     """`solve` with traced parameters: inside a user's `jax.jit` (validation is skipped for
     tracers) and under `jax.vmap` (one compile covers both)."""
