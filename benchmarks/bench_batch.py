@@ -38,13 +38,16 @@ import _common as C
 import numpy as np
 
 KEYS = (
-    "batch", "device", "dtype", "inner", "batch_mode", "max_iterations", "segments", "method",
-    "family",
+    "batch", "device", "dtype", "inner", "batch_mode", "max_iterations", "linear_solver",
+    "segments", "method", "family",
 )  # fmt: skip
 
 
 def solver_options(kdto, a):
-    kw = dict(inner=a.inner, dtype=a.dtype, batch=a.batch_mode)
+    kw = dict(
+        inner=a.inner, dtype=a.dtype, batch=a.batch_mode,
+        linear_solver=getattr(a, "linear_solver", "scan"),
+    )  # fmt: skip
     if getattr(a, "max_iterations", None) is not None:
         kw["max_iterations"] = a.max_iterations
     if a.constraint_tol is not None:
@@ -183,6 +186,12 @@ def main(argv=None):
         "runs until its slowest member stops, so a cap near the converged members' worst "
         "count trades a few marginal members for throughput",
     )
+    ap.add_argument(
+        "--linear-solver",
+        default="scan",
+        choices=("scan", "cyclic"),
+        help="SolverOptions.linear_solver: the KKT factorization (scan or cyclic reduction)",
+    )
     ap.add_argument("--constraint-tol", type=float, default=None)
     ap.add_argument("--optimality-tol", type=float, default=None)
     ap.add_argument("--repeats", type=int, default=None, help="timed calls (default 1 CPU, 2 GPU)")
@@ -216,6 +225,7 @@ def main(argv=None):
     )
     print(
         f"  {a.segments} segments, {a.method}, {a.dtype}, inner={a.inner}, "
+        f"linear_solver={options.linear_solver}, max_iterations={options.max_iterations}, "
         f"constraint_tol={options.constraint_tol:g}, optimality_tol={options.optimality_tol:g}"
     )
     bmax = max(a.batches)
@@ -277,6 +287,7 @@ def main(argv=None):
             "inner": a.inner,
             "batch_mode": a.batch_mode,
             "max_iterations": options.max_iterations,
+            "linear_solver": options.linear_solver,
             "segments": a.segments,
             "method": a.method,
             "family": a.family,

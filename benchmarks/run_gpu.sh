@@ -2,7 +2,8 @@
 # The GPU benchmark session (one `run` call of the device tool; see benchmarks/RESULTS.md).
 #
 #   bash benchmarks/run_gpu.sh STEP:SECONDS...
-#     STEP: batch64 batch32 roofline sharded simulate; each gets at most SECONDS and at most
+#     STEP: batch64 batchcr batch32 roofline sharded simulate (batchcr: batch64's problems with
+#     the cyclic-reduction KKT factorization, BATCHES_CR, BATCH_ARGS_CR, no IPOPT); each gets at most SECONDS and at most
 #     what is left of DEADLINE (default 560 s from the start).  BATCH_ARGS: extra flags for the
 #     float64 bench_batch step (e.g. --no-check).
 #
@@ -40,6 +41,9 @@ for arg in "$@"; do
     batch64)
       timeout "$t" python3 benchmarks/bench_batch.py --batches ${BATCHES:-1 64 512 4096} \
         --family ${FAMILY:-random} --repeats ${REPEATS:-1} --ipopt-problems ${IPN:-32} ${BATCH_ARGS:-} 2>&1 | quiet | log ;;
+    batchcr)
+      timeout "$t" python3 benchmarks/bench_batch.py --batches ${BATCHES_CR:-1 64 1024} --linear-solver cyclic \
+        --family ${FAMILY:-random} --repeats ${REPEATS:-1} --no-ipopt --no-check ${BATCH_ARGS_CR:-} 2>&1 | quiet | log ;;
     batch32)
       timeout "$t" python3 benchmarks/bench_batch.py --dtype float32 --batches ${BATCHES32:-4096} \
         --family ${FAMILY:-random} --repeats ${REPEATS:-1} --no-check --ipopt-problems 16 2>&1 | quiet | log ;;

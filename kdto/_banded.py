@@ -77,3 +77,55 @@ def dense(D, E):
             H = H.at[(k + 1) * b : (k + 2) * b, k * b : (k + 1) * b].set(E[k])
             H = H.at[k * b : (k + 1) * b, (k + 1) * b : (k + 2) * b].set(E[k].T)
     return H
+
+
+def cyclic_factor(D, E):
+    r"""The same factorization by block cyclic (odd-even) reduction: O(log K) sequential levels
+    instead of K, the same O(K b^3) work (about twice the flops).  Each level eliminates the
+    odd-numbered blocks, which are uncoupled from one another: with $L_i L_i^T = D_i$,
+    $W^a_i = L_i^{-1} E_{i-1}$ and $W^b_i = L_i^{-1} E_i^T$, the even blocks form a
+    block-tridiagonal Schur complement with $D_{i\pm1} \mathrel{-}= W^{aT} W^a$ (resp.
+    $W^{bT} W^b$) and sub-diagonal $-W^{bT}_i W^a_i$ (Heller 1976; the parallel-in-time
+    factorization of structured interior-point solvers).  It is the Cholesky factorization of
+    a symmetric permutation of the matrix, so a non-positive-definite matrix shows up as NaN
+    as with `factor`.  The level loop is a Python loop over static sizes: no `while` on the
+    device, which is what makes it fast on a GPU.
+
+    Returns (levels, L_root): per level (L_odd, W_a, W_b), and the last block's factor."""
+    levels = []
+    while D.shape[0] > 1:
+        K, b = D.shape[0], D.shape[1]
+        n_o, n_e = K // 2, (K + 1) // 2
+        Epad = jnp.concatenate([E, jnp.zeros((1, b, b), D.dtype)], 0)
+        Lo = jnp.linalg.cholesky(D[1::2])
+        Wa = jsl.solve_triangular(Lo, E[0::2][:n_o], lower=True)
+        Wb = jsl.solve_triangular(Lo, jnp.swapaxes(Epad[1::2], 1, 2), lower=True)
+        WaT, WbT = jnp.swapaxes(Wa, 1, 2), jnp.swapaxes(Wb, 1, 2)
+        De = D[0::2].at[:n_o].add(-WaT @ Wa).at[1:].add(-(WbT @ Wb)[: n_e - 1])
+        E = -(WbT @ Wa)[: n_e - 1]
+        levels.append((Lo, Wa, Wb))
+        D = De
+    return tuple(levels), jnp.linalg.cholesky(D[0])
+
+
+def cyclic_solve(levels, L_root, r):
+    """Solve H x = r with the factor of `cyclic_factor`.  r: (K, b) or (K, b, nrhs)."""
+    vec = r.ndim == 2
+    if vec:
+        r = r[..., None]
+    ys = []
+    for Lo, Wa, Wb in levels:
+        n_o, n_e = Lo.shape[0], (r.shape[0] + 1) // 2
+        y = jsl.solve_triangular(Lo, r[1::2], lower=True)
+        WaT, WbT = jnp.swapaxes(Wa, 1, 2), jnp.swapaxes(Wb, 1, 2)
+        r = r[0::2].at[:n_o].add(-WaT @ y).at[1:].add(-(WbT @ y)[: n_e - 1])
+        ys.append(y)
+    x = jsl.solve_triangular(L_root, jsl.solve_triangular(L_root, r[0], lower=True), lower=True,
+                             trans="T")[None]  # fmt: skip
+    for (Lo, Wa, Wb), y in zip(reversed(levels), reversed(ys), strict=True):
+        n_o, n_e = Lo.shape[0], x.shape[0]
+        x_next = jnp.concatenate([x[1:], jnp.zeros((n_o + 1 - n_e,) + x.shape[1:], x.dtype)], 0)
+        xo = jsl.solve_triangular(Lo, y - Wa @ x[:n_o] - Wb @ x_next[:n_o], lower=True, trans="T")
+        K = n_o + n_e
+        x = jnp.zeros((K,) + x.shape[1:], x.dtype).at[0::2].set(x).at[1::2].set(xo)
+    return x[..., 0] if vec else x

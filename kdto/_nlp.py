@@ -49,6 +49,7 @@ class CollocationNLP(eqx.Module):
     p: object
     lower: jax.Array
     upper: jax.Array
+    linear_solver: str = eqx.field(static=True, default="scan")
 
     # -- sizes and layout --------------------------------------------------------------------
     @property
@@ -329,7 +330,14 @@ class CollocationNLP(eqx.Module):
         Pd = Pd + jax.vmap(jnp.diag)(diag)
         Dd = Dd + (actT if self.free_time else 0.0)
         return NewtonSystem(
-            P=Pd, Q=Q, R2=R2, C=Cd, D=Dd, hermite=(P == 3), free_time=self.free_time
+            P=Pd,
+            Q=Q,
+            R2=R2,
+            C=Cd,
+            D=Dd,
+            hermite=(P == 3),
+            free_time=self.free_time,
+            linear_solver=self.linear_solver,
         )
 
 
@@ -344,6 +352,7 @@ class NewtonSystem(eqx.Module):
     D: jax.Array
     hermite: bool = eqx.field(static=True)
     free_time: bool = eqx.field(static=True)
+    linear_solver: str = eqx.field(static=True, default="scan")
 
     def restricted(self, active_Z, active_T, diag_Z, diag_T):
         """The system with the `active` variables removed: their rows and columns zeroed and
@@ -356,7 +365,14 @@ class NewtonSystem(eqx.Module):
         C = self.C * kz * kt
         D = self.D * kt + (1.0 - kt) * diag_T
         return NewtonSystem(
-            P=P, Q=Q, R2=R2, C=C, D=D, hermite=self.hermite, free_time=self.free_time
+            P=P,
+            Q=Q,
+            R2=R2,
+            C=C,
+            D=D,
+            hermite=self.hermite,
+            free_time=self.free_time,
+            linear_solver=self.linear_solver,
         )
 
     def superblocks(self, delta):
@@ -389,13 +405,20 @@ class NewtonSystem(eqx.Module):
         """Factor H + delta I (block-banded Cholesky, then the Schur complement of the final
         time); NaN in the factor means the matrix is not positive definite."""
         Dblk, Eblk, Cblk = self.superblocks(delta)
-        L, F = _banded.factor(Dblk, Eblk)
-        if self.free_time:
-            Y = _banded.solve(L, F, Cblk)
-            schur = self.D + delta - jnp.sum(Cblk * Y)
+        if self.linear_solver == "cyclic":
+            L, F = _banded.cyclic_factor(Dblk, Eblk)
         else:
-            Y, schur = jnp.zeros_like(Cblk), jnp.ones((), Cblk.dtype)
-        return Factor(L=L, F=F, C=Cblk, Y=Y, schur=schur, free_time=self.free_time)
+            L, F = _banded.factor(Dblk, Eblk)
+        fac = Factor(
+            L=L, F=F, C=Cblk, Y=jnp.zeros_like(Cblk), schur=jnp.ones((), Cblk.dtype),
+            free_time=self.free_time, linear_solver=self.linear_solver,
+        )  # fmt: skip
+        if self.free_time:
+            Y = fac.banded_solve(Cblk)
+            fac = eqx.tree_at(
+                lambda f: (f.Y, f.schur), fac, (Y, self.D + delta - jnp.sum(Cblk * Y))
+            )
+        return fac
 
     def solve(self, rZ, rT, delta, frozen=False):
         """Solve (H + delta I) x = r; rZ (M, s) stage-ordered, rT scalar; with `frozen` the
@@ -428,12 +451,19 @@ class Factor(eqx.Module):
     Y: jax.Array
     schur: jax.Array
     free_time: bool = eqx.field(static=True)
+    linear_solver: str = eqx.field(static=True, default="scan")
+
+    def banded_solve(self, r):
+        """The banded part alone: H_ZZ^{-1} r for r (K, b) in superblock layout."""
+        if self.linear_solver == "cyclic":
+            return _banded.cyclic_solve(self.L, self.F, r)
+        return _banded.solve(self.L, self.F, r)
 
     def solve(self, rZ, rT, frozen=False):
         M, s = rZ.shape
         K, b = self.C.shape
         rpad = jnp.concatenate([rZ, jnp.zeros((K * b // s - M, s), rZ.dtype)], 0).reshape(K, b)
-        y = _banded.solve(self.L, self.F, rpad)
+        y = self.banded_solve(rpad)
         if self.free_time:
             xT = jnp.where(frozen, 0.0, (rT - jnp.sum(self.C * y)) / self.schur)
             x = y - self.Y * xT

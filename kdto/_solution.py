@@ -67,6 +67,11 @@ class SolverOptions(eqx.Module):
       slowest is done, the fast path on a GPU) or `"map"` (`lax.map`: one member after the
       other, each stopping at its own iteration count; on a CPU, where vmap brings no
       parallelism, a batch then costs the sum of its single solves, not B times its slowest).
+    - `linear_solver` (Newton and interior-point inner solvers): how the block-banded KKT
+      matrix is factored: `"scan"` (default; the sequential Riccati-like recursion over the
+      collocation nodes, `lax.scan`) or `"cyclic"` (block cyclic reduction: log2 of the node
+      count sequential levels, the same factor up to rounding; for GPUs, where the scan's
+      per-node steps are latency-bound).
     """
 
     constraint_tol: float = eqx.field(static=True, default=1e-7)
@@ -93,11 +98,16 @@ class SolverOptions(eqx.Module):
     state_scale: tuple | None = eqx.field(static=True, default=None)
     control_scale: tuple | None = eqx.field(static=True, default=None)
     batch: str = eqx.field(static=True, default="vmap")
+    linear_solver: str = eqx.field(static=True, default="scan")
 
     def __check_init__(self):
         if self.inner not in ("lbfgs", "newton", "ipm"):
             raise ValueError(
                 f"options.inner must be 'lbfgs', 'newton' or 'ipm'; got {self.inner!r}"
+            )
+        if self.linear_solver not in ("scan", "cyclic"):
+            raise ValueError(
+                f"options.linear_solver must be 'scan' or 'cyclic'; got {self.linear_solver!r}"
             )
         if self.dtype not in ("float64", "float32"):
             raise ValueError(f"options.dtype must be 'float64' or 'float32'; got {self.dtype!r}")

@@ -168,10 +168,13 @@ def _scaling(ocp: OCP, r, tr: Transcription, X0, U0, T0, p, options: SolverOptio
     return jax.lax.stop_gradient(Scaling(xc, xs, uc, us, Ts, f_scale))
 
 
-def _build_nlp(ocp: OCP, tr: Transcription, p, scaling: Scaling) -> CollocationNLP:
+def _build_nlp(
+    ocp: OCP, tr: Transcription, p, scaling: Scaling, linear_solver: str = "scan"
+) -> CollocationNLP:
     dtype = tr.mesh.dtype
     r = ocp.resolve(p, dtype)
-    nlp = CollocationNLP(ocp, tr, r, scaling, p, jnp.zeros(0, dtype), jnp.zeros(0, dtype))
+    z0 = jnp.zeros(0, dtype)
+    nlp = CollocationNLP(ocp, tr, r, scaling, p, z0, z0, linear_solver=linear_solver)
     lo, hi = _bounds(nlp)
     return eqx.tree_at(lambda a: (a.lower, a.upper), nlp, (lo, hi))
 
@@ -179,7 +182,7 @@ def _build_nlp(ocp: OCP, tr: Transcription, p, scaling: Scaling) -> CollocationN
 @eqx.filter_custom_vjp
 def _optimize(p, ocp, tr, options, scaling, z0):
     """Run the augmented Lagrangian; differentiable in `p` by the implicit function theorem."""
-    nlp = _build_nlp(ocp, tr, p, scaling)
+    nlp = _build_nlp(ocp, tr, p, scaling, options.linear_solver)
     if options.inner == "ipm":
         from ._interior_point import InteriorPoint
 
@@ -199,7 +202,14 @@ def _optimize_bwd(st, grad_obj, perturbed, p, ocp, tr, options, scaling, z0):
 
     zbar = grad_obj.z if grad_obj.z is not None else jnp.zeros_like(st.z)
     tol = jnp.maximum(1e-7, 1e3 * st.barrier)
-    pbar = kkt_vjp(lambda pp: _build_nlp(ocp, tr, pp, scaling), p, st.z, st.mult, zbar, tol)
+    pbar = kkt_vjp(
+        lambda pp: _build_nlp(ocp, tr, pp, scaling, options.linear_solver),
+        p,
+        st.z,
+        st.mult,
+        zbar,
+        tol,
+    )
     return jax.tree_util.tree_map(lambda g, d: g if d else None, pbar, perturbed)
 
 

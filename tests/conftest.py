@@ -20,6 +20,16 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 import pytest  # noqa: E402
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _release_executables():
+    """Free the compiled executables after each test module: on XLA:CPU every compiled
+    detumbling solver holds thousands of memory mappings, and one worker process that runs many
+    modules otherwise reaches the kernel's vm.max_map_count (65,530) and aborts.  What a later
+    module needs again comes back from the persistent cache."""
+    yield
+    jax.clear_caches()
+
+
 @pytest.fixture(scope="session")
 def model():
     import kdto

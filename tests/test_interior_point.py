@@ -151,6 +151,21 @@ def test_gradient_through_the_optimum_matches_the_analytic_derivative():
     np.testing.assert_allclose(float(g), 24 * xf, rtol=1e-4)
 
 
+@pytest.mark.parametrize("name", ["block", "rich"])
+def test_cyclic_reduction_gives_the_same_solve_as_the_scan(name):
+    """The interior point with the KKT matrix factored by cyclic reduction follows the same
+    iterates as with the scan (same factor up to rounding): same status, iterations, optimum."""
+    a = _solved(name, IPM_TIGHT)
+    b = _solved(name, SolverOptions(inner="ipm", constraint_tol=1e-10, optimality_tol=1e-9,
+                                    linear_solver="cyclic"))  # fmt: skip
+    assert int(a.status) == int(b.status) == RESULTS.converged
+    assert abs(int(a.iterations.inner) - int(b.iterations.inner)) <= 1
+    np.testing.assert_allclose(float(b.cost), float(a.cost), rtol=1e-9)
+    np.testing.assert_allclose(np.asarray(b.x), np.asarray(a.x), rtol=1e-7, atol=1e-8)
+    with pytest.raises(ValueError, match="linear_solver"):
+        SolverOptions(linear_solver="qr")
+
+
 def test_factor_reuse_solves_the_same_system():
     """The second-order correction reuses the factor of the Newton step (`regularized_step`'s
     `resolve`): its answer equals a fresh solve of the same regularized matrix."""

@@ -199,6 +199,33 @@ def test_banded_factor_of_indefinite_matrix_is_not_finite():
     assert not np.all(np.isfinite(np.asarray(L)))
 
 
+@pytest.mark.parametrize("K", [1, 2, 3, 6, 7, 8, 51])
+def test_cyclic_reduction_matches_dense_solve_and_the_scan(K):
+    """Block cyclic reduction (`SolverOptions(linear_solver="cyclic")`) solves the same system
+    as the dense solve and the scan, for odd and even block counts (its levels pad an odd
+    tail), one and several right-hand sides; 51 is the 50-segment Hermite-Simpson size."""
+    b = 4
+    rng = np.random.default_rng(K)
+    D, E = random_spd_blocks(rng, K, b)
+    H = np.asarray(_banded.dense(jnp.asarray(D), jnp.asarray(E)))
+    levels, root = _banded.cyclic_factor(jnp.asarray(D), jnp.asarray(E))
+    assert len(levels) == int(np.ceil(np.log2(K)))
+    R = rng.normal(size=(K, b, 2))
+    X = np.asarray(_banded.cyclic_solve(levels, root, jnp.asarray(R)))
+    X_ref = np.linalg.solve(H, R.reshape(K * b, 2)).reshape(K, b, 2)
+    np.testing.assert_allclose(X, X_ref, rtol=1e-10, atol=1e-12 * np.abs(X_ref).max())
+    x = np.asarray(_banded.cyclic_solve(levels, root, jnp.asarray(R[..., 0])))
+    np.testing.assert_allclose(x, X_ref[..., 0], rtol=1e-10, atol=1e-12 * np.abs(X_ref).max())
+    if K > 1:
+        L, F = _banded.factor(jnp.asarray(D), jnp.asarray(E))
+        xs = np.asarray(_banded.solve(L, F, jnp.asarray(R)))
+        np.testing.assert_allclose(X, xs, rtol=1e-10, atol=1e-12 * np.abs(xs).max())
+    # an indefinite block shows up as a non-finite solve, as with the scan
+    D[K // 2] -= 100.0 * np.eye(b)
+    levels, root = _banded.cyclic_factor(jnp.asarray(D), jnp.asarray(E))
+    assert not np.all(np.isfinite(np.asarray(_banded.cyclic_solve(levels, root, jnp.asarray(R)))))
+
+
 # ---------------------------------------------------------------- (b) structured Hessian == AD
 
 
