@@ -13,9 +13,12 @@ checks it in continuous time:
   flagged).
 
 A plan that fails a check is re-solved on a mesh with twice the segments, warm-started from the
-last solution, up to `max_refinements` times (a solve that did not converge is first retried
-once from a converged solve on half the mesh, when there is one) (the recovery that removed the spurious optimum
-seen with IPOPT on `paper-fig10` at 50 segments).  A solve that stops at the iteration limit
+last solution when that converged (else from the default guess), up to `max_refinements` times
+(the recovery that removed the spurious optimum seen with IPOPT on `paper-fig10` at 50
+segments).  Two retries on the way: a first solve that did not converge is retried once from a
+converged solve on half the mesh, when there is one; and a refined solve that, warm-started
+from a converged plan that failed its checks, does not converge is repeated on the same mesh
+from the default guess.  A solve that stops at the iteration limit
 close to feasibility (defects below 1e-3) is first restarted once from its own iterate on the
 same mesh (a fresh barrier sequence; on the fastest `paper-fig10` case this converged, to a
 shorter T*, where the first run wandered).  `plan_batch` solves a batch in one `vmap` and
@@ -181,6 +184,7 @@ def plan(
     n = num_segments
     t_total = 0.0
     compile_time = math.nan
+    warm_refined = False  # this mesh was refined from a converged plan that failed a check
     for round_ in range(max_refinements + 1):
         sol, elapsed = _solve_one(ocp, params, n, method, options, guess)
         if round_ == 0 and measure_compile:
@@ -195,6 +199,14 @@ def plan(
             # iterate (a fresh barrier sequence) before refining the mesh.
             history.append(_entry(n, "max_iterations (restarted)", sol, elapsed))
             sol, elapsed = _solve_one(ocp, params, n, method, options, sol)
+            t_total += elapsed
+        if refine and warm_refined and int(sol.status) != RESULTS.converged:
+            # The coarse plan was a spurious grid optimum and led this mesh astray (paper-4.2's
+            # w3 = 1 case: 25 segments converged but failed the checks, the 50-segment re-solve
+            # from it ended infeasible, from the default guess it is ok): try this mesh again
+            # from the default guess before refining further.
+            history.append(_entry(n, f"warm start: {RESULTS.describe(sol.status)}", sol, elapsed))
+            sol, elapsed = _solve_one(ocp, params, n, method, options, dt.default_guess(params))
             t_total += elapsed
         A = an.analyze_jit(config, ocp, params, sol, per_segment)
         checks = make_checks(params, sol, A)
@@ -227,6 +239,7 @@ def plan(
         # A failed solve is a poor warm start (its final time may have drifted far): start the
         # finer mesh from the default guess then.
         guess, n = (sol if checks.converged else dt.default_guess(params)), 2 * n
+        warm_refined = checks.converged
     return Plan(label, params, config, sol, A, checks, history, t_total, compile_time)
 
 
