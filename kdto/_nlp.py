@@ -364,16 +364,7 @@ class NewtonSystem(eqx.Module):
         R2 = self.R2 * kz[2:, :, None] * kz[:-2, None, :]
         C = self.C * kz * kt
         D = self.D * kt + (1.0 - kt) * diag_T
-        return NewtonSystem(
-            P=P,
-            Q=Q,
-            R2=R2,
-            C=C,
-            D=D,
-            hermite=self.hermite,
-            free_time=self.free_time,
-            linear_solver=self.linear_solver,
-        )
+        return eqx.tree_at(lambda a: (a.P, a.Q, a.R2, a.C, a.D), self, (P, Q, R2, C, D))
 
     def superblocks(self, delta):
         P, Q, R2, C = self.P, self.Q, self.R2, self.C
