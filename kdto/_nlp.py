@@ -396,20 +396,17 @@ class NewtonSystem(eqx.Module):
         """Factor H + delta I (block-banded Cholesky, then the Schur complement of the final
         time); NaN in the factor means the matrix is not positive definite."""
         Dblk, Eblk, Cblk = self.superblocks(delta)
-        if self.linear_solver == "cyclic":
-            L, F = _banded.cyclic_factor(Dblk, Eblk)
-        else:
-            L, F = _banded.factor(Dblk, Eblk)
-        fac = Factor(
-            L=L, F=F, C=Cblk, Y=jnp.zeros_like(Cblk), schur=jnp.ones((), Cblk.dtype),
-            free_time=self.free_time, linear_solver=self.linear_solver,
-        )  # fmt: skip
+        cyclic = self.linear_solver == "cyclic"
+        L, F = (_banded.cyclic_factor if cyclic else _banded.factor)(Dblk, Eblk)
         if self.free_time:
-            Y = fac.banded_solve(Cblk)
-            fac = eqx.tree_at(
-                lambda f: (f.Y, f.schur), fac, (Y, self.D + delta - jnp.sum(Cblk * Y))
-            )
-        return fac
+            Y = _banded_solve(self.linear_solver, L, F, Cblk)
+            schur = self.D + delta - jnp.sum(Cblk * Y)
+        else:
+            Y, schur = jnp.zeros_like(Cblk), jnp.ones((), Cblk.dtype)
+        return Factor(
+            L=L, F=F, C=Cblk, Y=Y, schur=schur, free_time=self.free_time,
+            linear_solver=self.linear_solver,
+        )  # fmt: skip
 
     def solve(self, rZ, rT, delta, frozen=False):
         """Solve (H + delta I) x = r; rZ (M, s) stage-ordered, rT scalar; with `frozen` the
@@ -432,6 +429,11 @@ class NewtonSystem(eqx.Module):
         return H.at[M * s, M * s].set(self.D)
 
 
+def _banded_solve(linear_solver, L, F, r):
+    """H_ZZ^{-1} r, r (K, b) in superblock layout, with the factor of either method."""
+    return (_banded.cyclic_solve if linear_solver == "cyclic" else _banded.solve)(L, F, r)
+
+
 class Factor(eqx.Module):
     """A factored `NewtonSystem` (see `NewtonSystem.factor`), reusable for several right-hand
     sides."""
@@ -444,17 +446,11 @@ class Factor(eqx.Module):
     free_time: bool = eqx.field(static=True)
     linear_solver: str = eqx.field(static=True, default="scan")
 
-    def banded_solve(self, r):
-        """The banded part alone: H_ZZ^{-1} r for r (K, b) in superblock layout."""
-        if self.linear_solver == "cyclic":
-            return _banded.cyclic_solve(self.L, self.F, r)
-        return _banded.solve(self.L, self.F, r)
-
     def solve(self, rZ, rT, frozen=False):
         M, s = rZ.shape
         K, b = self.C.shape
         rpad = jnp.concatenate([rZ, jnp.zeros((K * b // s - M, s), rZ.dtype)], 0).reshape(K, b)
-        y = self.banded_solve(rpad)
+        y = _banded_solve(self.linear_solver, self.L, self.F, rpad)
         if self.free_time:
             xT = jnp.where(frozen, 0.0, (rT - jnp.sum(self.C * y)) / self.schur)
             x = y - self.Y * xT

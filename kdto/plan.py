@@ -371,6 +371,7 @@ def plan_json(pl: Plan, scenario: str, method: str | None = None) -> dict:
     tg, tc, _, _ = _costs(A, sol, p)
     t_n, x_n, u_n = sol.nodes
     cfg = pl.config
+    x_euler = dt.euler_states(cfg, x_n)
     bm = _base_json(A.base_momentum)
     br = _base_json(A.base_rigid)
     bm["t_s"] = A.t
@@ -421,14 +422,14 @@ def plan_json(pl: Plan, scenario: str, method: str | None = None) -> dict:
             "compile_time_s": pl.compile_time_s,
             "history": pl.history,
         },
-        "nodes": {"t_s": t_n, "states": dt.euler_states(cfg, x_n), "controls": u_n},
+        "nodes": {"t_s": t_n, "states": x_euler, "controls": u_n},
         "dense": {"t_s": A.t, "states": A.states, "controls": A.controls},
         "end_effectors": {"position_m": A.ee_position, "twist": A.ee_twist},
         "joints": {"t_s": A.t, "q_rad": A.q, "qdot_rad_s": A.qdot, "qddot_rad_s2": A.qddot},
         "closure_residual_m": float(np.max(np.asarray(A.closure_position))),
         "closure_residual_rad": float(np.max(np.asarray(A.closure_orientation))),
         "manipulability": A.manipulability,
-        "reach": _reach_json(p, dt.euler_states(cfg, x_n), A.states),
+        "reach": _reach_json(p, x_euler, A.states),
         "disturbance_wrench": {
             "t_s": A.t,
             "force_N": A.disturbance[:, :3],
