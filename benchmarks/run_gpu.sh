@@ -2,8 +2,9 @@
 # The GPU benchmark session (one `run` call of the device tool; see benchmarks/RESULTS.md).
 #
 #   bash benchmarks/run_gpu.sh STEP:SECONDS...
-#     STEP: batch64 batchcr batch32 roofline sharded simulate (batchcr: batch64's problems with
-#     the cyclic-reduction KKT factorization, BATCHES_CR, BATCH_ARGS_CR, no IPOPT); each gets at most SECONDS and at most
+#     STEP: batch64 batchcr batch32 roofline sharded simulate stream (batchcr: batch64's problems with
+#     the cyclic-reduction KKT factorization, BATCHES_CR, BATCH_ARGS_CR, no IPOPT; stream:
+#     bench_stream.py, SPROBLEMS, SSLOTS, STREAM_ARGS); each gets at most SECONDS and at most
 #     what is left of DEADLINE (default 560 s from the start).  BATCH_ARGS: extra flags for the
 #     float64 bench_batch step (e.g. --no-check).
 #
@@ -51,6 +52,9 @@ for arg in "$@"; do
       timeout "$t" python3 benchmarks/roofline.py --batches ${RBATCHES:-64 4096} 2>&1 | log ;;
     sharded)
       timeout "$t" python3 benchmarks/bench_sharded.py --counts 1 --per-device ${PERDEV:-512} 2>&1 | log ;;
+    stream)
+      timeout "$t" python3 benchmarks/bench_stream.py --problems ${SPROBLEMS:-2048} --slots ${SSLOTS:-256 1024} \
+        ${STREAM_ARGS:---max-iterations 250 --batch-baseline --ipopt-problems 16} 2>&1 | log ;;
     simulate)
       timeout "$t" python3 benchmarks/bench_simulate.py --batches 1 64 1024 2>&1 | log ;;
   esac

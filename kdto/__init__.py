@@ -5,8 +5,8 @@ target to rest with the least disturbance to its base (Yan, Yuan, Xu, Hu, Liang)
 
 The public surface:
 
-- the generic optimal-control layer: `OCP`, `solve`, `solve_batch`, `solve_refined`, `Guess`,
-  `Solution`, `SolverOptions`, `RESULTS`, `evaluate_continuous`;
+- the generic optimal-control layer: `OCP`, `solve`, `solve_batch`, `solve_stream`,
+  `solve_refined`, `Guess`, `Solution`, `SolverOptions`, `RESULTS`, `evaluate_continuous`;
 - the space robot: `models` (MJCF loader), `rotations`, `target`, `robot`;
 - the detumbling client: `detumble` (the OCP of eq. 31), `analysis`, `plan`, `scenarios`;
 - `setup()` (float64 and the persistent compilation cache, for notebooks and scripts);
@@ -31,6 +31,7 @@ from . import (
 from ._continuous import ContinuousEvaluation, evaluate_continuous
 from ._solution import RESULTS, Solution, SolverOptions
 from ._solve import Guess, solve, solve_batch, solve_refined
+from ._stream import solve_stream
 from .config import setup
 from .ocp import OCP
 from .robot import RobotModel

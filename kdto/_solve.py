@@ -183,11 +183,7 @@ def _build_nlp(
 def _optimize(p, ocp, tr, options, scaling, z0):
     """Run the augmented Lagrangian; differentiable in `p` by the implicit function theorem."""
     nlp = _build_nlp(ocp, tr, p, scaling, options.linear_solver)
-    if options.inner == "ipm":
-        from ._interior_point import InteriorPoint
-
-        return InteriorPoint(options).run(nlp, z0)
-    return _auglag.AugmentedLagrangian(options).run(nlp, z0)
+    return _solver(options).run(nlp, z0)
 
 
 @_optimize.def_fwd
@@ -213,7 +209,9 @@ def _optimize_bwd(st, grad_obj, perturbed, p, ocp, tr, options, scaling, z0):
     return jax.tree_util.tree_map(lambda g, d: g if d else None, pbar, perturbed)
 
 
-def _solve_impl(ocp: OCP, p, guess, tr: Transcription, options: SolverOptions) -> Solution:
+def _prepare(ocp: OCP, p, guess, tr: Transcription, options: SolverOptions):
+    """The NLP's scaling and starting point for parameters `p` (held fixed under
+    differentiation)."""
     dtype = tr.mesh.dtype
     r0 = ocp.resolve(jax.lax.stop_gradient(p), dtype)
     X0, U0, T0 = jax.lax.stop_gradient(_initial_guess(ocp, r0, tr, guess))
@@ -221,8 +219,26 @@ def _solve_impl(ocp: OCP, p, guess, tr: Transcription, options: SolverOptions) -
     scaling = _scaling(ocp, r0, tr, X0, U0, T0, jax.lax.stop_gradient(p), options)
     nlp0 = _build_nlp(ocp, tr, jax.lax.stop_gradient(p), scaling)
     z0 = jax.lax.stop_gradient(nlp0.pack(X0, U0, T0))
-    st = _optimize(p, ocp, tr, options, scaling, z0)
+    return scaling, z0
 
+
+def _solver(options: SolverOptions):
+    if options.inner == "ipm":
+        from ._interior_point import InteriorPoint
+
+        return InteriorPoint(options)
+    return _auglag.AugmentedLagrangian(options)
+
+
+def _solve_impl(ocp: OCP, p, guess, tr: Transcription, options: SolverOptions) -> Solution:
+    scaling, z0 = _prepare(ocp, p, guess, tr, options)
+    st = _optimize(p, ocp, tr, options, scaling, z0)
+    return _finish(ocp, p, tr, scaling, st)
+
+
+def _finish(ocp: OCP, p, tr: Transcription, scaling: Scaling, st) -> Solution:
+    """The `Solution` of a final solver state `st` (unscaled trajectory, multipliers, checks)."""
+    dtype = tr.mesh.dtype
     nlp = _build_nlp(ocp, tr, p, scaling)
     lo, hi = nlp.lower, nlp.upper
     xs, f_scale = scaling.x_scale, scaling.f_scale
@@ -448,6 +464,14 @@ def solve_batch(
             num_segments=num_segments, method=method, guess=guess, guess_batched=guess_batched,
             mesh=mesh, options=options,
         )  # fmt: skip
+    ocp, p_batch, guess, tr, options = _batch_inputs(
+        ocp, p_batch, guess, guess_batched, num_segments, method, mesh, options
+    )
+    return _solve_batch_jit(ocp, p_batch, guess, tr, options, guess_batched)
+
+
+def _batch_inputs(ocp, p_batch, guess, guess_batched, num_segments, method, mesh, options):
+    """Checked and cast (ocp, p_batch, guess, transcription, options) of a batched solve."""
     _check_ocp(ocp)
     options = options or SolverOptions()
     if options.batch not in ("vmap", "map"):
@@ -461,9 +485,7 @@ def solve_batch(
     else:
         guess = _check_guess(ocp, guess)
     tr = _transcription(num_segments, method, mesh, dtype)
-    return _solve_batch_jit(
-        _cast(ocp, dtype), _cast(p_batch, dtype), _cast(guess, dtype), tr, options, guess_batched
-    )
+    return _cast(ocp, dtype), _cast(p_batch, dtype), _cast(guess, dtype), tr, options
 
 
 def solve_refined(

@@ -325,3 +325,119 @@ def test_singularity_avoidance_raises_the_minimum_manipulability(sec42):
     # the w3 = 0 case obeys its bound; the w3 = 1 case pays in time and disturbance
     lb = float(dt.lower_bound(sec42[0].params))
     assert lb <= sec42[0].checks.cost_continuous
+
+
+# ------------------------------------------------------------- the refinement logic, scripted
+# `kdto.plan.plan`'s decisions (restart, coarse start, same-mesh retry, refinement) exercised
+# on scripted solves: the real triggers are slow scenarios (paper-4.2, paper-fig10), so here the
+# solver and the checks are replaced by a script keyed on (segments, kind of guess).
+
+
+class _FakeSol:
+    def __init__(self, n, guess, status, ok, max_defect=1e-9):
+        self.n, self.guess, self.status, self.ok = n, guess, int(status), ok
+        self.T = float(n)
+        self.max_defect = max_defect
+        self.converged = int(status) == kdto.RESULTS.converged
+
+
+def _scripted_plan(monkeypatch, script, **kw):
+    """Run `P.plan` with solves answered by `script[(segments, guess kind)]` = (status, ok[,
+    max_defect]); the guess kind is "default", "warm<n>" (a solution on n segments) or "params".
+    Returns (plan, list of (segments, guess kind) solved, in order)."""
+    calls = []
+
+    def kind(g):
+        return "default" if isinstance(g, str) else f"warm{g.n}"
+
+    def solve_one(ocp, p, n, method, options, guess):
+        key = (n, kind(guess))
+        calls.append(key)
+        return _FakeSol(n, key[1], *script[key]), 0.0
+
+    def checks(p, sol, A):
+        c = dict.fromkeys(("gap_ok", "bound_ok", "resim_ok", "closure_ok"), sol.ok)
+        return P.Checks(
+            converged=sol.converged, status=kdto.RESULTS(sol.status).name,
+            max_defect=sol.max_defect, cost_grid=1.0, cost_continuous=1.0, gap=0.0,
+            lower_bound=0.0, resim_error=0.0, closure_m=0.0, min_cos_beta=1.0,
+            beta_at_bound=False, **c,
+        )  # fmt: skip
+
+    monkeypatch.setattr(P, "_solve_one", solve_one)
+    monkeypatch.setattr(P, "make_checks", checks)
+    monkeypatch.setattr(P.an, "analyze_jit", lambda *a: None)
+    monkeypatch.setattr(P.dt, "default_guess", lambda p: "default")
+    monkeypatch.setattr(P.dt, "detumble_ocp", lambda config: None)
+    pl = P.plan(None, kw.pop("config", object()), measure_compile=False, **kw)
+    return pl, calls
+
+
+R = kdto.RESULTS
+
+
+def test_plan_retries_a_mesh_from_the_default_guess_after_a_failed_warm_start(monkeypatch):
+    # paper-4.2 w3 = 1: 25 converges but fails its checks, 50 from it is infeasible, 50 from the
+    # default guess is ok.
+    script = {
+        (25, "default"): (R.converged, False),
+        (50, "warm25"): (R.infeasible, False),
+        (50, "default"): (R.converged, True),
+    }
+    pl, calls = _scripted_plan(monkeypatch, script, num_segments=25)
+    assert calls == [(25, "default"), (50, "warm25"), (50, "default")]
+    assert pl.checks.ok and pl.solution.n == 50 and pl.solution.guess == "default"
+    assert [h["segments"] for h in pl.history] == [25, 50, 50]
+    assert pl.history[1]["status"].startswith("warm start")
+
+
+def test_plan_does_not_retry_after_a_failed_default_start(monkeypatch):
+    # The retry is only for a warm start from a check-failing converged plan: a failed solve
+    # refines from the default guess and is not repeated.
+    script = {
+        (50, "default"): (R.infeasible, False),
+        (25, "default"): (R.infeasible, False),
+        (100, "default"): (R.converged, True),
+    }
+    pl, calls = _scripted_plan(monkeypatch, script, num_segments=50)
+    assert calls == [(50, "default"), (25, "default"), (100, "default")]
+    assert pl.checks.ok and pl.solution.n == 100
+    assert "coarse start" in pl.history[1]["status"]
+
+
+def test_plan_starts_a_failed_first_mesh_again_from_a_converged_coarse_mesh(monkeypatch):
+    script = {
+        (100, "default"): (R.infeasible, False),
+        (50, "default"): (R.converged, True),
+        (100, "warm50"): (R.converged, True),
+    }
+    pl, calls = _scripted_plan(monkeypatch, script, num_segments=100)
+    assert calls == [(100, "default"), (50, "default"), (100, "warm50")]
+    assert pl.checks.ok and pl.solution.guess == "warm50"
+
+
+def test_plan_restarts_an_iteration_limit_near_feasibility_from_its_own_iterate(monkeypatch):
+    script = {
+        (50, "default"): (R.max_iterations, False, 1e-5),
+        (50, "warm50"): (R.converged, True),
+    }
+    pl, calls = _scripted_plan(monkeypatch, script, num_segments=50)
+    assert calls == [(50, "default"), (50, "warm50")]
+    assert pl.checks.ok and pl.history[0]["status"] == "max_iterations (restarted)"
+
+
+def test_plan_without_refinement_solves_once(monkeypatch):
+    script = {(50, "default"): (R.max_iterations, False, 1e-5)}
+    pl, calls = _scripted_plan(monkeypatch, script, num_segments=50, refine=False)
+    assert calls == [(50, "default")] and not pl.checks.ok
+
+
+def test_plan_stops_after_max_refinements(monkeypatch):
+    script = {
+        (25, "default"): (R.converged, False),
+        (50, "warm25"): (R.converged, False),
+        (100, "warm50"): (R.converged, False),
+    }
+    pl, calls = _scripted_plan(monkeypatch, script, num_segments=25, max_refinements=2)
+    assert calls == [(25, "default"), (50, "warm25"), (100, "warm50")]
+    assert not pl.checks.ok and len(pl.history) == 3

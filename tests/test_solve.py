@@ -247,6 +247,45 @@ def test_batch_map_mode_equals_vmap_with_per_member_iterations():
         kdto.solve_batch(BLOCK_P, p, num_segments=N_SEG, options=SolverOptions(batch="pmap"))
 
 
+@pytest.mark.parametrize("inner", ["newton", "ipm"])
+def test_solve_stream_equals_solve_batch_member_by_member(inner):
+    """`solve_stream` with fewer slots than members (finished slots refilled every `chunk`
+    iterations) returns, in member order, what `solve_batch` returns: same statuses and
+    iteration counts, the bad member included."""
+    p = _batch_params()
+    p_bad = {"xf": p["xf"], "umax": p["umax"].at[5].set(3.0)}
+    opts = SolverOptions(inner=inner)
+    # A batched guess under the interior point (refills copy each member's own guess).
+    guess = kdto.Guess(T=jnp.ones(16)) if inner == "ipm" else None
+    kw = dict(num_segments=N_SEG, options=opts, guess=guess, guess_batched=guess is not None)
+    ref = kdto.solve_batch(BLOCK_P, p_bad, **kw)
+    seen = []
+    st = kdto.solve_stream(
+        BLOCK_P, p_bad, slots=3, chunk=2, progress=lambda k, n: seen.append((k, n)), **kw
+    )
+    np.testing.assert_array_equal(np.asarray(st.status), np.asarray(ref.status))
+    assert int(st.status[5]) != RESULTS.converged
+    np.testing.assert_array_equal(np.asarray(st.iterations.outer), np.asarray(ref.iterations.outer))
+    np.testing.assert_array_equal(np.asarray(st.iterations.inner), np.asarray(ref.iterations.inner))
+    for field in ("cost", "T", "x", "u", "kkt_residual"):
+        np.testing.assert_allclose(
+            np.asarray(getattr(st, field)), np.asarray(getattr(ref, field)), rtol=1e-8, atol=1e-8
+        )
+    # Progress: called after each chunk, counting up to every member.
+    assert seen[-1] == (16, 16) and len(seen) > 16 // 3
+    assert all(a[0] <= b[0] for a, b in zip(seen, seen[1:], strict=False))
+
+
+def test_solve_stream_rejects_bad_arguments():
+    p = _batch_params()
+    with pytest.raises(ValueError, match="slots"):
+        kdto.solve_stream(BLOCK_P, p, slots=0)
+    with pytest.raises(ValueError, match="cannot be traced"):
+        jax.jit(lambda q: kdto.solve_stream(BLOCK_P, q, num_segments=N_SEG).cost)(p)
+    with pytest.raises(ValueError, match="needs a guess"):
+        kdto.solve_stream(BLOCK_P, p, guess_batched=True, num_segments=N_SEG)
+
+
 def test_batch_guess_shapes_are_checked():
     """A guess with a batch axis passed as a shared one, a batched guess whose axis does not
     match the batch, or guess_batched without a guess: a ValueError before anything compiles."""

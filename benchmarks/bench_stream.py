@@ -1,0 +1,142 @@
+"""Streamed solves (`kdto.solve_stream`) against one vmapped `solve_batch`, on the same problems.
+
+    .venv/bin/python benchmarks/bench_stream.py --problems 64 --slots 8 16 [--batch-baseline]
+
+For `random-N` (50 Hermite-Simpson segments, the detumbling default solver): per slot count,
+the wall time of a second call (the first one compiles; its excess is reported as compile),
+solves per second, fraction converged and per-member iterations; with `--batch-baseline` also
+one `solve_batch` over all N problems (vmap: the batch runs until its slowest member is done),
+and with `--ipopt-problems K` IPOPT's one-core rate on the first K (the `ratio` column).
+Rows go to benchmarks/results/bench_stream.json (merged on problems, slots, chunk, device,
+dtype, max_iterations, linear_solver, kind).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import _common as C
+import numpy as np
+
+KEYS = ("problems", "slots", "chunk", "device", "dtype", "max_iterations", "linear_solver", "kind")
+
+
+def _timed(jax, fn, repeats):
+    t0 = time.perf_counter()
+    sol = jax.block_until_ready(fn())
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        sol = jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t0)
+    return sol, first, min(times)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--problems", type=int, default=64)
+    ap.add_argument("--slots", type=int, nargs="+", default=[8, 16])
+    ap.add_argument("--chunk", type=int, default=20)
+    ap.add_argument("--segments", type=int, default=50)
+    ap.add_argument("--dtype", default="float64", choices=("float64", "float32"))
+    ap.add_argument("--max-iterations", type=int, default=None)
+    ap.add_argument("--linear-solver", default="scan", choices=("scan", "cyclic"))
+    ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--batch-baseline", action="store_true", help="also one solve_batch of all")
+    ap.add_argument(
+        "--ipopt-problems", type=int, default=0, help="IPOPT (one core) on the first K problems"
+    )
+    ap.add_argument("--out", default=str(C.RESULTS / "bench_stream.json"))
+    a = ap.parse_args(argv)
+
+    jax = C.setup_jax(a.dtype)
+    import dataclasses
+
+    import kdto
+
+    meta = C.machine(jax)
+    kw = dict(linear_solver=a.linear_solver, dtype=a.dtype)
+    if a.max_iterations:
+        kw["max_iterations"] = a.max_iterations
+    options = dataclasses.replace(kdto.plan.DEFAULT_OPTIONS, **kw)
+    print(
+        f"bench_stream on {meta['device']}; jax {meta['jax']}; {meta['date']}; "
+        f"random-{a.problems}, {a.segments} segments, {a.dtype}, "
+        f"max_iterations={options.max_iterations}, linear_solver={options.linear_solver}",
+        flush=True,
+    )
+    sc = kdto.scenarios.get(f"random-{a.problems}")
+    ocp = kdto.detumble.detumble_ocp(sc.config)
+    guess = jax.vmap(kdto.detumble.default_guess)(sc.params)
+    common = dict(num_segments=a.segments, guess=guess, guess_batched=True, options=options)
+    ipopt = None
+    if a.ipopt_problems:
+        from bench_batch import ipopt_throughput
+
+        ipopt, _ = ipopt_throughput(sc.params, a.ipopt_problems, a.segments, "hermite_simpson",
+                                    None, parallel=False)  # fmt: skip
+        print(
+            f"  IPOPT (one core) on {ipopt['problems']} problems: {ipopt['solves_per_s']:.3f} "
+            f"solves/s, success {ipopt['success_fraction']:.2f}",
+            flush=True,
+        )
+    runs = [("stream", s) for s in a.slots]
+    if a.batch_baseline:
+        runs.append(("batch", a.problems))
+    rows = []
+    for kind, slots in runs:
+        if kind == "stream":
+            fn = lambda s=slots: kdto.solve_stream(ocp, sc.params, slots=s, chunk=a.chunk, **common)
+        else:
+            fn = lambda: kdto.solve_batch(ocp, sc.params, **common)
+        sol, first, wall = _timed(jax, fn, a.repeats)
+        it = np.asarray(sol.iterations.outer)
+        st = C.violation_stats(sol)
+        row = {
+            "kind": kind,
+            "problems": a.problems,
+            "slots": slots,
+            "chunk": a.chunk if kind == "stream" else None,
+            "device": meta["device"],
+            "dtype": a.dtype,
+            "max_iterations": options.max_iterations,
+            "linear_solver": options.linear_solver,
+            "segments": a.segments,
+            "wall_s": wall,
+            "first_call_s": first,
+            "compile_s": max(first - wall, 0.0),
+            "solves_per_s": a.problems / wall,
+            "converged_solves_per_s": st["converged"] / wall,
+            **st,
+            "iterations_median": float(np.median(it)),
+            "iterations_mean": float(it.mean()),
+            "iterations_max": int(it.max()),
+            "member_iterations_per_s": float(it.sum()) / wall,
+            "date": meta["date"],
+            "load_average": C.load_average(),
+            "host_cpu": meta["host_cpu"],
+            "jax": meta["jax"],
+        }
+        if ipopt is not None:
+            row.update(
+                ipopt_solves_per_s=ipopt["solves_per_s"],
+                ipopt_problems=ipopt["problems"],
+                ipopt_success_fraction=ipopt["success_fraction"],
+                ratio=row["solves_per_s"] / ipopt["solves_per_s"],
+            )
+        rows.append(row)
+        print(
+            f"  {kind:6s} slots={slots:5d}: {wall:8.2f} s ({row['compile_s']:.1f} s compile), "
+            f"{row['solves_per_s']:.3f} solves/s, converged {st['converged']}/{a.problems}, "
+            f"iterations median {row['iterations_median']:.0f} max {row['iterations_max']}, "
+            f"{row['member_iterations_per_s']:.0f} member-iterations/s",
+            flush=True,
+        )
+    C.merge_rows(a.out, rows, KEYS)
+    print(f"  rows -> {a.out}")
+
+
+if __name__ == "__main__":
+    main()
