@@ -50,11 +50,24 @@ def _run_one(ocp, p, scaling, st, tr, options, k):
     return jax.lax.while_loop(cond, body, (st, jnp.zeros((), jnp.int32)))[0]
 
 
-@eqx.filter_jit
 def _init_slots(ocp, p, guess, tr, options, guess_batched):
     return eqx.filter_vmap(
         lambda pp, g: _init_one(ocp, pp, g, tr, options), in_axes=(0, 0 if guess_batched else None)
     )(p, guess)
+
+
+# Every host-side step below is one jitted program of fixed shapes (the slots, the batch), so a
+# refill of any number of slots reuses the same compiled code: eager indexing with index arrays
+# of varying length would compile new gathers and scatters for every leaf at every new size.
+
+
+@eqx.filter_jit
+def _start(ocp, p_batch, guess, tr, options, guess_batched, slots):
+    first = lambda tree: jax.tree_util.tree_map(lambda a: a[:slots], tree)
+    p_s = first(p_batch)
+    g_s = first(guess) if guess_batched else guess
+    scaling, st = _init_slots(ocp, p_s, g_s, tr, options, guess_batched)
+    return p_s, g_s, scaling, st
 
 
 @eqx.filter_jit
@@ -64,17 +77,39 @@ def _run_slots(ocp, p, scaling, st, tr, options, k):
     )
 
 
+def _where_rows(mask, new, old):
+    return jax.tree_util.tree_map(
+        lambda a, b: jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b), new, old
+    )
+
+
 @eqx.filter_jit
-def _finish_all(ocp, p, scaling, st, tr):
+def _refill(ocp, p_batch, guess, tr, options, guess_batched, p_s, g_s, scaling, st, load, new):
+    """Slots where `load` take member `new` of the batch and start afresh; the others keep
+    their state."""
+    take = lambda tree: jax.tree_util.tree_map(lambda a: a[new], tree)
+    p_s = _where_rows(load, take(p_batch), p_s)
+    if guess_batched:
+        g_s = _where_rows(load, take(guess), g_s)
+    fresh = _init_slots(ocp, p_s, g_s, tr, options, guess_batched)
+    scaling, st = _where_rows(load, fresh, (scaling, st))
+    return p_s, g_s, scaling, st
+
+
+@eqx.filter_jit
+def _collect(buf, scaling, st, done_now, member):
+    """Write the slots finished in this chunk into their members' rows of `buf` (the others
+    into its spare last row)."""
+    spare = jax.tree_util.tree_leaves(buf)[0].shape[0] - 1
+    idx = jnp.where(done_now, member, spare)
+    return jax.tree_util.tree_map(lambda b, a: b.at[idx].set(a), buf, (scaling, st))
+
+
+@eqx.filter_jit
+def _finish_all(ocp, p, buf, tr):
+    n = jax.tree_util.tree_leaves(p)[0].shape[0]
+    scaling, st = jax.tree_util.tree_map(lambda a: a[:n], buf)
     return eqx.filter_vmap(lambda pp, sc, s: _finish(ocp, pp, tr, sc, s))(p, scaling, st)
-
-
-def _take(tree, idx):
-    return jax.tree_util.tree_map(lambda a: a[idx], tree)
-
-
-def _put(tree, idx, new):
-    return jax.tree_util.tree_map(lambda a, b: a.at[idx].set(b), tree, new)
 
 
 def solve_stream(
@@ -112,34 +147,30 @@ def solve_stream(
     slots = min(slots, n)
     member = np.arange(slots)  # the member in each slot; -1: finished, nothing left to load
     pending = slots
-    p_s = _take(p_batch, member)
-    g_s = _take(guess, member) if guess_batched else guess
-    scaling, st = _init_slots(ocp, p_s, g_s, tr, options, guess_batched)
-    finished_members, finished = [], []
+    p_s, g_s, scaling, st = _start(ocp, p_batch, guess, tr, options, guess_batched, slots)
+    buf = jax.tree_util.tree_map(
+        lambda a: jnp.zeros((n + 1,) + a.shape[1:], a.dtype), (scaling, st)
+    )
+    finished = 0
     while True:
         st = _run_slots(ocp, p_s, scaling, st, tr, options, chunk)
         done = np.asarray(st.done) & (member >= 0)
-        free = np.flatnonzero(done)
-        if free.size:
-            finished_members.append(member[free])
-            finished.append(_take((scaling, st), free))
-            member[free] = -1
-            load = free[: max(0, n - pending)]
+        if done.any():
+            buf = _collect(buf, scaling, st, done, np.maximum(member, 0))
+            finished += int(done.sum())
+            member[done] = -1
+            load = np.flatnonzero(done)[: max(0, n - pending)]
             if load.size:
-                new = np.arange(pending, pending + load.size)
+                member[load] = np.arange(pending, pending + load.size)
                 pending += load.size
-                member[load] = new
-                p_s = _put(p_s, load, _take(p_batch, new))
-                if guess_batched:
-                    g_s = _put(g_s, load, _take(guess, new))
-                # A fresh start in every slot, kept only where a new member was loaded (fixed
-                # shapes: one compiled init whatever the number of refills).
-                sc_new, st_new = _init_slots(ocp, p_s, g_s, tr, options, guess_batched)
-                scaling, st = _put((scaling, st), load, _take((sc_new, st_new), load))
+                mask = np.zeros(slots, bool)
+                mask[load] = True
+                p_s, g_s, scaling, st = _refill(
+                    ocp, p_batch, guess, tr, options, guess_batched, p_s, g_s, scaling, st,
+                    mask, np.maximum(member, 0),
+                )  # fmt: skip
         if progress is not None:
-            progress(int(sum(m.size for m in finished_members)), n)
+            progress(finished, n)
         if np.all(member < 0):
             break
-    order = np.argsort(np.concatenate(finished_members))
-    sc_all, st_all = jax.tree_util.tree_map(lambda *a: jnp.concatenate(a)[order], *finished)
-    return _finish_all(ocp, p_batch, sc_all, st_all, tr)
+    return _finish_all(ocp, p_batch, buf, tr)
