@@ -166,6 +166,22 @@ def violation_stats(sol) -> dict:
     }
 
 
+def timed(fn, repeats: int):
+    """(result, first call's seconds, list of `repeats` later calls' seconds) of `fn()`, each
+    call waited for (`jax.block_until_ready`): the first includes any compilation."""
+    import jax
+
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn())
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t0)
+    return out, first, times
+
+
 class Timer:
     def __enter__(self):
         self.t0 = time.perf_counter()

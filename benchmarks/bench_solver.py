@@ -51,14 +51,7 @@ def run_one(name, n, method, inner, repeats=3):
     ocp, truth = PROBLEMS[name]
     opts = kdto.SolverOptions(inner=inner)
     f = jax.jit(lambda: kdto.solve(ocp, {}, num_segments=n, method=method, options=opts))
-    t0 = time.perf_counter()
-    sol = jax.block_until_ready(f())
-    first = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        sol = jax.block_until_ready(f())
-        times.append(time.perf_counter() - t0)
+    sol, first, times = C.timed(f, repeats)
     wall = statistics.median(times)
     value = float(sol.cost) if name == "block_move" else float(sol.T)
     return {

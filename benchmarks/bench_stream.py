@@ -14,24 +14,11 @@ dtype, max_iterations, linear_solver, kind).
 from __future__ import annotations
 
 import argparse
-import time
 
 import _common as C
 import numpy as np
 
 KEYS = ("problems", "slots", "chunk", "device", "dtype", "max_iterations", "linear_solver", "kind")
-
-
-def _timed(jax, fn, repeats):
-    t0 = time.perf_counter()
-    sol = jax.block_until_ready(fn())
-    first = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        sol = jax.block_until_ready(fn())
-        times.append(time.perf_counter() - t0)
-    return sol, first, min(times)
 
 
 def main(argv=None):
@@ -91,7 +78,8 @@ def main(argv=None):
             fn = lambda s=slots: kdto.solve_stream(ocp, sc.params, slots=s, chunk=a.chunk, **common)
         else:
             fn = lambda: kdto.solve_batch(ocp, sc.params, **common)
-        sol, first, wall = _timed(jax, fn, a.repeats)
+        sol, first, times = C.timed(fn, a.repeats)
+        wall = min(times)
         it = np.asarray(sol.iterations.outer)
         st = C.violation_stats(sol)
         row = {
