@@ -7,8 +7,8 @@ STAMP  := $(VENV)/.kdto-installed
 OUT    ?= results
 export JAX_ENABLE_X64 := 1
 export PYTHONUNBUFFERED := 1
-# XLA:CPU's multi-threaded Eigen pool can deadlock in long nested while loops (kdto/config.py).
-export XLA_FLAGS ?= --xla_cpu_multi_thread_eigen=false
+# XLA:CPU's thread pools are sized to one worker by kdto itself (`import kdto` sets NPROC=1;
+# kdto/config.py, docs/decisions/cpu-thread-pool.md); nothing to do here.
 
 .PHONY: install demo test test-slow lint format bench render-deps clean
 
@@ -22,12 +22,8 @@ $(STAMP): pyproject.toml constraints.txt | $(BIN)/python
 
 install: $(STAMP)
 
-# On a machine of <= 2 cores the demo runs on one core: there XLA:CPU (jaxlib 0.10.2) was seen to
-# hang in block_until_ready with every thread parked, and one core avoided it (README).
-PIN := $(shell [ "$$(nproc)" -le 2 ] && command -v taskset >/dev/null && echo "taskset -c 0")
-
 demo: $(STAMP) render-deps
-	$(PIN) $(BIN)/kdto demo --out $(OUT)
+	$(BIN)/kdto demo --out $(OUT)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

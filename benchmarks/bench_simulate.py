@@ -9,8 +9,9 @@ Without `--plan`, each case holds the MJCF's initial configuration with a random
 consistent) initial velocity: the same controller, constraint solve and RK4 step as a planned
 manoeuvre, without having to plan first.  The persistent compilation cache is off, so the
 compile time is honest; compile (trace + lower + XLA) is the first call minus a compiled call,
-and every clock stops after `block_until_ready`.  On a 2-core CPU run it under `taskset -c 0`
-(README, "Known limitations": vmapped XLA:CPU programs hung on two threads).  Prints a table and writes benchmarks/results/bench_simulate.json.
+and every clock stops after `block_until_ready`.  (Importing kdto sizes XLA:CPU's pools to one
+worker, which keeps the vmapped program from wedging: docs/decisions/cpu-thread-pool.md.)  Prints
+a table and writes benchmarks/results/bench_simulate.json.
 """
 
 from __future__ import annotations
@@ -80,9 +81,7 @@ def prepared(sim, plan, batch, seed=0):
 
 def bench_mjx(sim, cases, repeats):
     """MJX throughput through `Simulator.rollout`'s jitted program.  `compile_s` is the first
-    call minus a compiled call (tracing + lowering + XLA).  (Calling the ahead-of-time
-    `lower().compile()` executable instead hung in `block_until_ready` on jaxlib 0.10.2 CPU,
-    reproducibly, with every thread parked; the jitted call does not.)"""
+    call minus a compiled call (tracing + lowering + XLA)."""
     cs = [c for c, _ in cases]
     t0 = time.perf_counter()
     out = sim.rollout(cs)

@@ -24,6 +24,7 @@ element until all are done, and finished elements are frozen (the batching rule 
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 
 import equinox as eqx
@@ -34,6 +35,22 @@ import optax.tree_utils as otu
 from jaxtyping import Array, Bool, Float, Int
 
 from ._solution import RESULTS, SolverOptions
+
+#: Where `SolverOptions(verbose=True)` writes its per-iteration lines (INFO) and `kdto.solve`
+#: its compile times.
+logger = logging.getLogger("kdto")
+
+
+def _log_line(fmt: str, done, *values) -> None:
+    """The host side of a verbose iteration line (`jax.debug.callback`); a batch member that
+    is already done (still stepped, and discarded, by a vmapped `while_loop`) prints nothing."""
+    if not bool(done):
+        logger.info(fmt, *(v.item() for v in values))
+
+
+def log_iteration(fmt: str, done, *values) -> None:
+    """One verbose line from inside the compiled solver (`SolverOptions(verbose=True)`)."""
+    jax.debug.callback(lambda d, *v: _log_line(fmt, d, *v), done, *values)
 
 
 class NLP(eqx.Module):
@@ -292,6 +309,11 @@ class AugmentedLagrangian(eqx.Module):
             RESULTS.max_iterations,
         ).astype(jnp.int32)
         done = ~finite | converged | infeasible | (outer >= o.max_outer)
+        if o.verbose:
+            log_iteration(
+                "kdto al %4d  f %+.8e  viol %.2e  opt %.2e  penalty %.1e  barrier %.1e  "
+                "inner %d", st.done, outer, f, v, res.grad_norm, mu, st.barrier, res.iterations,
+            )  # fmt: skip
         new = ALState(
             z=z,
             mult=mult,

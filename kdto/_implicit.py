@@ -17,7 +17,9 @@ $J_c$ comes from forward-mode differentiation, and $K$ is solved densely by LU
 (`jnp.linalg.solve`), exact but $O((n_z + n_c)^3)$: about a second for 50 Hermite-Simpson
 segments of the 12-state detumbling problem on a laptop-class CPU.  The scaling of the NLP is
 held fixed (it does not change the optimum).  The gradient is only meaningful where the solve
-converged (`Solution.converged`).
+converged, so `kdto.solve` makes it NaN for every (batch member's) solve whose status is not
+`converged` (`kdto._solve._optimize_bwd` and `_finish`); the status comes out next to it with
+`jax.value_and_grad(..., has_aux=True)`.
 """
 
 from __future__ import annotations

@@ -55,7 +55,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from ._auglag import NLP, Multipliers, Violation, _maxabs, violation
+from ._auglag import NLP, Multipliers, Violation, _maxabs, log_iteration, violation
 from ._newton import (
     _TAU,
     _barrier_masks,
@@ -388,6 +388,15 @@ class InteriorPoint(eqx.Module):
         f_theta = jnp.where(frozen != st.frozen, jnp.inf, f_theta)
         f_phi = jnp.where(frozen != st.frozen, jnp.inf, f_phi)
         infeasible = infeasible & ~st.frozen
+        if o.verbose:
+            # IPOPT's columns: the iterate's objective (scaled), constraint violation and
+            # optimality error, the barrier weight of this step and its length (negative: a
+            # second-order correction; 0: rejected, or converged).
+            log_iteration(
+                "kdto ipm %4d  f %+.8e  viol %.2e  opt %.2e  barrier %.1e  step %+.2e",
+                st.done, st.outer, f, e_p, jnp.maximum(e_d, e_c), beta,
+                jnp.where(ok, jnp.where(use_soc, -alpha, alpha), 0.0),
+            )  # fmt: skip
         new = IPState(
             z=z1,
             mult=mult,

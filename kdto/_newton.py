@@ -140,7 +140,10 @@ def regularized_step(nlp, system, sigma, hold, g, delta_prev, return_factor=Fals
         system,
         (system.P + jax.vmap(jnp.diag)(bZ), system.D + (bT if nlp.free_time else 0.0)),
     )
-    system = system.restricted(hZ, hT if nlp.free_time else True, jnp.ones_like(bZ), jnp.ones(()))
+    # The time block's unit diagonal in the problem's dtype (a bare `jnp.ones(())` is float64
+    # under x64 and promoted a float32 solve's step to float64).
+    one = jnp.ones((), bZ.dtype)
+    system = system.restricted(hZ, hT if nlp.free_time else True, jnp.ones_like(bZ), one)
     gZ, gT = nlp.split(g)
 
     def body(t):

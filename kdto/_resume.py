@@ -5,12 +5,15 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 from collections.abc import Callable
 from pathlib import Path
 
 from ._io import read_json, write_json
 
 __all__ = ["run_chunked", "chunk_ranges"]
+
+log = logging.getLogger("kdto")
 
 
 def chunk_ranges(n: int, chunk: int) -> list[tuple[int, int]]:
@@ -34,8 +37,10 @@ def run_chunked(
     """Run `work(start, stop) -> list of n_items JSON-ready results` over [0, n) in chunks.
 
     Finished chunks live in `workdir/chunk_<start>_<stop>.json`, tagged with a hash of `meta`
-    (the problem definition); a chunk file whose tag differs is recomputed.  Returns all results
-    in order and counts `{"computed": k, "reused": k}`.
+    (the problem definition); a chunk file whose tag differs is recomputed, and so is one that
+    cannot be read (truncated, corrupt, wrong structure: any error), with a warning.  Returns
+    all results in order and counts `{"computed": k, "reused": k}`; a resume that reused chunks
+    says so (INFO on the `kdto` logger).
     """
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
@@ -45,16 +50,10 @@ def run_chunked(
     ranges = chunk_ranges(n, chunk)
     for i, (a, b) in enumerate(ranges):
         path = workdir / f"chunk_{a:08d}_{b:08d}.json"
-        items = None
-        if path.exists():
-            try:
-                saved = read_json(path)
-                if saved.get("tag") == tag and len(saved.get("items", [])) == b - a:
-                    items = saved["items"]
-                    counts["reused"] += 1
-            except (OSError, ValueError):
-                items = None
-        if items is None:
+        items = _load(path, tag, b - a) if path.exists() else None
+        if items is not None:
+            counts["reused"] += 1
+        else:
             items = work(a, b)
             if len(items) != b - a:
                 raise RuntimeError(f"chunk [{a}, {b}) returned {len(items)} items")
@@ -64,4 +63,27 @@ def run_chunked(
         results.extend(items)
         if progress is not None:
             progress(i + 1, len(ranges))
+    if counts["reused"]:
+        log.info(
+            "kdto: resumed from %s: reused %d of %d chunk(s), computed %d",
+            workdir, counts["reused"], len(ranges), counts["computed"],
+        )  # fmt: skip
     return results, counts
+
+
+def _load(path: Path, tag: str, size: int) -> list | None:
+    """A finished chunk's items, or None to recompute it (another problem's chunk, or one that
+    cannot be read: any error, with a warning)."""
+    try:
+        saved = read_json(path)
+        if not isinstance(saved, dict) or not isinstance(saved.get("items"), list):
+            raise ValueError("not a chunk file (no list 'items')")
+        if saved.get("tag") != tag:
+            log.debug("kdto: %s belongs to another problem definition; recomputing", path)
+            return None
+        if len(saved["items"]) != size:
+            raise ValueError(f"{len(saved['items'])} items, expected {size}")
+        return saved["items"]
+    except Exception as e:  # a damaged chunk is recomputed, never fatal
+        log.warning("kdto: chunk %s is unreadable (%s); recomputing it", path, e)
+        return None

@@ -14,7 +14,7 @@ import numpy as np
 
 from . import _io, models
 
-# One figure writer (atomic: temp file + rename) for the planner's and the simulator's figures.
+# One figure writer (`kdto._io.atomic_write`: unique temp file + rename) for the planner's and the simulator's figures.
 from .plotting import _plt, _save  # noqa: E402
 
 
@@ -222,6 +222,7 @@ def render_snapshots(
                 tried.append(f"{gl}: timed out")
                 continue
             if p.returncode == 0 and tmp_png.exists() and tmp_gif.exists():
+                # The child wrote into this private folder; `out` gets them atomically.
                 _io.atomic_write_bytes(png_path, tmp_png.read_bytes())
                 _io.atomic_write_bytes(gif_path, tmp_gif.read_bytes())
                 return [png_path, gif_path]

@@ -36,29 +36,48 @@ _MESSAGES = {
 }
 
 
+#: (constraint_tol, optimality_tol) defaults per dtype.  In float32 the exact optimum of the
+#: block move ends with scaled defects ~2e-7 and, with the interior point, a KKT residual
+#: ~4e-5 (float64's 1e-7 / 1e-6 are out of reach); the float32 defaults leave a margin.
+DEFAULT_TOLERANCES = {"float64": (1e-7, 1e-6), "float32": (1e-5, 1e-4)}
+
+#: float32 rounding (eps = 1.2e-7) keeps violation and residual above about these: a tighter
+#: explicit tolerance gets a warning from `kdto.solve`.
+FLOAT32_REACH = (1e-6, 1e-5)
+
+
 class SolverOptions(eqx.Module):
     r"""Options of `kdto.solve` (all static: changing one recompiles).
 
     - `constraint_tol`: max scaled constraint violation (defects in units of each state's scale,
       bounds in units of each variable's scale, user constraints as given).
     - `optimality_tol`: max-norm of the scaled Lagrangian gradient.
-    - `max_outer`, `max_inner`: augmented-Lagrangian and inner iteration limits (per outer
-      iteration); `max_linesearch`: zoom line-search steps.
-    - `penalty_init` (default: 10 for L-BFGS, 1e5 for Newton), `penalty_growth`,
-      `penalty_max` (default: 1e8 for L-BFGS, 1e6 for Newton): the penalty $\mu$ schedule in scaled units (PHR; Nocedal & Wright 2006,
-      Algorithm 17.4).
-    - `inner_tol_init`: the first inner tolerance; it falls tenfold per outer iteration down to
-      `optimality_tol`.
-    - `memory`: L-BFGS history length.
-    - `inner`: `"lbfgs"` (optax's L-BFGS with its zoom line search; the default) or `"newton"`
+      Both default (`None`) to what the dtype can reach: 1e-7 and 1e-6 in float64, 1e-5 and
+      1e-4 in float32 (`DEFAULT_TOLERANCES`); a value you pass is kept (`kdto.solve` warns
+      when it is below float32's reach).  The default is filled in at construction, so
+      `dataclasses.replace(options, dtype=...)` keeps the old dtype's values.
+    - `inner`: the solver, one documented default for every problem: `"ipm"` (the
+      default), a primal-dual interior point (one Newton step on the barrier KKT conditions per
+      iteration, multipliers updated every step; see `kdto._interior_point`; path inequalities
+      get slacks): `max_iterations` Newton steps at most, dual regularization
+      `1 / ipm_dual_penalty`, and `ipm_stall` iterations without a 10 % fall of a violation
+      above 1e-3 declare the problem infeasible.  It converges on every problem of the test
+      catalogue (tests/problems.py, tests/test_defaults.py), with no more Newton steps than
+      `"newton"` on any of them (benchmarks/catalogue_iterations.py; `"lbfgs"` stops at its
+      iteration limit on the minimum-time and the path-constrained problems).  The two others
+      run an augmented-Lagrangian loop (PHR; Nocedal & Wright 2006, Algorithm 17.4):
+      `"lbfgs"` (optax's L-BFGS with its zoom line search on each subproblem) or `"newton"`
       (structured Newton on the same subproblem, block-banded Cholesky; see `kdto._newton`),
       with `max_newton` Newton iterations per outer iteration; its bounds are handled by a log
       barrier whose weight starts at `barrier_init` and falls superlinearly to `barrier_min`.
-    - `"ipm"`: instead of the augmented-Lagrangian loop, a primal-dual interior point (one
-      Newton step on the barrier KKT conditions per iteration, multipliers updated every step;
-      see `kdto._interior_point`; path inequalities get slacks): `max_iterations` Newton steps
-      at most, dual regularization `1 / ipm_dual_penalty`, and `ipm_stall` iterations without
-      a 10 % fall of a violation above 1e-3 declare the problem infeasible.
+    - `max_outer`, `max_inner` (augmented Lagrangian only): outer and inner iteration limits
+      (per outer iteration); `max_linesearch`: line-search steps.
+    - `penalty_init` (default: 10 for L-BFGS, 1e5 for Newton), `penalty_growth`,
+      `penalty_max` (default: 1e8 for L-BFGS, 1e6 for Newton): the augmented-Lagrangian
+      penalty $\mu$ schedule in scaled units.
+    - `inner_tol_init`: the first inner tolerance; it falls tenfold per outer iteration down to
+      `optimality_tol`.
+    - `memory`: L-BFGS history length.
     - `time_continuation`: for a free final time, hold T at its guess for up to this many outer
       iterations, until the scaled violation is below `time_release_violation` (0 disables).
     - `dtype`: `"float64"` (reference) or `"float32"`.
@@ -72,10 +91,17 @@ class SolverOptions(eqx.Module):
       collocation nodes, `lax.scan`) or `"cyclic"` (block cyclic reduction: log2 of the node
       count sequential levels, the same factor up to rounding; for GPUs, where the scan's
       per-node steps are latency-bound).
+    - `verbose`: `False` (default; nothing is added to the compiled solver) or `True`: one line
+      per iteration at INFO on the `"kdto"` logger (`logging.getLogger("kdto")`; `kdto.solve`
+      attaches a stderr handler when logging is not configured), from inside the compiled
+      loop (`jax.debug.callback`).  Interior point: iteration, scaled objective, constraint
+      violation, optimality error, barrier weight, step length (negative: a second-order
+      correction; 0: rejected).  Augmented Lagrangian: one line per outer iteration (penalty,
+      subproblem iterations).  Under `solve_batch` every member prints its own lines.
     """
 
-    constraint_tol: float = eqx.field(static=True, default=1e-7)
-    optimality_tol: float = eqx.field(static=True, default=1e-6)
+    constraint_tol: float | None = eqx.field(static=True, default=None)
+    optimality_tol: float | None = eqx.field(static=True, default=None)
     max_outer: int = eqx.field(static=True, default=40)
     max_inner: int = eqx.field(static=True, default=3000)
     max_linesearch: int = eqx.field(static=True, default=25)
@@ -84,7 +110,7 @@ class SolverOptions(eqx.Module):
     penalty_max: float | None = eqx.field(static=True, default=None)
     inner_tol_init: float = eqx.field(static=True, default=1e-2)
     memory: int = eqx.field(static=True, default=20)
-    inner: str = eqx.field(static=True, default="lbfgs")
+    inner: str = eqx.field(static=True, default="ipm")
     max_newton: int = eqx.field(static=True, default=60)
     barrier_init: float = eqx.field(static=True, default=0.1)
     barrier_min: float = eqx.field(static=True, default=1e-9)
@@ -99,6 +125,14 @@ class SolverOptions(eqx.Module):
     control_scale: tuple | None = eqx.field(static=True, default=None)
     batch: str = eqx.field(static=True, default="vmap")
     linear_solver: str = eqx.field(static=True, default="scan")
+    verbose: bool = eqx.field(static=True, default=False)
+
+    def __post_init__(self):
+        defaults = DEFAULT_TOLERANCES.get(self.dtype, DEFAULT_TOLERANCES["float64"])
+        if self.constraint_tol is None:
+            self.constraint_tol = defaults[0]
+        if self.optimality_tol is None:
+            self.optimality_tol = defaults[1]
 
     def __check_init__(self):
         if self.inner not in ("lbfgs", "newton", "ipm"):
@@ -161,7 +195,8 @@ class Solution(eqx.Module):
     - `status`: a `RESULTS` code; `converged`: `status == converged`.
     - `max_defect`: max scaled defect; `max_bound_violation`: max scaled bound violation;
       `max_path_violation`, `max_boundary_violation`: user constraints as given.
-    - `iterations`: `outer` (augmented-Lagrangian) and total `inner` iterations.
+    - `iterations`: `outer` and total `inner` iterations (augmented Lagrangian: outer
+      iterations and subproblem iterations; interior point: both count its Newton steps).
     - `kkt_residual`: max-norm of the scaled Lagrangian gradient.
     - `multipliers`: `Multipliers`; with `penalty` and `z` (the scaled decision vector) they
       define the active set and the KKT system for implicit differentiation.
@@ -202,6 +237,14 @@ class Solution(eqx.Module):
         """(t, x, u) at the mesh nodes only."""
         st = self.transcription.node_stride
         return self.t[..., ::st], self.x[..., ::st, :], self.u[..., ::st, :]
+
+    def save(self, path):
+        """Write this solution (batched or not) to `path` (`.npz`, atomic, no pickle) with its
+        `schema_version` and provenance (kdto / JAX versions, device, time, command); read it
+        back with `kdto.load(path)`."""
+        from ._serialize import save_solution
+
+        return save_solution(self, path)
 
     def interpolate(self, t):
         """`(x(t), u(t))` from the method's own interpolant (see `kdto._transcription`).

@@ -1,4 +1,4 @@
-"""`solve` / `solve_batch`: transcribe an `OCP`, scale it, run the augmented Lagrangian.
+"""`solve` / `solve_batch`: transcribe an `OCP`, scale it, run the solver (`SolverOptions.inner`).
 
 Scaling (automatic, from the bounds): each state or control component with two finite bounds
 is mapped affinely onto [-1, 1]; one with an infinite bound is divided by its typical size (the
@@ -10,6 +10,11 @@ O(1) numbers.
 
 from __future__ import annotations
 
+import logging
+import math
+import threading
+import time
+import warnings
 from collections.abc import Mapping
 
 import equinox as eqx
@@ -19,7 +24,7 @@ import numpy as np
 
 from . import _auglag
 from ._nlp import CollocationNLP, Scaling
-from ._solution import Iterations, Multipliers, Solution, SolverOptions, status_code
+from ._solution import RESULTS, Iterations, Multipliers, Solution, SolverOptions, status_code
 from ._transcription import Transcription, refine_mesh, uniform_mesh
 from .ocp import OCP, ResolvedOCP, validate_parameters
 
@@ -181,7 +186,7 @@ def _build_nlp(
 
 @eqx.filter_custom_vjp
 def _optimize(p, ocp, tr, options, scaling, z0):
-    """Run the augmented Lagrangian; differentiable in `p` by the implicit function theorem."""
+    """Run the solver; differentiable in `p` by the implicit function theorem."""
     nlp = _build_nlp(ocp, tr, p, scaling, options.linear_solver)
     return _solver(options).run(nlp, z0)
 
@@ -206,7 +211,45 @@ def _optimize_bwd(st, grad_obj, perturbed, p, ocp, tr, options, scaling, z0):
         zbar,
         tol,
     )
+    # The gradient policy: the implicit function theorem holds at a converged KKT point only,
+    # so every member that did not converge gets a NaN gradient (see `_nan_unless`).
+    pbar = _nan_unless(st.status == RESULTS.converged, pbar)
     return jax.tree_util.tree_map(lambda g, d: g if d else None, pbar, perturbed)
+
+
+def _nan_unless(ok, tree):
+    """`tree` where `ok`, NaN elsewhere (floating leaves; `ok` is per batch member)."""
+
+    def one(g):
+        if g is None or not jnp.issubdtype(jnp.result_type(g), jnp.inexact):
+            return g
+        return g * jnp.where(ok, 1.0, jnp.nan).astype(jnp.result_type(g))
+
+    return jax.tree_util.tree_map(one, tree)
+
+
+@jax.custom_jvp
+def _gate(ok, x):
+    """Identity whose derivative is NaN unless `ok`: the direct dependence of a `Solution` on
+    `p` (the cost's explicit `p`, fixed boundary values) follows the gradient policy of
+    `_optimize_bwd`."""
+    return x
+
+
+@_gate.defjvp
+def _gate_jvp(primals, tangents):
+    ok, x = primals
+    _, tx = tangents
+    return x, tx * jnp.where(ok, 1.0, jnp.nan).astype(tx.dtype)
+
+
+def _gate_parameters(ok, p):
+    def one(v):
+        if eqx.is_array_like(v) and jnp.issubdtype(jnp.result_type(v), jnp.inexact):
+            return _gate(ok, v)
+        return v
+
+    return jax.tree_util.tree_map(one, p)
 
 
 def _prepare(ocp: OCP, p, guess, tr: Transcription, options: SolverOptions):
@@ -237,8 +280,19 @@ def _solve_impl(ocp: OCP, p, guess, tr: Transcription, options: SolverOptions) -
 
 
 def _finish(ocp: OCP, p, tr: Transcription, scaling: Scaling, st) -> Solution:
-    """The `Solution` of a final solver state `st` (unscaled trajectory, multipliers, checks)."""
+    """The `Solution` of a final solver state `st` (unscaled trajectory, multipliers, checks).
+
+    Two policies are applied here for every solver: `infeasible` needs a stalled violation
+    above the dtype's rounding level (`_rounding_violation`; below it the status is
+    `max_iterations`), and every derivative of the `Solution` with respect to `p` is NaN unless
+    the status is `converged`."""
     dtype = tr.mesh.dtype
+    status = jnp.where(
+        (st.status == RESULTS.infeasible) & (st.viol.total <= _rounding_violation(dtype)),
+        RESULTS.max_iterations,
+        st.status,
+    )
+    p = _gate_parameters(status == RESULTS.converged, p)
     nlp = _build_nlp(ocp, tr, p, scaling)
     lo, hi = nlp.lower, nlp.upper
     xs, f_scale = scaling.x_scale, scaling.f_scale
@@ -264,8 +318,8 @@ def _finish(ocp: OCP, p, tr: Transcription, scaling: Scaling, st) -> Solution:
         xdot=F,
         T=jnp.asarray(T, dtype),
         cost=cost,
-        status=status_code(st.status),
-        converged=st.status == 0,
+        status=status_code(status),
+        converged=status == RESULTS.converged,
         max_defect=jnp.max(jnp.abs(d), initial=zero),
         max_bound_violation=st.viol.bounds,
         max_path_violation=jnp.max(jnp.maximum(g, 0.0), initial=zero),
@@ -278,6 +332,13 @@ def _finish(ocp: OCP, p, tr: Transcription, scaling: Scaling, st) -> Solution:
         segment_error=jax.lax.stop_gradient(seg_err / xs),
         transcription=tr,
     )
+
+
+def _rounding_violation(dtype) -> float:
+    """The scaled constraint violation rounding alone can leave: 10 sqrt(eps), 1.5e-7 in
+    float64 and 3.5e-3 in float32.  A violation that stalls below it is no evidence of an
+    infeasible problem (float32 defects of an exact optimum stall at ~1e-6)."""
+    return 10.0 * math.sqrt(float(jnp.finfo(dtype).eps))
 
 
 def _bounds(nlp: CollocationNLP):
@@ -295,7 +356,20 @@ def _bounds(nlp: CollocationNLP):
     return jnp.concatenate(lo), jnp.concatenate(hi)
 
 
-_solve_jit = eqx.filter_jit(_solve_impl)
+def _solve_one(ocp: OCP, p, guess, tr: Transcription, options: SolverOptions, throw: bool):
+    sol = _solve_impl(ocp, p, guess, tr, options)
+    if throw:
+        # The optimistix way: a runtime error from inside the compiled solve (EQX_ON_ERROR).
+        messages = [
+            f"kdto.solve did not converge: {RESULTS(i).message} (status {RESULTS(i).name}; "
+            "pass throw=False to get the Solution and inspect sol.status)"
+            for i in range(len(RESULTS))
+        ]
+        sol = eqx.branched_error_if(sol, ~sol.converged, sol.status, messages)
+    return sol
+
+
+_solve_jit = eqx.filter_jit(_solve_one)
 
 
 def _check_guess(ocp: OCP, guess):
@@ -318,6 +392,14 @@ def _check_guess(ocp: OCP, guess):
             f"guess shapes must be t (K,), x (K, {ocp.num_states}), u (K, {ocp.num_controls}); "
             f"got {t.shape}, {x.shape}, {u.shape}"
         )
+    for name, a in (("t", t), ("x", x), ("u", u)):
+        if a.dtype.kind == "c":
+            raise ValueError(f"guess.{name} must be real; got a complex array")
+        if a.dtype.kind in "f" and not np.all(np.isfinite(a)):
+            idx = np.argwhere(~np.isfinite(a))[0].tolist()
+            raise ValueError(
+                f"guess.{name} has a non-finite value ({a[tuple(idx)]} at index {idx})"
+            )
     if np.any(np.diff(t) <= 0) or t[0] != 0:
         raise ValueError("guess.t must start at 0 and increase strictly")
     _check_guess_T(guess.T)
@@ -344,11 +426,46 @@ def _check_guess_T(T):
             "needs solve_batch(..., guess_batched=True))"
         )
     # Traced values (a guess built inside the caller's jit) cannot be checked here.
-    if not isinstance(T, jax.core.Tracer) and not np.all(np.asarray(T) > 0):
-        raise ValueError("guess.T must be positive")
+    if not isinstance(T, jax.core.Tracer):
+        a = np.asarray(T)
+        if a.dtype.kind == "c":
+            raise ValueError("guess.T must be real; got a complex value")
+        if not (np.isfinite(a) and a > 0):
+            raise ValueError(f"guess.T must be positive and finite; got {T}")
 
 
-def _transcription(num_segments, method, mesh, dtype) -> Transcription:
+#: The most mesh segments `solve` accepts (a bound checked before anything is built or compiled).
+MAX_SEGMENTS = 100_000
+
+
+def _memory_estimate(num_segments: int, method: str, ocp: OCP | None, dtype) -> str:
+    """A rough size of the solver's working arrays (and of the dense KKT matrix a gradient
+    through the solve factors) for `num_segments`, as text for an error message."""
+    n, m = (ocp.num_states, ocp.num_controls) if ocp is not None else (1, 1)
+    points = num_segments * (2 if method == "hermite_simpson" else 1) + 1
+    nz = points * (n + m) + 1
+    item = np.dtype(dtype).itemsize
+    # Decision vector and its gradients, L-BFGS history (2 x 20 vectors), per-point Hessian
+    # blocks and their factors (stage blocks (n+m)^2 with coupling blocks, about 6 of them).
+    solve = item * (nz * 50 + points * 6 * (n + m) ** 2)
+    kkt = item * float(nz + points * n) ** 2
+    return (
+        f"about {solve / 2**30:.3g} GiB of solver arrays for {points} collocation points x "
+        f"{n + m} variables ({n} states + {m} controls), and {kkt / 2**30:.3g} GiB for the dense "
+        "KKT matrix of a gradient through the solve"
+    )
+
+
+def _check_segments(num_segments: int, method: str, ocp: OCP | None, dtype) -> None:
+    if num_segments > MAX_SEGMENTS:
+        raise ValueError(
+            f"num_segments = {num_segments} exceeds the limit of {MAX_SEGMENTS} "
+            f"(kdto._solve.MAX_SEGMENTS): it would need {_memory_estimate(num_segments, method, ocp, dtype)}; "
+            "refine only where needed with solve_refined instead"
+        )
+
+
+def _transcription(num_segments, method, mesh, dtype, ocp: OCP | None = None) -> Transcription:
     if mesh is not None:
         mesh = np.asarray(mesh, dtype=np.float64)
         if (
@@ -360,10 +477,16 @@ def _transcription(num_segments, method, mesh, dtype) -> Transcription:
         ):
             raise ValueError("mesh must increase strictly from 0 to 1")
         num_segments = mesh.size - 1
+        _check_segments(num_segments, method, ocp, dtype)
         mesh = jnp.asarray(mesh, dtype)
     else:
-        if not isinstance(num_segments, int | np.integer) or num_segments < 1:
+        if (
+            isinstance(num_segments, bool)
+            or not isinstance(num_segments, int | np.integer)
+            or num_segments < 1
+        ):
             raise ValueError(f"num_segments must be a positive integer; got {num_segments!r}")
+        _check_segments(int(num_segments), method, ocp, dtype)
         mesh = uniform_mesh(int(num_segments), dtype)
     return Transcription(method=method, num_segments=int(num_segments), mesh=mesh)
 
@@ -382,8 +505,10 @@ def solve(
     guess=None,
     mesh=None,
     options: SolverOptions | None = None,
+    throw: bool = False,
 ) -> Solution:
-    """Solve an `OCP` by direct collocation with the augmented-Lagrangian / L-BFGS solver.
+    """Solve an `OCP` by direct collocation (by default with the primal-dual interior point,
+    `SolverOptions(inner="ipm")`; see `SolverOptions` for the others).
 
     **Arguments:**
 
@@ -394,8 +519,23 @@ def solve(
       warm start, interpolated onto this mesh by its own method), or a `Guess`.
     - `mesh`: optional breakpoints in [0, 1] (overrides `num_segments`).
     - `options`: `SolverOptions`.
+    - `throw`: `False` (default): a `Solution` whatever the outcome, with its `status`.  `True`:
+      a solve that does not converge raises (`equinox.EquinoxRuntimeError`, from inside the
+      compiled solve via `eqx.branched_error_if`, so also under an outer `jit`; under `vmap`
+      any member raises), naming the status.
 
-    **Returns:** a `Solution`; check `status` / `converged` (no exception is raised inside jit).
+    **Returns:** a `Solution`; check `status` / `converged`.
+
+    **Gradients** (`jax.grad` through the solve, by implicit differentiation of the KKT
+    conditions) are defined at a converged solve only: every derivative of a `Solution` whose
+    `status` is not `converged` is NaN (per member under `vmap` / `solve_batch`).  Take the
+    status out next to the value: `jax.value_and_grad(f, has_aux=True)` with an `f` that
+    returns `(sol.cost, sol.status)`.
+
+    Bad input raises a `ValueError` naming the field before anything is compiled: the
+    `OCP`'s own checks, `p` (real, no NaN), every user function's output shape and dtype at
+    the shapes of `p` (`jax.eval_shape`), the guess (finite), `num_segments` (at most
+    `MAX_SEGMENTS`, with a memory estimate).
 
     The whole solve is one jitted function of `(ocp arrays, p, guess)`; calling it again with new
     values reuses the compiled code.
@@ -403,11 +543,158 @@ def solve(
     _check_ocp(ocp)
     options = options or SolverOptions()
     dtype = _dtype(options)
+    _check_reach(options)
     p = {} if p is None else p
-    validate_parameters(ocp, p)
+    validate_parameters(ocp, p, dtype=dtype)
     guess = _check_guess(ocp, guess)
-    tr = _transcription(num_segments, method, mesh, dtype)
-    return _solve_jit(_cast(ocp, dtype), _cast(p, dtype), _cast(guess, dtype), tr, options)
+    tr = _transcription(num_segments, method, mesh, dtype, ocp)
+    args = (_cast(ocp, dtype), _cast(p, dtype), _cast(guess, dtype), tr, options, bool(throw))
+    with _closure_hint(ocp), _compile_log(f"kdto.solve, {tr.num_segments} segments", options):
+        return _solve_jit(*args)
+
+
+_COMPILE_EVENTS = {
+    "/jax/core/compile/jaxpr_trace_duration": "trace",
+    "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
+    "/jax/core/compile/backend_compile_duration": "xla",
+}
+_watch = threading.local()
+_listening = []
+
+
+def _on_compile_event(event, duration, **kwargs):
+    acc = getattr(_watch, "acc", None)
+    if acc is not None and event in _COMPILE_EVENTS:
+        acc[_COMPILE_EVENTS[event]] += duration
+        acc["count"] += event.endswith("backend_compile_duration")
+
+
+class _compile_log:
+    """Log "compiling the solver" with its time at INFO on the "kdto" logger when the solve
+    inside the block compiles (JAX's compile events of this thread: tracing, lowering and the
+    XLA compile or its persistent-cache read).  Nothing is watched while INFO is off."""
+
+    def __init__(self, what: str, options: SolverOptions):
+        self.what = what
+        if options.verbose:
+            _ensure_handler()
+
+    def __enter__(self):
+        logger = _auglag.logger
+        self.on = logger.isEnabledFor(logging.INFO) and getattr(_watch, "acc", None) is None
+        if self.on:
+            if not _listening:
+                jax.monitoring.register_event_duration_secs_listener(_on_compile_event)
+                _listening.append(True)
+            _watch.acc = {"trace": 0.0, "lower": 0.0, "xla": 0.0, "count": 0}
+            self.t0 = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc):
+        if not self.on:
+            return False
+        acc, _watch.acc = _watch.acc, None
+        if acc["count"]:
+            total = acc["trace"] + acc["lower"] + acc["xla"]
+            _auglag.logger.info(
+                "compiling the solver (first call for this shape; %s) took %.2f s (trace %.2f s, "
+                "lower %.2f s, XLA %.2f s)", self.what, total, acc["trace"], acc["lower"],
+                acc["xla"],
+            )  # fmt: skip
+        return False
+
+
+_handler = []
+
+
+def _ensure_handler():
+    """`verbose=True` prints even where logging is not configured: a stderr handler on the
+    "kdto" logger (once), and INFO on it unless its level was set."""
+    logger = _auglag.logger
+    if not logger.hasHandlers() and not _handler:
+        h = logging.StreamHandler()
+        h.setFormatter(logging.Formatter("%(message)s"))
+        logger.addHandler(h)
+        _handler.append(h)
+    if logger.level == logging.NOTSET and not logger.isEnabledFor(logging.INFO):
+        logger.setLevel(logging.INFO)
+
+
+def _check_reach(options: SolverOptions) -> None:
+    if options.dtype != "float32":
+        return
+    from ._solution import FLOAT32_REACH
+
+    for name, reach in zip(("constraint_tol", "optimality_tol"), FLOAT32_REACH, strict=True):
+        value = getattr(options, name)
+        if value < reach:
+            warnings.warn(
+                f"options.{name} = {value:g} is below what float32 reaches (~{reach:g}): the "
+                "solve will end at max_iterations, not converged (leave it unset for the float32 "
+                "default)",
+                stacklevel=3,
+            )
+
+
+def _traced_closures(ocp: OCP) -> list[str]:
+    """The OCP's functions that close over a traced array (a value of an outer transformation),
+    found in closure cells, defaults, partial arguments and bound instances."""
+
+    def has_tracer(obj, depth=0):
+        if depth > 3:
+            return False
+        if any(isinstance(v, jax.core.Tracer) for v in jax.tree_util.tree_leaves(obj)):
+            return True
+        inner = []
+        if callable(obj):
+            inner += [c.cell_contents for c in (getattr(obj, "__closure__", None) or ())
+                      if _cell_filled(c)]  # fmt: skip
+            inner += list(getattr(obj, "__defaults__", None) or ())
+            inner += list(getattr(obj, "args", ()) or ()) + [getattr(obj, "func", None)]
+            inner += [getattr(obj, "__self__", None)]
+        return any(has_tracer(v, depth + 1) for v in inner if v is not None and v is not obj)
+
+    fields = ("dynamics", "running_cost", "terminal_cost", "path_constraints",
+              "boundary_constraints", "x0", "xT", "state_bounds", "control_bounds", "time_bounds")  # fmt: skip
+    return [f for f in fields if callable(getattr(ocp, f)) and has_tracer(getattr(ocp, f))]
+
+
+def _cell_filled(cell) -> bool:
+    try:
+        cell.cell_contents  # noqa: B018
+    except ValueError:
+        return False
+    return True
+
+
+class _closure_hint:
+    """Re-raise a failure of a solve whose OCP functions close over traced arrays (e.g. a
+    weight closed over under `jax.grad`, which the custom VJP cannot differentiate) as a
+    `ValueError` that says to pass the value through `p`."""
+
+    def __init__(self, ocp):
+        self.ocp = ocp
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, kind, err, tb):
+        # Closing over a tracer works under jit and vmap; differentiating with respect to it
+        # is what the custom VJP of the solve cannot do.
+        if err is None or not (
+            type(err).__name__ in ("CustomVJPException", "UnexpectedTracerError")
+            or "closed-over" in str(err)
+        ):
+            return False
+        fields = _traced_closures(self.ocp)
+        if not fields:
+            return False
+        raise ValueError(
+            f"OCP field(s) {', '.join(repr(f) for f in fields)} close over a traced array (a "
+            "value of a jax.grad / jit / vmap around kdto.solve); kdto.solve differentiates "
+            "with respect to p only: pass the value through p and read it there, e.g. "
+            "dynamics=lambda t, x, u, p: ... p['w'] ... with solve(ocp, {'w': w})"
+        ) from err
 
 
 def _batched_solve(ocp, p_batch, guess, tr, options, guess_batched):
@@ -467,7 +754,9 @@ def solve_batch(
     ocp, p_batch, guess, tr, options = _batch_inputs(
         ocp, p_batch, guess, guess_batched, num_segments, method, mesh, options
     )
-    return _solve_batch_jit(ocp, p_batch, guess, tr, options, guess_batched)
+    what = f"kdto.solve_batch, {tr.num_segments} segments"
+    with _closure_hint(ocp), _compile_log(what, options):
+        return _solve_batch_jit(ocp, p_batch, guess, tr, options, guess_batched)
 
 
 def _batch_inputs(ocp, p_batch, guess, guess_batched, num_segments, method, mesh, options):
@@ -477,14 +766,15 @@ def _batch_inputs(ocp, p_batch, guess, guess_batched, num_segments, method, mesh
     if options.batch not in ("vmap", "map"):
         raise ValueError(f"SolverOptions.batch must be 'vmap' or 'map'; got {options.batch!r}")
     dtype = _dtype(options)
-    validate_parameters(ocp, p_batch, batched=True)
+    _check_reach(options)
+    validate_parameters(ocp, p_batch, batched=True, dtype=dtype)
     if not jax.tree_util.tree_leaves(p_batch):
         raise ValueError("p_batch has no arrays to batch over")
     if guess_batched:
         _check_batched_guess(guess, p_batch)
     else:
         guess = _check_guess(ocp, guess)
-    tr = _transcription(num_segments, method, mesh, dtype)
+    tr = _transcription(num_segments, method, mesh, dtype, ocp)
     return _cast(ocp, dtype), _cast(p_batch, dtype), _cast(guess, dtype), tr, options
 
 

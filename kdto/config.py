@@ -5,22 +5,63 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-__all__ = ["setup", "default_cache_dir", "avoid_cpu_pool_deadlock"]
+__all__ = ["setup", "default_cache_dir", "avoid_cpu_pool_deadlock", "cpu_pool_size"]
 
-# XLA:CPU's multi-threaded Eigen pool can wedge: every XLA thread parks on a futex and
-# `block_until_ready` never returns (seen here three times on a loaded 2-core machine, in the
-# solver's and the analysis' nested while loops; also reported upstream, e.g.
-# PyAutoLabs/PyAutoFit#1528, where this flag removed the hangs).  Single-threaded Eigen costs
-# little for kdto: its work is many small matrices, and batches parallelize through vmap.
+# The XLA:CPU wedge (issue 17; reproducer `benchmarks/hang_reproducer.py`, native stacks in
+# docs/decisions/cpu-thread-pool.md).  XLA's thunk executor runs independent thunks
+# concurrently on its intra-op pool, one worker per usable core.  jaxlib's batched LAPACK FFI
+# kernels (`lapack_dpotrf_ffi` & co., what a vmapped `jnp.linalg.cholesky` / `solve` becomes)
+# then split their batch over that same pool (`jax::ParallelBatchMap`) and block until the pieces
+# are done.  When every worker is inside such a kernel, no worker is left to run the pieces:
+# every thread parks on a futex, forever (jaxlib 0.10.2; on 2 cores 4 of 5 runs of the
+# reproducer).  `--xla_cpu_multi_thread_eigen=false` does not touch that pool, and
+# `--xla_cpu_use_thunk_runtime=false` is ignored by jaxlib 0.10 (the legacy runtime is gone).
+# A pool of one worker runs the batch inline and cannot wedge; XLA sizes its pools from `NPROC`
+# when set (abseil's CPU count), else from the process's CPU affinity (`taskset -c 0` worked for
+# that reason, pinning the whole process to one core).  kdto sets `NPROC=1`: one XLA worker
+# thread, free to run on any core; the other threads (Python, compilation) are unaffected.
+# Costs nothing measurable for kdto (its kernels are small; batches parallelize over processes).
 _EIGEN_FLAG = "--xla_cpu_multi_thread_eigen=false"
 
 
-def avoid_cpu_pool_deadlock() -> None:
-    """Add `--xla_cpu_multi_thread_eigen=false` to `XLA_FLAGS` unless it is set either way.
-    Effective only before JAX's CPU backend starts (before the first computation)."""
+def cpu_pool_size() -> str:
+    """What `avoid_cpu_pool_deadlock` sets `NPROC` to: `$KDTO_NPROC` if given (`auto` = leave
+    XLA's default, one worker per core, which can wedge), else 1."""
+    return os.environ.get("KDTO_NPROC", "1").strip() or "1"
+
+
+def avoid_cpu_pool_deadlock() -> bool:
+    """Size XLA:CPU's thread pools so they cannot wedge (see above): `NPROC=1` unless `NPROC` is
+    already set or `$KDTO_NPROC=auto`; and `--xla_cpu_multi_thread_eigen=false` in `XLA_FLAGS`
+    unless set either way.  Effective only before JAX's CPU backend starts (the first
+    computation); `import kdto` calls it.  Returns False when the backend had already started
+    (then a warning says the pools keep their size)."""
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_cpu_multi_thread_eigen" not in flags:
         os.environ["XLA_FLAGS"] = f"{flags} {_EIGEN_FLAG}".strip()
+    size = cpu_pool_size()
+    if size.lower() == "auto" or "NPROC" in os.environ:
+        return True
+    if _backend_started():
+        import warnings
+
+        warnings.warn(
+            "kdto: JAX's CPU backend started before kdto was imported, so XLA:CPU keeps one "
+            "worker per core, which can wedge on batched linear algebra (kdto/config.py). "
+            "Import kdto (or set NPROC=1) before the first JAX computation.",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+        return False
+    os.environ["NPROC"] = size
+    return True
+
+
+def _backend_started() -> bool:
+    import sys
+
+    xb = sys.modules.get("jax._src.xla_bridge")
+    return bool(getattr(xb, "_backends", None))
 
 
 def default_cache_dir() -> Path:
@@ -32,7 +73,7 @@ def setup(x64: bool = True, cache_dir: str | os.PathLike | None = None) -> Path 
     """Enable float64 (the reference precision; pass `x64=False` to measure float32) and JAX's
     persistent compilation cache, so a second process reuses compiled solvers.
 
-    Also applies `avoid_cpu_pool_deadlock()` (see there).  Call it before the first JAX
+    Also applies `avoid_cpu_pool_deadlock()` (XLA:CPU pools that cannot wedge; see there).  Call it before the first JAX
     computation.  Returns the cache directory, or None when it cannot be created (the cache is
     then simply off)."""
     avoid_cpu_pool_deadlock()

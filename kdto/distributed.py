@@ -12,14 +12,15 @@ it, and gets the full gathered result back.
 
 Chunking (`chunk_size`) bounds the device memory a sweep needs; with `workdir`, each finished
 chunk is written atomically (`.npz`, temp file + rename) and a rerun loads finished chunks instead
-of recomputing them, so an interrupted sweep restarts where it stopped.
+of recomputing them, so an interrupted sweep restarts where it stopped; a chunk that cannot be
+read (truncated, corrupt) is recomputed with a warning, and a resume logs what it reused.
 """
 
 from __future__ import annotations
 
 import hashlib
-import io
 import json
+import logging
 import math
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -31,12 +32,14 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from ._io import atomic_write_bytes
+from ._io import atomic_write
 from ._solution import Solution, SolverOptions
 from ._solve import _batched_solve, _cast, _check_guess, _dtype, _transcription
 from .ocp import OCP, validate_parameters
 
 __all__ = ["initialize", "resolve_devices", "solve_sharded", "pad_batch"]
+
+log = logging.getLogger("kdto")
 
 
 def initialize(**kwargs) -> None:
@@ -148,18 +151,32 @@ def _meta_key(meta: dict) -> str:
 
 
 def _save_chunk(path: Path, leaves: list, tag: str) -> None:
-    buf = io.BytesIO()
-    np.savez(buf, tag=np.array(tag), **{f"l{i}": np.asarray(x) for i, x in enumerate(leaves)})
-    atomic_write_bytes(path, buf.getvalue())
+    arrays = {f"l{i}": np.asarray(x) for i, x in enumerate(leaves)}
+    atomic_write(path, lambda f: np.savez(f, tag=np.array(tag), **arrays))
 
 
-def _load_chunk(path: Path, tag: str, n_leaves: int):
+def _load_chunk(path: Path, tag: str, n_leaves: int, template=None, size: int | None = None):
+    """A finished chunk's leaves, or None to recompute it: another problem's chunk, or one that
+    cannot be read (truncated or corrupt `.npz`, missing leaves, wrong shapes or dtypes against
+    `template` / `size` members: any error, with a warning)."""
     try:
         with np.load(path, allow_pickle=False) as z:
             if str(z["tag"]) != tag:
+                log.debug("kdto: %s belongs to another problem definition; recomputing", path)
                 return None
-            return [z[f"l{i}"] for i in range(n_leaves)]
-    except (OSError, ValueError, KeyError):
+            leaves = [np.asarray(z[f"l{i}"]) for i in range(n_leaves)]
+            if len(z.files) != n_leaves + 1:
+                raise ValueError(f"{len(z.files) - 1} leaves, expected {n_leaves}")
+        for i, x in enumerate(leaves if template is not None else ()):
+            t = template[i]
+            want = t.shape if len(t.shape) == 0 or size is None else (size, *t.shape[1:])
+            if x.shape != tuple(want) or x.dtype != t.dtype:
+                raise ValueError(
+                    f"leaf {i}: {x.dtype}{list(x.shape)}, expected {t.dtype}{list(want)}"
+                )
+        return leaves
+    except Exception as e:  # a damaged chunk is recomputed, never fatal
+        log.warning("kdto: chunk %s is unreadable (%s); recomputing it", path, e)
         return None
 
 
@@ -229,13 +246,18 @@ def solve_sharded(
         wd.mkdir(parents=True, exist_ok=True)
     starts = list(range(0, b, chunk))
     parts = []
+    reused = 0
     for k, a in enumerate(starts):
         stop = min(a + chunk, b)
         path = wd / f"chunk_{a:09d}_{stop:09d}.npz" if wd is not None else None
         leaves = (
-            _load_chunk(path, tag, len(leaves_t)) if path is not None and path.exists() else None
+            _load_chunk(path, tag, len(leaves_t), leaves_t, stop - a)
+            if path is not None and path.exists()
+            else None
         )
-        if leaves is None:
+        if leaves is not None:
+            reused += 1
+        else:
             sub = jax.tree_util.tree_map(lambda x: x[a:stop], p_host)
             sub, n_real = pad_batch(sub, nd)
             gsub = g_host
@@ -255,6 +277,11 @@ def solve_sharded(
         parts.append(leaves)
         if progress is not None:
             progress(k + 1, len(starts))
+    if reused:
+        log.info(
+            "kdto: resumed from %s: reused %d of %d chunk(s), computed %d",
+            wd, reused, len(starts), len(starts) - reused,
+        )  # fmt: skip
     joined = [
         np.concatenate([pt[i] for pt in parts], axis=0) if np.ndim(parts[0][i]) > 0 else parts[0][i]
         for i in range(len(leaves_t))

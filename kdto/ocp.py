@@ -14,6 +14,7 @@ This layer knows nothing about robots: the detumbling problem (`kdto.detumble`) 
 
 from __future__ import annotations
 
+import collections
 import math
 from collections.abc import Callable
 from typing import Any
@@ -24,15 +25,41 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-__all__ = ["OCP", "validate_parameters"]
+__all__ = ["OCP", "validate_functions", "validate_parameters"]
 
 
 def _is_concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
 
 
+def _traced_hint(field: str) -> str:
+    return (
+        f"OCP field '{field}' is a traced array (the OCP was built inside jax.grad / jit / vmap "
+        "from a traced value). The OCP's arrays are fixed problem data; pass the value through "
+        f"the parameters instead: {field}=lambda p: p['{field}'] and solve(ocp, {{'{field}': ...}})"
+    )
+
+
+def _real_array(value, field: str) -> np.ndarray:
+    """`value` as a float64 numpy array; complex values and traced arrays raise a `ValueError`
+    naming the field (numpy would cut the first to their real part and fail on the second)."""
+    if isinstance(value, jax.core.Tracer) or any(
+        isinstance(v, jax.core.Tracer) for v in jax.tree_util.tree_leaves(value)
+    ):
+        raise ValueError(_traced_hint(field))
+    try:
+        a = np.asarray(value)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"OCP field '{field}' is not a numeric array: {e}") from e
+    if a.dtype.kind == "c":
+        raise ValueError(f"OCP field '{field}' must be real; got a complex array")
+    if a.dtype.kind not in "biuf":
+        raise ValueError(f"OCP field '{field}' must be a real numeric array; got dtype {a.dtype}")
+    return a.astype(np.float64)
+
+
 def _as_vector(value, size: int | None, field: str) -> np.ndarray:
-    a = np.asarray(value, dtype=np.float64)
+    a = _real_array(value, field)
     if a.ndim == 0:
         a = np.full((size if size is not None else 1,), float(a))
     if a.ndim != 1:
@@ -44,6 +71,18 @@ def _as_vector(value, size: int | None, field: str) -> np.ndarray:
     return a
 
 
+def _check_boundary_finite(a, field: str, where: str = "") -> None:
+    """Boundary values: finite, or NaN for a free component (inf means nothing here)."""
+    a = np.asarray(a)
+    bad = np.flatnonzero(np.isinf(a))
+    if bad.size:
+        i = int(bad[0])
+        raise ValueError(
+            f"OCP field '{field}'{where}: component {i} = {a[i]} is not finite (boundary values "
+            "must be finite; NaN marks a free component)"
+        )
+
+
 def _check_bounds(lo, hi, field: str) -> None:
     lo, hi = np.asarray(lo), np.asarray(hi)
     if lo.shape != hi.shape:
@@ -52,6 +91,14 @@ def _check_bounds(lo, hi, field: str) -> None:
         if np.isnan(a).any():
             raise ValueError(
                 f"OCP field '{field}': {name} bound has NaN at index {np.flatnonzero(np.isnan(a)).tolist()}"
+            )
+    # inf only where it means "unbounded": -inf below, +inf above.
+    for name, a, wrong in (("lower", lo, np.inf), ("upper", hi, -np.inf)):
+        bad = np.flatnonzero(a == wrong)
+        if bad.size:
+            raise ValueError(
+                f"OCP field '{field}': {name} bound is {wrong} at index {bad.tolist()} (use "
+                f"{-wrong} for an unbounded side)"
             )
     bad = np.flatnonzero(lo > hi)
     if bad.size:
@@ -97,8 +144,12 @@ class OCP(eqx.Module):
     Conventions: $g \le 0$, $h = 0$; units are the user's; `p` is any pytree of arrays (`{}`
     when there are none), traced, so `jax.vmap` over `p` batches problems.  Bounds and
     boundary values may be Python floats, numpy or jax arrays.  Everything is checked here
-    (shapes, NaN bounds, lo > hi, fixed boundary values outside the bounds) and raises a
-    `ValueError` naming the field.
+    (shapes, real values, NaN bounds, inf only on the unbounded side of a bound, finite
+    boundary values and T_min, lo > hi, fixed boundary values outside the bounds, sizes >= 1)
+    and raises a `ValueError` naming the field.  The functions are checked by `kdto.solve`
+    before it compiles anything (`validate_functions`: output shapes and dtypes with
+    `jax.eval_shape` at the shapes of `p`, missing keys of `p`).  Values that should change
+    under `jax.grad` / `vmap` go in `p`, not in the OCP's arrays or closures.
     """
 
     dynamics: Callable = eqx.field(static=True)
@@ -147,14 +198,36 @@ class OCP(eqx.Module):
         if dynamics is None:
             raise ValueError("OCP field 'dynamics' is required")
 
+        for name, v in (("num_states", num_states), ("num_controls", num_controls)):
+            if v is not None and (
+                isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1
+            ):
+                raise ValueError(f"OCP field '{name}' must be an integer >= 1; got {v!r}")
+        # The number of states: `num_states`, else the length most array fields agree on (so
+        # the odd one out is the field an error names).
+        lengths = [
+            (field, np.shape(v)[0])
+            for field, v in (("x0", x0), ("xT", xT))
+            if v is not None and not callable(v) and np.ndim(v) == 1
+        ]
+        if isinstance(state_bounds, tuple | list):
+            sides = [np.shape(b)[0] for b in state_bounds if np.ndim(b) == 1]
+            lengths += [("state_bounds", sides[0])] if sides else []
         n = num_states
-        for v in (x0, xT):
-            if v is not None and not callable(v) and np.ndim(v) == 1:
-                n = n or np.shape(v)[0]
-        if n is None and state_bounds is not None and not callable(state_bounds):
-            for b in state_bounds:
-                if np.ndim(b) == 1:
-                    n = np.shape(b)[0]
+        if n is None and lengths:
+            votes = collections.Counter(size for _, size in lengths)
+            best = max(votes.values())
+            # Ties go to the first field in the order x0, xT, state_bounds.
+            tied = [size for size in dict.fromkeys(s for _, s in lengths) if votes[size] == best]
+            given = dict(lengths)
+            if len(tied) > 1 and {given.get("x0"), given.get("xT")} == set(tied):
+                a, b = given["x0"], given["xT"]
+                raise ValueError(
+                    f"OCP fields 'x0' and 'xT' disagree in length: 'x0' has shape ({a},), so "
+                    f"'xT' must have shape ({a},); got ({b},) (pass 'num_states' to say which "
+                    "is right)"
+                )
+            n = tied[0]
         if n is None:
             raise ValueError("OCP: cannot infer the number of states; pass 'num_states'")
         m = num_controls
@@ -182,6 +255,7 @@ class OCP(eqx.Module):
                     raise ValueError(f"OCP field '{field}_fixed' must have {n} entries")
                 return v, mask
             a = _as_vector(v, n, field)
+            _check_boundary_finite(a, field)
             return a, tuple(bool(b) for b in ~np.isnan(a))
 
         def bounds(v, size, field):
@@ -204,9 +278,17 @@ class OCP(eqx.Module):
         else:
             if not isinstance(time_bounds, tuple | list) or len(time_bounds) != 2:
                 raise ValueError("OCP field 'time_bounds' must be a pair (T_min, T_max)")
-            t_lo, t_hi = (float(np.asarray(t)) for t in time_bounds)
+            t_lo, t_hi = (_real_array(t, "time_bounds") for t in time_bounds)
+            if t_lo.ndim or t_hi.ndim:
+                raise ValueError(
+                    f"OCP field 'time_bounds' must hold two scalars; got shapes {t_lo.shape}, "
+                    f"{t_hi.shape}"
+                )
+            t_lo, t_hi = float(t_lo), float(t_hi)
             if math.isnan(t_lo) or math.isnan(t_hi):
                 raise ValueError("OCP field 'time_bounds' has NaN")
+            if not math.isfinite(t_lo):
+                raise ValueError(f"OCP field 'time_bounds': T_min must be finite; got {t_lo}")
             if t_lo < 0:
                 raise ValueError(f"OCP field 'time_bounds': T_min must be >= 0; got {t_lo}")
             if t_lo > t_hi:
@@ -277,20 +359,36 @@ def _leaf_paths(p):
     return [(jax.tree_util.keystr(k) or "p", v) for k, v in leaves]
 
 
-def validate_parameters(ocp: OCP, p, batched: bool = False) -> None:
-    """Python-side checks before jit: NaN parameters, and the callable fields' values (shapes,
-    lo > hi, fixed boundary states outside the bounds).  Skipped for traced values.
+def _leaf_kind(v) -> str:
+    try:
+        return jnp.result_type(v).kind
+    except TypeError:
+        return "O"
+
+
+def validate_parameters(ocp: OCP, p, batched: bool = False, dtype=None) -> None:
+    """Python-side checks before jit, each raising a `ValueError` that names the field: real
+    parameters without NaN, the user functions' output shapes and dtypes (`validate_functions`,
+    with `jax.eval_shape`, so also for traced `p`), and the callable fields' values at `p`
+    (lo > hi, non-finite boundary values, fixed boundary states outside the bounds; skipped
+    for traced values).
 
     With `batched=True` every leaf has a leading batch axis and each element is checked.
+    `dtype` is the solve's floating dtype (default: float64 under x64, else float32).
     """
     paths = _leaf_paths(p)
     for name, v in paths:
-        if not _is_concrete(v):
-            return
-        a = np.asarray(v)
-        if a.dtype.kind in "fc" and np.isnan(a).any():
-            idx = np.argwhere(np.isnan(a))[0].tolist()
-            raise ValueError(f"parameter {name} contains NaN (at index {idx})")
+        if _leaf_kind(v) == "c":
+            raise ValueError(
+                f"parameter {name} is complex ({jnp.result_type(v)}); kdto needs real parameters"
+            )
+    concrete = all(_is_concrete(v) for _, v in paths)
+    if concrete:
+        for name, v in paths:
+            a = np.asarray(v)
+            if a.dtype.kind in "fc" and np.isnan(a).any():
+                idx = np.argwhere(np.isnan(a))[0].tolist()
+                raise ValueError(f"parameter {name} contains NaN (at index {idx})")
     if batched:
         sizes = {np.shape(v)[0] for _, v in paths if np.ndim(v) > 0}
         if len(sizes) > 1:
@@ -299,42 +397,256 @@ def validate_parameters(ocp: OCP, p, batched: bool = False) -> None:
             )
         if not sizes:
             return
-        (b,) = sizes
-        for i in range(b):
-            validate_parameters(ocp, jax.tree_util.tree_map(lambda v: v[i], p), batched=False)
+        member = jax.tree_util.tree_map(
+            lambda v: (
+                jax.ShapeDtypeStruct(np.shape(v)[1:], jnp.result_type(v)) if np.ndim(v) > 0 else v
+            ),
+            p,
+        )
+        validate_functions(ocp, member, dtype)
+        if concrete:
+            (b,) = sizes
+            for i in range(b):
+                _check_values(ocp, jax.tree_util.tree_map(lambda v: v[i], p))
         return
+    validate_functions(ocp, p, dtype)
+    if concrete:
+        _check_values(ocp, p)
+
+
+def _check_values(ocp: OCP, p) -> None:
+    """The callable fields' values at a concrete `p` (shapes are `validate_functions`' job)."""
     if not any(
         callable(v) for v in (ocp.x0, ocp.xT, ocp.state_bounds, ocp.control_bounds, ocp.time_bounds)
     ):
         return
-    n, m = ocp.num_states, ocp.num_controls
-    # Check the raw values: `resolve` broadcasts them (a wrong size fails there with a bare
-    # broadcasting error, and a (1,) one would pass silently).
-    for field, size in (("x0", n), ("xT", n)):
-        if callable(getattr(ocp, field)):
-            shape = np.shape(getattr(ocp, field)(p))
-            if shape != (size,):
-                raise ValueError(
-                    f"OCP field '{field}' evaluated at p has shape {shape}, expected ({size},)"
-                )
-    for field, size in (("state_bounds", n), ("control_bounds", m)):
-        if callable(getattr(ocp, field)):
-            for side, b in zip(("lower", "upper"), getattr(ocp, field)(p), strict=True):
-                if np.ndim(b) != 0 and np.shape(b) != (size,):
-                    raise ValueError(
-                        f"OCP field '{field}' evaluated at p: {side} bound has shape {np.shape(b)}, "
-                        f"expected () or ({size},)"
-                    )
     r = ocp.resolve(p, jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
     slo, shi = np.asarray(r.state_lo), np.asarray(r.state_hi)
     _check_bounds(slo, shi, "state_bounds")
     _check_bounds(np.asarray(r.control_lo), np.asarray(r.control_hi), "control_bounds")
     tlo, thi = float(r.T_min), float(r.T_max)
-    if not (0 <= tlo <= thi) or thi <= 0:
+    if not (0 <= tlo <= thi) or thi <= 0 or not math.isfinite(tlo):
         raise ValueError(f"OCP field 'time_bounds' evaluated at p is invalid: ({tlo}, {thi})")
     for field, v in (("x0", r.x0), ("xT", r.xT)):
         a = np.asarray(v)
         fixed = np.asarray(getattr(ocp, f"{field}_fixed"))
-        if callable(getattr(ocp, field)) and np.isnan(a[fixed]).any():
-            raise ValueError(f"OCP field '{field}' evaluated at p has NaN in a fixed component")
+        if callable(getattr(ocp, field)):
+            if np.isnan(a[fixed]).any():
+                raise ValueError(f"OCP field '{field}' evaluated at p has NaN in a fixed component")
+            _check_boundary_finite(a, field, " evaluated at p")
         _check_within(a, slo, shi, field, "state_bounds")
+
+
+# -- the user functions, checked once per problem structure with jax.eval_shape ---------------
+
+_VALIDATED: collections.OrderedDict = collections.OrderedDict()
+_VALIDATED_MAX = 256
+
+_SIGNATURES = {
+    "dynamics": "dynamics(t, x, u, p)",
+    "running_cost": "running_cost(t, x, u, p)",
+    "path_constraints": "path_constraints(t, x, u, p)",
+    "terminal_cost": "terminal_cost(T, x0, xT, p)",
+    "boundary_constraints": "boundary_constraints(T, x0, xT, p)",
+}
+
+
+def _spec_of(v, dtype):
+    """A leaf of p as the solve sees it: floating leaves cast to the solve's dtype and traced;
+    Python ints and bools stay static values, as under the solve's `eqx.filter_jit`."""
+    if isinstance(v, bool | int):
+        return v
+    if isinstance(v, jax.ShapeDtypeStruct) or eqx.is_array_like(v):
+        dt = jnp.result_type(v)
+        return jax.ShapeDtypeStruct(np.shape(v), dtype if jnp.issubdtype(dt, jnp.floating) else dt)
+    return v
+
+
+def _describe(tree) -> str:
+    def one(v):
+        if isinstance(v, jax.ShapeDtypeStruct):
+            return f"{v.dtype}{list(v.shape)}"
+        return type(v).__name__
+
+    return str(jax.tree_util.tree_map(one, tree)).replace("'", "")
+
+
+def _all_keys(tree) -> set:
+    keys = set()
+
+    def visit(t):
+        if isinstance(t, dict):
+            keys.update(t.keys())
+            for v in t.values():
+                visit(v)
+        elif isinstance(t, list | tuple):
+            for v in t:
+                visit(v)
+
+    visit(tree)
+    return keys
+
+
+def _eval(field: str, fn, args, p_spec, call: str):
+    try:
+        return eqx.filter_eval_shape(fn, *args)
+    except KeyError as e:
+        key = e.args[0] if e.args else None
+        if not _is_hashable(key) or key not in _all_keys(p_spec):
+            have = sorted(map(repr, _all_keys(p_spec)))
+            raise ValueError(
+                f"OCP field '{field}' reads the key {key!r}, which p does not have (p's keys: "
+                f"{', '.join(have) or 'none'}); pass it in p, e.g. solve(ocp, {{{key!r}: ...}})"
+            ) from e
+        raise _call_error(field, call, args, e) from e
+    except Exception as e:
+        raise _call_error(field, call, args, e) from e
+
+
+def _is_hashable(x) -> bool:
+    try:
+        hash(x)
+    except TypeError:
+        return False
+    return True
+
+
+def _call_error(field, call, args, e) -> ValueError:
+    return ValueError(
+        f"OCP field '{field}' raised {type(e).__name__} when called as {call} with arguments "
+        f"{', '.join(_describe(a) for a in args)}: {e}"
+    )
+
+
+def _as_spec(field, out, what: str, dtype):
+    """The output of a user function as a ShapeDtypeStruct, or a ValueError naming the field:
+    one real array, no wider than the solve's dtype (a float64 value in a float32 solve would
+    break the solver loops' fixed carry types)."""
+    if isinstance(out, int | float) and not isinstance(out, bool):
+        out = jax.ShapeDtypeStruct((), dtype or jnp.float32)  # a Python number: weakly typed
+    elif isinstance(out, np.number | np.ndarray):
+        out = jax.ShapeDtypeStruct(np.shape(out), np.result_type(out))
+    if not isinstance(out, jax.ShapeDtypeStruct):
+        raise ValueError(
+            f"OCP field '{field}' must return {what} as one array; got {type(out).__name__}"
+        )
+    if out.dtype.kind not in "fiu":
+        raise ValueError(
+            f"OCP field '{field}' must return a real array ({what}); got dtype {out.dtype}"
+        )
+    if (
+        dtype is not None
+        and out.dtype.kind == "f"
+        and out.dtype.itemsize > jnp.dtype(dtype).itemsize
+        and not getattr(out, "weak_type", False)
+    ):
+        raise ValueError(
+            f"OCP field '{field}' returns {out.dtype} in a {jnp.dtype(dtype)} solve; build its "
+            f"value in the dtype of its inputs (e.g. jnp.asarray(c, x.dtype))"
+        )
+    return out
+
+
+def _check_output(field, out, expected: tuple, what: str, dtype):
+    out = _as_spec(field, out, what, dtype)
+    if out.shape not in expected:
+        want = " or ".join(str(e) for e in expected)
+        raise ValueError(
+            f"OCP field '{field}' must return {what} of shape {want}; got shape {out.shape} "
+            f"({out.dtype})"
+        )
+    return out
+
+
+def _structure_key(ocp: OCP, p_spec, dtype):
+    fields = (
+        ocp.dynamics,
+        ocp.running_cost,
+        ocp.terminal_cost,
+        ocp.path_constraints,
+        ocp.boundary_constraints,
+        *(
+            v if callable(v) else None
+            for v in (ocp.x0, ocp.xT, ocp.state_bounds, ocp.control_bounds, ocp.time_bounds)
+        ),
+        ocp.num_states,
+        ocp.num_controls,
+    )
+    leaves, treedef = jax.tree_util.tree_flatten(p_spec)
+    key = (fields, treedef, tuple(leaves), str(dtype))
+    return key if _is_hashable(key) else None
+
+
+def validate_functions(ocp: OCP, p, dtype=None) -> None:
+    """Check every user function of `ocp` at the shapes of `p` with `jax.eval_shape` (nothing
+    is computed or compiled): the output shape and a real dtype, a missing key of `p`, and any
+    exception a function raises are reported as a `ValueError` that names the field, the
+    expected and the actual shape.  Cached per problem structure (functions, sizes, shapes of
+    `p`, dtype)."""
+    dtype = jnp.dtype(dtype or (jnp.float64 if jax.config.jax_enable_x64 else jnp.float32))
+    p_spec = jax.tree_util.tree_map(lambda v: _spec_of(v, dtype), p)
+    key = _structure_key(ocp, p_spec, dtype)
+    if key is not None and key in _VALIDATED:
+        _VALIDATED.move_to_end(key)
+        return
+    n, m = ocp.num_states, ocp.num_controls
+    scalar = jax.ShapeDtypeStruct((), dtype)
+    state = jax.ShapeDtypeStruct((n,), dtype)
+    control = jax.ShapeDtypeStruct((m,), dtype)
+    point = (scalar, state, control, p_spec)
+    ends = (scalar, state, state, p_spec)
+    _check_output(
+        "dynamics",
+        _eval("dynamics", ocp.dynamics, point, p_spec, _SIGNATURES["dynamics"]),
+        ((n,),),
+        f"the state derivative (one entry per state, {n})",
+        dtype,
+    )
+    for field, args, expected, what in (
+        ("running_cost", point, ((),), "a scalar"),
+        ("terminal_cost", ends, ((),), "a scalar"),
+        ("path_constraints", point, None, "the constraint values g <= 0"),
+        ("boundary_constraints", ends, None, "the constraint values h = 0"),
+    ):
+        fn = getattr(ocp, field)
+        if fn is None:
+            continue
+        out = _eval(field, fn, args, p_spec, _SIGNATURES[field])
+        if expected is None:
+            out = _as_spec(field, out, what, dtype)
+            if out.ndim > 1:
+                raise ValueError(
+                    f"OCP field '{field}' must return {what} as a scalar or a 1-d array; got "
+                    f"shape {out.shape}"
+                )
+        else:
+            _check_output(field, out, expected, what, dtype)
+    for field, size in (("x0", n), ("xT", n)):
+        fn = getattr(ocp, field)
+        if callable(fn):
+            out = _eval(field, fn, (p_spec,), p_spec, f"{field}(p)")
+            out = _as_spec(field, out, "a state", None)  # cast by `resolve`
+            if out.shape != (size,):
+                raise ValueError(
+                    f"OCP field '{field}' evaluated at p has shape {out.shape}, expected ({size},)"
+                )
+    for field, size in (("state_bounds", n), ("control_bounds", m), ("time_bounds", None)):
+        fn = getattr(ocp, field)
+        if not callable(fn):
+            continue
+        out = _eval(field, fn, (p_spec,), p_spec, f"{field}(p)")
+        if not isinstance(out, tuple | list) or len(out) != 2:
+            raise ValueError(f"OCP field '{field}' must return a pair (lo, hi)")
+        for side, b in zip(("lower", "upper"), out, strict=True):
+            b = _as_spec(field, b, f"the {side} bound", None)
+            allowed = ((),) if size is None else ((), (size,))
+            if b.shape not in allowed:
+                want = " or ".join(str(a) for a in allowed)
+                raise ValueError(
+                    f"OCP field '{field}' evaluated at p: {side} bound has shape {b.shape}, "
+                    f"expected {want}"
+                )
+    if key is not None:
+        _VALIDATED[key] = True
+        while len(_VALIDATED) > _VALIDATED_MAX:
+            _VALIDATED.popitem(last=False)

@@ -27,6 +27,7 @@ recovers failing members one by one.
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import dataclass, field
@@ -38,8 +39,10 @@ import numpy as np
 
 from . import analysis as an
 from . import detumble as dt
+from . import robot as rb
 from ._solution import RESULTS, Solution, SolverOptions
 from ._solve import solve, solve_batch
+from ._watchdog import beat
 
 __all__ = [
     "Checks",
@@ -47,10 +50,20 @@ __all__ = [
     "plan",
     "plan_batch",
     "plan_json",
+    "compact",
     "make_checks",
     "DEFAULT_OPTIONS",
     "replay",
+    "validate_params",
+    "PLAN_SCHEMA_VERSION",
 ]
+
+log = logging.getLogger(__name__)  # "kdto.plan": the CLI shows the "kdto" logger's INFO
+
+# The version of `plan_json`'s layout: `kdto.simulate.load_plan` refuses a newer one.  1: the
+# first with `schema_version` and `provenance` (files without the key are read as version 0,
+# the same layout).
+PLAN_SCHEMA_VERSION = 1
 
 # The primal-dual interior point: it converges on detumbling problems where the augmented
 # Lagrangian stalls (benchmarks/RESULTS.md, "Solver").
@@ -142,6 +155,77 @@ def make_checks(p, sol, A, gap_tol=0.01, resim_tol=1e-3, closure_tol=1e-6) -> Ch
     )
 
 
+_closure_vmap = jax.jit(jax.vmap(rb.closure_residual))
+_reach_vmap = jax.jit(jax.vmap(dt.reach_ratios))
+_WEIGHTS = ("w1", "w2", "w3", "wf", "wt", "w_force", "rho")
+_SHAPES = {
+    **{k: () for k in (*_WEIGHTS, "beta_margin", "T_min", "T_max", "reach_fraction")},
+    "manip_scale": (),
+    **{k: (12,) for k in ("s_ini", "s_fin")},
+    **{k: (3,) for k in ("pos_lo", "pos_hi", "angle_max", "f_max", "tau_max")},
+}
+
+
+def validate_params(params: dt.DetumbleParams, batched: bool = False) -> None:
+    """Check detumbling parameters again as `plan` / `plan_batch` receive them: the checks of
+    `kdto.detumble.make_params` (shapes, finite values, weights >= 0 and w1 > 0, positive
+    limits and masses, boxes, 0 < T_min <= T_max, reach_fraction in (0, 1], manip_scale > 0,
+    s_ini / s_fin inside the boxes and the arms' reach) and that `q_ini` closes the chain on
+    `s_ini`, so parameters edited after `make_params` (`eqx.tree_at`) fail here, in seconds,
+    not after a compile.  A `ValueError` names the field (and the batch member).  With
+    `batched`, every leaf has a leading batch axis.  Skipped for traced values."""
+    if not isinstance(params, dt.DetumbleParams):
+        raise TypeError(f"expected kdto.detumble.DetumbleParams; got {type(params).__name__}")
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(params)):
+        return
+    if not batched:  # one code path: a batch of one
+        params = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], params)
+    B = np.shape(params.w1)[:1]
+
+    def fail(mask, msg):
+        bad = np.flatnonzero(np.asarray(mask).reshape(len(mask), -1).any(-1))
+        if bad.size:
+            where = f" (batch member {bad[0]})" if batched else ""
+            raise ValueError(f"{msg}{where}; were the parameters edited after make_params?")
+
+    shapes = {**_SHAPES, "q_ini": (params.robot.num_joints,)}
+    v = {}
+    for k, shape in shapes.items():
+        a = np.asarray(getattr(params, k), dtype=np.float64)
+        if a.shape != B + shape:
+            got = a.shape if batched else a.shape[1:]
+            raise ValueError(f"detumble parameter '{k}' must have shape {shape}; got {got}")
+        fail(~np.isfinite(a), f"detumble parameter '{k}' must be finite")
+        v[k] = a
+    for k in _WEIGHTS:
+        fail(v[k] < 0, f"detumble weight '{k}' must be >= 0; got {v[k].min()}")
+    fail(v["w1"] <= 0, "detumble weight 'w1' must be > 0 (otherwise the time is unbounded)")
+    for k in ("f_max", "tau_max", "angle_max"):
+        fail(v[k] <= 0, f"detumble parameter '{k}' must be positive")
+    beta = v["beta_margin"]
+    fail((beta < 0) | (beta >= math.pi / 2), "detumble parameter 'beta_margin' must be in [0, pi/2)")  # fmt: skip
+    lo, hi, eta = v["pos_lo"], v["pos_hi"], v["reach_fraction"]
+    fail(lo > hi, "detumble bounds: pos_lo > pos_hi")
+    fail((eta <= 0) | (eta > 1), "detumble parameter 'reach_fraction' must be in (0, 1]")
+    fail(~((v["T_min"] > 0) & (v["T_min"] <= v["T_max"])), "detumble bounds: need 0 < T_min <= T_max")  # fmt: skip
+    fail(~(v["manip_scale"] > 0), "detumble parameter 'manip_scale' must be > 0")
+    for what, m in (("target", params.robot.target.mass), ("base", params.robot.base_mass)):
+        fail(~(np.asarray(m, dtype=np.float64) > 0), f"{what} mass must be positive")
+    inf = np.full_like(beta, np.inf)
+    bmax = np.minimum(v["angle_max"], np.stack([inf, math.pi / 2 - beta, inf], axis=-1))
+    dtype = params.robot.base_mass.dtype
+    for name in ("s_ini", "s_fin"):
+        s = v[name]
+        fail((s[:, :3] < lo) | (s[:, :3] > hi), f"detumble '{name}' position lies outside [pos_lo, pos_hi]")  # fmt: skip
+        fail(np.abs(s[:, 3:6]) > bmax, f"detumble '{name}' Euler angles exceed their bounds")
+        ratio = np.asarray(_reach_vmap(params.robot, jnp.asarray(s, dtype)))
+        fail(ratio > eta[:, None] + 1e-9, f"detumble '{name}' pose is beyond the arms' reach (|W - S| / (L1 + L2) up to {ratio.max():.4f} > reach_fraction)")  # fmt: skip
+    res = _closure_vmap(params.robot, jnp.asarray(v["q_ini"], dtype), jnp.asarray(v["s_ini"], dtype))  # fmt: skip
+    res = np.max(np.abs(np.asarray(res)), axis=(1, 2))
+    tol = max(1e-7, 1000 * float(jnp.finfo(dtype).eps))
+    fail(res > tol, f"detumble 'q_ini' does not close the arms on 's_ini' (closure residual {res.max():.2e} > {tol:.0e})")  # fmt: skip
+
+
 def _restartable(sol) -> bool:
     return int(sol.status) == RESULTS.max_iterations and float(sol.max_defect) < 1e-3
 
@@ -155,6 +239,32 @@ def _solve_one(ocp, p, n, method, options, guess):
     sol = solve(ocp, p, num_segments=n, method=method, guess=guess, options=options)
     jax.block_until_ready(sol)
     return sol, time.perf_counter() - t0
+
+
+def _outcome(sol) -> str:
+    """'converged in 37 iterations' (robust to stand-in solutions without every field)."""
+    try:
+        what = RESULTS.describe(sol.status)
+    except Exception:
+        what = str(getattr(sol, "status", "?"))
+    it = getattr(sol, "iterations", None)
+    try:
+        return f"{what} in {int(it.outer)} iterations" if it is not None else what
+    except Exception:
+        return what
+
+
+def _solve_logged(ocp, p, n, method, options, guess, why, compiled):
+    """`_solve_one` with its phase told to the log and the watchdog; `compiled`: the set of
+    segment counts solved before in this `plan` call (a new one compiles first)."""
+    note = "" if n in compiled else " (a new mesh compiles the solver first, ~1 min)"
+    compiled.add(n)
+    phase = f"solving on {n} segments{why}"
+    beat(phase)
+    log.info("  %s%s", phase, note)
+    sol, elapsed = _solve_one(ocp, p, n, method, options, guess)
+    log.info("  solved on %d segments: %s, %.1f s", n, _outcome(sol), elapsed)
+    return sol, elapsed
 
 
 def plan(
@@ -173,9 +283,11 @@ def plan(
 ) -> Plan:
     """Solve, analyze and check one detumbling problem (see the module docstring).
 
-    With `measure_compile` the first solve runs twice, so that `compile_time_s` (first call minus
-    second) and `solve_time_s` (second call) are honest; without it the first call's time, which
-    includes any compilation, is reported as the solve time."""
+    The parameters are checked first (`validate_params`).  With `measure_compile` the first
+    solve runs twice, so that `compile_time_s` (first call minus second) and `solve_time_s`
+    (second call) are honest; without it the first call's time, which includes any
+    compilation, is reported as the solve time."""
+    validate_params(params)
     config = config or dt.DetumbleConfig()
     options = options or DEFAULT_OPTIONS
     ocp = dt.detumble_ocp(config)
@@ -185,11 +297,17 @@ def plan(
     t_total = 0.0
     compile_time = math.nan
     warm_refined = False  # this mesh was refined from a converged plan that failed a check
+    compiled: set[int] = set()
+    why = ""
+    t_start = time.perf_counter()
     for round_ in range(max_refinements + 1):
-        sol, elapsed = _solve_one(ocp, params, n, method, options, guess)
+        sol, elapsed = _solve_logged(ocp, params, n, method, options, guess, why, compiled)
         if round_ == 0 and measure_compile:
             # A second call of the same compiled solve: its time is the solve alone.
-            sol2, elapsed2 = _solve_one(ocp, params, n, method, options, guess)
+            sol2, elapsed2 = _solve_logged(
+                ocp, params, n, method, options, guess, " again (timing without compilation)",
+                compiled,
+            )  # fmt: skip
             compile_time = max(elapsed - elapsed2, 0.0)
             elapsed = elapsed2
             sol = sol2
@@ -198,7 +316,9 @@ def plan(
             # Stopped at the iteration limit close to feasibility: one restart from its own
             # iterate (a fresh barrier sequence) before refining the mesh.
             history.append(_entry(n, "max_iterations (restarted)", sol, elapsed))
-            sol, elapsed = _solve_one(ocp, params, n, method, options, sol)
+            sol, elapsed = _solve_logged(
+                ocp, params, n, method, options, sol, ", restarted from its own iterate", compiled
+            )
             t_total += elapsed
         if refine and warm_refined and int(sol.status) != RESULTS.converged:
             # The coarse plan was a spurious grid optimum and led this mesh astray (paper-4.2's
@@ -206,10 +326,20 @@ def plan(
             # from it ended infeasible, from the default guess it is ok): try this mesh again
             # from the default guess before refining further.
             history.append(_entry(n, f"warm start: {RESULTS.describe(sol.status)}", sol, elapsed))
-            sol, elapsed = _solve_one(ocp, params, n, method, options, dt.default_guess(params))
+            sol, elapsed = _solve_logged(
+                ocp, params, n, method, options, dt.default_guess(params),
+                ", again from the default guess", compiled,
+            )  # fmt: skip
             t_total += elapsed
+        beat(f"checking {n} segments in continuous time")
+        log.info("  checking in continuous time")
+        t0 = time.perf_counter()
         A = an.analyze_jit(config, ocp, params, sol, per_segment)
         checks = make_checks(params, sol, A)
+        log.info(
+            "  checked in %.1f s: %s", time.perf_counter() - t0,
+            "ok" if checks.ok else "failed " + ", ".join(checks.failed),
+        )  # fmt: skip
         history.append(
             {
                 "segments": n,
@@ -228,18 +358,29 @@ def plan(
             # if that converges, start this mesh again from it (a continuation in the mesh: the
             # fastest paper-fig10 case stopped at the iteration limit on 100 segments and
             # converged there from a 50-segment solution).
-            coarse, el = _solve_one(ocp, params, n // 2, method, options, dt.default_guess(params))
+            coarse, el = _solve_logged(
+                ocp, params, n // 2, method, options, dt.default_guess(params),
+                " (a coarse start for the finer mesh)", compiled,
+            )  # fmt: skip
             t_total += el
             history.append(
                 _entry(n // 2, f"coarse start ({RESULTS.describe(coarse.status)})", coarse, el)
             )
             if int(coarse.status) == RESULTS.converged:
                 guess = coarse
+                why = f", warm-started from {n // 2} segments"
                 continue
         # A failed solve is a poor warm start (its final time may have drifted far): start the
         # finer mesh from the default guess then.
         guess, n = (sol if checks.converged else dt.default_guess(params)), 2 * n
         warm_refined = checks.converged
+        why = f" (refined from {n // 2}: {', '.join(checks.failed)} failed)"
+        log.info("  refining to %d segments", n)
+    log.info(
+        "  planned%s: %s on %d segments, %.1f s in all", f" {label}" if label else "",
+        "ok" if checks.ok else "failed " + ", ".join(checks.failed), n,
+        time.perf_counter() - t_start,
+    )  # fmt: skip
     return Plan(label, params, config, sol, A, checks, history, t_total, compile_time)
 
 
@@ -257,13 +398,18 @@ def plan_batch(
     progress=None,
 ) -> list[Plan]:
     """Plan a batch (every leaf of `params` has a leading batch axis) with one vmapped solve;
-    members that fail a check are re-planned one by one with mesh refinement."""
+    members that fail a check are re-planned one by one with mesh refinement.  The parameters
+    are checked first (`validate_params(params, batched=True)`)."""
+    validate_params(params, batched=True)
     config = config or dt.DetumbleConfig()
     options = options or DEFAULT_OPTIONS
     ocp = dt.detumble_ocp(config)
     b = jax.tree_util.tree_leaves(params)[0].shape[0]
     labels = labels or [f"#{i}" for i in range(b)]
     guess = jax.vmap(dt.default_guess)(params)
+    phase = f"solving a batch of {b} on {num_segments} segments"
+    beat(phase)
+    log.info("  %s (one vmapped solve; a new size compiles first, ~1-2 min)", phase)
     t0 = time.perf_counter()
     sols = solve_batch(
         ocp,
@@ -276,9 +422,16 @@ def plan_batch(
     )
     jax.block_until_ready(sols)
     t_batch = time.perf_counter() - t0
+    n_conv = int(np.sum(np.asarray(sols.status) == RESULTS.converged))
+    log.info("  solved the batch: %d of %d converged, %.1f s", n_conv, b, t_batch)
+    beat(f"checking a batch of {b} in continuous time")
+    log.info("  checking in continuous time")
+    t0 = time.perf_counter()
     analyses = eqx.filter_jit(
         eqx.filter_vmap(lambda p, s: an.analyze(config, ocp, p, s, per_segment))
     )(params, sols)
+    jax.block_until_ready(analyses)
+    log.info("  checked the batch in %.1f s", time.perf_counter() - t0)
     out = []
     for i in range(b):
         take = lambda a: a[i]
@@ -300,6 +453,7 @@ def plan_batch(
         ]
         pl = Plan(labels[i], p_i, config, s_i, A_i, checks, hist, t_batch / b)
         if not checks.ok and refine:
+            log.info("  re-planning %s alone (failed %s)", labels[i], ", ".join(checks.failed))
             again = plan(
                 p_i, config, label=labels[i], num_segments=2 * num_segments, method=method, options=options,
                 refine=True, max_refinements=max_refinements - 1, guess=s_i if checks.converged else None,
@@ -333,6 +487,16 @@ def replay(plan_: Plan, robot) -> dict:
 # -- JSON ---------------------------------------------------------------------------------------
 
 
+_BASE_SERIES = (
+    "t_s",
+    "position_m",
+    "euler_rad",
+    "rotation_angle_rad",
+    "linear_velocity_m_s",
+    "angular_velocity_rad_s",
+)
+
+
 def _base_json(B: an.BaseResponse, wp=1.0, wo=1.0):
     return {
         "t_s": None,
@@ -362,11 +526,40 @@ def _reach_json(p, node_states, dense_states) -> dict:
     }
 
 
-def plan_json(pl: Plan, scenario: str, method: str | None = None) -> dict:
+# What the compact form (`plan_json(..., dense=False)`) leaves out: the series sampled along
+# the dense interpolant (`per_segment` points per segment).  Its scalars stay.
+_DENSE_KEYS = ("dense", "end_effectors", "joints", "manipulability", "disturbance_wrench")
+_DENSE_SUBKEYS = {
+    "reach": ("ratio_dense",),
+    "base_momentum_prediction": _BASE_SERIES,
+    "base_rigid_prediction": _BASE_SERIES,
+}
+
+
+def compact(case: dict) -> dict:
+    """A `plan_json` case without its dense samples (see `plan_json`'s `dense`)."""
+    out = {k: v for k, v in case.items() if k not in _DENSE_KEYS}
+    for k, drop in _DENSE_SUBKEYS.items():
+        if isinstance(out.get(k), dict):
+            out[k] = {kk: v for kk, v in out[k].items() if kk not in drop}
+    out["compact"] = True
+    return out
+
+
+def plan_json(pl: Plan, scenario: str, method: str | None = None, *, dense: bool = True) -> dict:
     """The result of one case as plain data.  Stable keys (other tools read them): `scenario`,
     `status`, `converged`, `T_s`, `cost_grid`, `cost_continuous`, `terms`, `nodes`, `dense`,
     `joints`, `closure_residual_m`, `manipulability`; `reach` holds the arms' wrist-centre
-    distance over their reach, |W - S| / (L1 + L2), against the constraint's `fraction`."""
+    distance over their reach, |W - S| / (L1 + L2), against the constraint's `fraction`.
+    `schema_version` (`PLAN_SCHEMA_VERSION`) and `provenance` (`kdto._serialize.provenance`:
+    versions, device, UTC time, command) say what wrote it; `compact` whether it is the compact
+    form.
+
+    `dense=False`: the compact form, the nodes only (`nodes`, every scalar and check), without
+    the series sampled along the interpolant (`dense`, `joints`, `end_effectors`,
+    `manipulability`, `disturbance_wrench`, `reach.ratio_dense` and the base predictions'
+    series): several times smaller, enough to re-create a warm start or compare plans, not
+    enough for `kdto simulate` or the figures."""
     sol, A, p, c = pl.solution, pl.analysis, pl.params, pl.checks
     tg, tc, _, _ = _costs(A, sol, p)
     t_n, x_n, u_n = sol.nodes
@@ -376,7 +569,12 @@ def plan_json(pl: Plan, scenario: str, method: str | None = None) -> dict:
     br = _base_json(A.base_rigid)
     bm["t_s"] = A.t
     br["t_s"] = A.t
-    return {
+    from ._serialize import provenance
+
+    out = {
+        "schema_version": PLAN_SCHEMA_VERSION,
+        "provenance": provenance(),
+        "compact": False,
         "scenario": scenario,
         "label": pl.label,
         "status": "ok" if c.ok else "check_failed: " + ",".join(c.failed),
@@ -439,4 +637,6 @@ def plan_json(pl: Plan, scenario: str, method: str | None = None) -> dict:
         "base_rigid_prediction": br,
         "M_d": bm["M_d"],
         "min_cos_beta": c.min_cos_beta,
+        "min_manipulability": float(np.min(np.asarray(A.manipulability))),
     }
+    return out if dense else compact(out)

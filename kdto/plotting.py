@@ -10,6 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ._io import atomic_write
+
 __all__ = [
     "fig5_target",
     "fig6_base_disturbance",
@@ -38,14 +40,17 @@ def _a(x):
     return np.asarray(x, dtype=float)
 
 
-def _save(fig, path):
+def _save(fig, path, dpi=110):
+    """Write `fig` to `path` through kdto's one atomic writer (`kdto._io.atomic_write`: a unique
+    temp file, never a symlink followed) in the format of `path`'s suffix; closes `fig`."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
-    tmp.replace(path)
-    _plt().close(fig)
-    return path
+    fmt = path.suffix.lstrip(".").lower() or "png"
+    try:
+        return atomic_write(
+            path, lambda f: fig.savefig(f, format=fmt, dpi=dpi, bbox_inches="tight")
+        )
+    finally:
+        _plt().close(fig)
 
 
 _XYZ = ("x", "y", "z")

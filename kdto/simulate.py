@@ -467,6 +467,102 @@ def analyze(rec: dict, case: dict | None, props: dict, sim: Simulator, engine: s
 # -- public entry points --------------------------------------------------------------------------
 
 
+# What `simulate` reads of a plan case (`kdto.plan.plan_json`): key path -> array rank.
+_PLAN_KEYS = {
+    ("T_s",): 0,
+    ("joints", "t_s"): 1,
+    ("joints", "q_rad"): 2,
+    ("joints", "qdot_rad_s"): 2,
+    ("joints", "qddot_rad_s2"): 2,
+    ("dense", "t_s"): 1,
+    ("dense", "states"): 2,
+    ("dense", "controls"): 2,
+}
+
+
+def _check_schema(doc, where: str) -> None:
+    """A file without `schema_version` is an older plan of the same layout; a newer version
+    than this kdto writes is refused."""
+    from .plan import PLAN_SCHEMA_VERSION
+
+    if not isinstance(doc, dict) or "schema_version" not in doc:
+        return
+    v = doc["schema_version"]
+    if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+        raise _io.FileFormatError(
+            f"{where}: key 'schema_version' must be a whole number >= 0, got {_kind(v)} {v!r}"
+        )
+    if v > PLAN_SCHEMA_VERSION:
+        raise _io.FileFormatError(
+            f"{where}: plan schema_version {v} is newer than this kdto reads "
+            f"({PLAN_SCHEMA_VERSION}); upgrade kdto or solve the plan again with this one"
+        )
+
+
+def _check_case(case, where: str) -> None:
+    if not isinstance(case, dict):
+        raise _io.FileFormatError(f"{where}: a plan case must be a JSON object, got {_kind(case)}")
+    _check_schema(case, where)
+    if case.get("compact") is True or ("nodes" in case and "dense" not in case):
+        raise _io.FileFormatError(
+            f"{where}: a compact plan (nodes only, `kdto solve --compact`) has no dense "
+            "samples ('dense', 'joints'), which simulate needs; solve again without --compact"
+        )
+    for keys, rank in _PLAN_KEYS.items():
+        v, name = case, ".".join(keys)
+        for k in keys:
+            if not isinstance(v, dict) or k not in v:
+                raise _io.FileFormatError(f"{where}: missing key '{name}'")
+            v = v[k]
+        try:
+            a = np.asarray(v, dtype=float)
+        except (TypeError, ValueError):
+            a = None
+        if a is None or a.ndim != rank or (rank and a.shape[0] == 0):
+            what = "a number" if rank == 0 else f"a non-empty {rank}-d numeric array"
+            raise _io.FileFormatError(f"{where}: key '{name}' must be {what}, got {_kind(v)}")
+    n = len(case["joints"]["t_s"])
+    for k in ("q_rad", "qdot_rad_s", "qddot_rad_s2"):
+        if len(case["joints"][k]) != n:
+            raise _io.FileFormatError(
+                f"{where}: key 'joints.{k}' has {len(case['joints'][k])} rows, 'joints.t_s' {n}"
+            )
+
+
+def _kind(v) -> str:
+    return {dict: "an object", list: "a list", str: "a string"}.get(type(v), type(v).__name__)
+
+
+def load_plan(path) -> tuple[list[dict], bool]:
+    """The cases of a plan JSON (`kdto solve`'s `NAME.json`: one case, or a batch with `cases`)
+    and whether it is a batch.  A truncated or structurally wrong file raises
+    `kdto._io.FileFormatError` (a `ValueError`) naming the file and the missing key; so do a
+    `schema_version` newer than `kdto.plan.PLAN_SCHEMA_VERSION` (a file without the key is an
+    older plan, read as before) and a compact plan (`kdto solve --compact`), which lacks the
+    dense samples that the simulation follows."""
+    plan = _io.read_json(path)
+    _check_schema(plan, str(path))
+    if isinstance(plan, dict) and "cases" in plan:
+        cases, batched = plan["cases"], True
+        if not isinstance(cases, list) or not cases:
+            raise _io.FileFormatError(
+                f"{path}: key 'cases' must be a non-empty list of plan cases, got {_kind(cases)}"
+            )
+    elif isinstance(plan, dict):
+        cases, batched = [plan], False
+    elif isinstance(plan, list) and plan:
+        cases, batched = plan, True
+    else:
+        raise _io.FileFormatError(
+            f"{path}: not a plan (a JSON object or a list of plan cases), got {_kind(plan)}"
+        )
+    for i, c in enumerate(cases):
+        label = c.get("label") if isinstance(c, dict) else None
+        where = f"{path}, case {i}" + (f" ({label})" if label else "") if batched else str(path)
+        _check_case(c, where)
+    return list(cases), batched
+
+
 def _as_cases(plan) -> tuple[list[dict], bool]:
     if isinstance(plan, dict) and "cases" in plan:
         return list(plan["cases"]), True
@@ -586,8 +682,7 @@ def simulate_scenario(
         from .cli import solve_scenario
 
         solve_scenario(name, segments=segments, out=out)
-    plan = _io.read_json(src)
-    cases, batched = _as_cases(plan)
+    cases, batched = load_plan(src)
     t0 = time.perf_counter()
     results = simulate(cases)
     wall = time.perf_counter() - t0

@@ -4,6 +4,9 @@ import os
 import pathlib
 
 os.environ.setdefault("JAX_ENABLE_X64", "1")
+# XLA:CPU pools of one worker (kdto/config.py, issue 17), before any test starts JAX's backend
+# (a module may compute before it imports kdto, which would set it too).
+os.environ.setdefault("NPROC", "1")
 # XLA:CPU's multi-threaded Eigen pool can deadlock (see kdto.config); subprocesses inherit it.
 if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (

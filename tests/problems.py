@@ -160,3 +160,20 @@ PULSE = OCP(
     num_controls=1,
 )
 PULSE_COST = 1.0
+
+
+#: Every problem above at a feasible parameter value, with its known optimal cost and a mesh
+#: small enough to compile quickly and fine enough for `CATALOGUE_RTOL`: name -> (ocp, p,
+#: num_segments, optimal cost).  (`MIN_TIME`'s cost is its final time.)  Used by
+#: tests/test_defaults.py and benchmarks/catalogue_iterations.py.
+CATALOGUE = {
+    "block": (BLOCK, None, 8, BLOCK_COST),
+    "min_time": (MIN_TIME, None, 8, MIN_TIME_T),
+    "block_path": (BLOCK_PATH, None, 8, BLOCK_PATH_COST),
+    "lq": (LQ, None, 8, LQ_COST),
+    "block_p": (BLOCK_P, {"xf": 0.5, "umax": 10.0}, 8, 12.0 * 0.5**2),
+    "pulse": (PULSE, None, 20, PULSE_COST),
+}
+#: The relative cost error every catalogue solve must reach at its coarse mesh (the
+#: discretization error of `BLOCK_PATH`'s junctions and of `PULSE`'s narrow pulse dominates).
+CATALOGUE_RTOL = 1e-2

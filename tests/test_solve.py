@@ -145,7 +145,7 @@ def test_active_path_constraint():
 
 
 def test_lbfgs_inner_solver_converges_on_the_block_move():
-    sol = kdto.solve(BLOCK, num_segments=N_SEG)  # default options: inner="lbfgs"
+    sol = kdto.solve(BLOCK, num_segments=N_SEG, options=SolverOptions(inner="lbfgs"))
     assert int(sol.status) == RESULTS.converged
     # L-BFGS stops at moderate accuracy (measured J - 12 = -5.7e-5 after ~13000 iterations).
     assert abs(float(sol.cost) - BLOCK_COST) < 1e-4

@@ -1,0 +1,69 @@
+"""Iterations of each inner solver on each problem of the test catalogue (tests/problems.py).
+
+    .venv/bin/python benchmarks/catalogue_iterations.py [--out PATH]
+
+For every problem of `problems.CATALOGUE` (its own small mesh, Hermite-Simpson, float64) and
+every inner solver ("ipm", the default; "newton"; "lbfgs"), with that solver's default options:
+status, outer and inner iteration counts, cost and its relative error against the closed-form
+optimum.  Writes benchmarks/results/catalogue_iterations.json and prints a Markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import _common as C
+
+SOLVERS = ("ipm", "newton", "lbfgs")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", default=str(C.RESULTS / "catalogue_iterations.json"))
+    a = ap.parse_args(argv)
+    jax = C.setup_jax("float64")
+    sys.path.insert(0, str(C.HERE.parent / "tests"))
+    from problems import CATALOGUE
+
+    import kdto
+
+    rows = []
+    for name, (ocp, p, segments, optimum) in CATALOGUE.items():
+        for inner in SOLVERS:
+            t0 = time.perf_counter()
+            sol = kdto.solve(ocp, p, num_segments=segments, options=kdto.SolverOptions(inner=inner))
+            cost = float(sol.cost)
+            rows.append(
+                {
+                    "problem": name,
+                    "num_segments": segments,
+                    "inner": inner,
+                    "status": kdto.RESULTS(int(sol.status)).name,
+                    "outer": int(sol.iterations.outer),
+                    "inner_iterations": int(sol.iterations.inner),
+                    "cost": cost,
+                    "optimum": optimum,
+                    "rel_error": abs(cost - optimum) / abs(optimum),
+                    "seconds_with_compile": time.perf_counter() - t0,
+                }
+            )
+            print(json.dumps(rows[-1]), flush=True)
+    with open(a.out, "w") as f:
+        json.dump({"machine": C.machine(jax), "rows": rows}, f, indent=1)
+    print("\n| problem | " + " | ".join(SOLVERS) + " |")
+    print("|---|" + "---|" * len(SOLVERS))
+    for name in CATALOGUE:
+        cells = []
+        for inner in SOLVERS:
+            r = next(r for r in rows if r["problem"] == name and r["inner"] == inner)
+            cells.append(
+                f"{r['status']} {r['outer']}/{r['inner_iterations']} ({r['rel_error']:.1e})"
+            )
+        print(f"| {name} | " + " | ".join(cells) + " |")
+
+
+if __name__ == "__main__":
+    main()

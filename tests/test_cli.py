@@ -1,0 +1,158 @@
+"""The `kdto` command line (issue 20, point 8): `--version`, `kdto scenarios`, help on every flag,
+one-line errors (exit 2, no traceback) for unknown scenarios and bad values, `--quiet` /
+`--verbose`; and the package metadata (LICENSE, SPDX license, py.typed).  No test here solves.
+"""
+
+import argparse
+import logging
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+
+import kdto
+from kdto import cli
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def stub_solve(monkeypatch):
+    """`kdto solve` up to the solve: the stub logs at each level and records its arguments."""
+    calls = []
+
+    def solve(name, **kw):
+        calls.append((name, kw))
+        log = logging.getLogger("kdto")
+        log.debug("DEBUG-LINE")
+        log.info("INFO-LINE")
+        log.warning("WARNING-LINE")
+        return {}, []
+
+    monkeypatch.setattr(cli, "_setup_jax", lambda: None)
+    monkeypatch.setattr(cli, "solve_scenario", solve)
+    return calls
+
+
+def _one_line(text):
+    lines = text.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in text, text
+    return lines[0]
+
+
+def test_version(capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--version"])
+    assert e.value.code == 0
+    assert capsys.readouterr().out.strip() == f"kdto {kdto.__version__}"
+
+
+def test_scenarios_lists_every_name_with_a_description(capsys):
+    assert cli.main(["scenarios"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    names = kdto.scenarios.names()
+    assert [ln.split()[0] for ln in lines] == names
+    assert "random-N" in names and "near-4.1-N" in names
+    for ln in lines:
+        assert len(ln.split(maxsplit=1)) == 2  # name + description
+    assert "1 <= N <= 100,000" in lines[names.index("random-N")]
+
+
+def test_unknown_scenario_is_one_line_exit_2(capsys, stub_solve):
+    assert cli.main(["solve", "nope"]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert line.startswith("kdto: error: unknown scenario 'nope'") and "kdto scenarios" in line
+    assert cli.main(["solve", "random-0"]) == 2
+    assert "N >= 1" in _one_line(capsys.readouterr().err)
+    assert stub_solve == []
+
+
+@pytest.mark.parametrize(
+    "argv, words",
+    [
+        (["solve", "paper-4.1", "--segments", "0"], ["--segments", ">= 1"]),
+        (["solve", "paper-4.1", "--segments", "ten"], ["--segments", "'ten'"]),
+        (["solve", "paper-4.1", "--chunk", "-3"], ["--chunk"]),
+        (["solve", "paper-4.1", "--method", "euler"], ["--method", "invalid choice"]),
+        (["solve", "paper-4.1", "--attitude", "rpy"], ["--attitude"]),
+        (["simulate", "paper-4.1", "--segments", "0"], ["--segments"]),
+        (["demo", "--segments", "x"], ["--segments"]),
+        (["frobnicate"], ["invalid choice"]),
+        ([], ["required"]),
+        (["-q", "-v", "scenarios"], ["--quiet and --verbose"]),
+    ],
+)
+def test_bad_values_are_one_line_exit_2(argv, words, capsys, stub_solve):
+    with pytest.raises(SystemExit) as e:
+        cli.main(argv)
+    assert e.value.code == 2
+    line = _one_line(capsys.readouterr().err)
+    assert "error:" in line
+    for w in words:
+        assert w in line, (w, line)
+    assert stub_solve == []
+
+
+def test_every_flag_has_help():
+    ap = cli._parser()
+    subs = [a for a in ap._actions if isinstance(a, argparse._SubParsersAction)][0]
+    assert set(subs.choices) == {"solve", "simulate", "demo", "scenarios"}
+    for name, p in [("kdto", ap), *subs.choices.items()]:
+        for a in p._actions:
+            if isinstance(a, argparse._SubParsersAction):
+                continue
+            assert a.help and a.help != argparse.SUPPRESS, (name, a.option_strings or a.dest)
+    solve = subs.choices["solve"]
+    flags = {s for a in solve._actions for s in a.option_strings}
+    # The flags that outside checks use stay.
+    assert {"--segments", "--method", "--attitude", "--out", "--chunk", "--no-figures"} <= flags
+    assert {"--quiet", "--verbose"} <= flags
+
+
+@pytest.mark.parametrize(
+    "argv, shown, hidden",
+    [
+        ([], ["INFO-LINE", "WARNING-LINE"], ["DEBUG-LINE"]),
+        (["-q"], ["WARNING-LINE"], ["INFO-LINE", "DEBUG-LINE"]),
+        (["--verbose"], ["DEBUG-LINE", "INFO-LINE", "WARNING-LINE"], []),
+    ],
+)
+def test_quiet_and_verbose(argv, shown, hidden, tmp_path, capsys, stub_solve):
+    for where in ("before", "after"):  # `kdto -q solve ...` and `kdto solve ... -q`
+        args = ["solve", "paper-4.1", "--out", str(tmp_path)]
+        args = argv + args if where == "before" else args + argv
+        assert cli.main(args) == 0
+        cap = capsys.readouterr()
+        both = cap.out + cap.err
+        for s in shown:
+            assert s in both, (args, s, both)
+        for s in hidden:
+            assert s not in both, (args, s, both)
+        if "WARNING-LINE" in shown:
+            assert "WARNING-LINE" in cap.err and "WARNING-LINE" not in cap.out
+    assert stub_solve[0][1]["quiet"] is (argv == ["-q"])
+
+
+def test_unknown_scenario_from_a_shell_has_no_traceback():
+    r = subprocess.run(
+        [sys.executable, "-m", "kdto.cli", "solve", "nope"], capture_output=True, text=True,
+        timeout=300, cwd=ROOT,
+    )  # fmt: skip
+    assert r.returncode == 2, r.stderr
+    assert "unknown scenario 'nope'" in _one_line(r.stderr.replace("\n" * 2, "\n"))
+
+
+def test_license_and_package_metadata():
+    text = (ROOT / "LICENSE").read_text()
+    assert "Apache License" in text and "Version 2.0, January 2004" in text
+    assert "END OF TERMS AND CONDITIONS" in text and len(text) > 11000  # the full text
+    meta = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    proj = meta["project"]
+    assert proj["license"] == "Apache-2.0"  # SPDX expression (PEP 639)
+    assert proj["license-files"] == ["LICENSE"]
+    assert any(c.startswith("Programming Language :: Python :: 3") for c in proj["classifiers"])
+    assert not any(c.startswith("License ::") for c in proj["classifiers"])  # not with SPDX
+    assert (ROOT / "kdto" / "py.typed").exists()
+    assert "py.typed" in meta["tool"]["setuptools"]["package-data"]["kdto"]
