@@ -367,6 +367,8 @@ def _scripted_plan(monkeypatch, script, **kw):
     monkeypatch.setattr(P, "_solve_one", solve_one)
     monkeypatch.setattr(P, "make_checks", checks)
     monkeypatch.setattr(P.an, "analyze_jit", lambda *a: None)
+    # The script stands in for the parameters too (tested in test_reliability.py).
+    monkeypatch.setattr(P, "validate_params", lambda *a, **kw: None)
     monkeypatch.setattr(P.dt, "default_guess", lambda p: "default")
     monkeypatch.setattr(P.dt, "detumble_ocp", lambda config: None)
     pl = P.plan(None, kw.pop("config", object()), measure_compile=False, **kw)
@@ -441,3 +443,27 @@ def test_plan_stops_after_max_refinements(monkeypatch):
     pl, calls = _scripted_plan(monkeypatch, script, num_segments=25, max_refinements=2)
     assert calls == [(25, "default"), (50, "warm25"), (100, "warm50")]
     assert not pl.checks.ok and len(pl.history) == 3
+
+
+@pytest.mark.slow
+def test_float32_paper_41_is_converged_not_infeasible_and_near_float64():
+    """Issue 21 point 6 on the detumbling case: the interior point in float32 with its float32
+    default tolerances reaches paper-4.1's optimum and says so (never `infeasible` by rounding),
+    within float32's reach of the float64 optimum (measured: T* 4.5825 vs 4.5755)."""
+    sc = scenarios.get("paper-4.1")
+    ocp = dt.detumble_ocp(sc.config)
+    guess = dt.default_guess(sc.params)
+    sols = {
+        dtype: kdto.solve(
+            ocp,
+            sc.params,
+            num_segments=50,
+            guess=guess,
+            options=kdto.SolverOptions(inner="ipm", dtype=dtype),
+        )  # fmt: skip
+        for dtype in ("float64", "float32")
+    }
+    assert int(sols["float64"].status) == kdto.RESULTS.converged
+    assert int(sols["float32"].status) == kdto.RESULTS.converged
+    assert sols["float32"].T.dtype == np.float32
+    assert abs(float(sols["float32"].T) / float(sols["float64"].T) - 1) < 5e-3

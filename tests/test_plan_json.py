@@ -12,9 +12,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from kdto import _io
+from kdto import _io, scenarios
 from kdto import plan as P
-from kdto import scenarios
 
 K, N = 41, 4  # dense samples, segments
 
