@@ -65,14 +65,21 @@ def lq_cost(t, x, u, p):
     return x[0] ** 2 + u[0] ** 2
 
 
-BLOCK = OCP(
-    dynamics=double_integrator,
-    running_cost=effort,
-    x0=[0.0, 0.0],
-    xT=[1.0, 0.0],
-    time_bounds=(1.0, 1.0),
-    num_controls=1,
-)
+def block(**overrides):
+    """The block move with some fields replaced (for tests of one field at a time)."""
+    kw = dict(
+        dynamics=double_integrator,
+        running_cost=effort,
+        x0=[0.0, 0.0],
+        xT=[1.0, 0.0],
+        time_bounds=(1.0, 1.0),
+        num_controls=1,
+    )
+    kw.update(overrides)
+    return OCP(**kw)
+
+
+BLOCK = block()
 BLOCK_COST = 12.0
 
 

@@ -8,26 +8,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from problems import BLOCK, BLOCK_COST, BLOCK_P, double_integrator, effort
+from problems import BLOCK, BLOCK_COST, BLOCK_P, block, double_integrator, effort
 
 import kdto
 from kdto import OCP, Guess, SolverOptions
 from kdto.ocp import validate_parameters
 
 NEWTON_TIGHT = SolverOptions(inner="newton", constraint_tol=1e-10, optimality_tol=1e-9)
-
-
-def block(**overrides):
-    kw = dict(
-        dynamics=double_integrator,
-        running_cost=effort,
-        x0=[0.0, 0.0],
-        xT=[1.0, 0.0],
-        time_bounds=(1.0, 1.0),
-        num_controls=1,
-    )
-    kw.update(overrides)
-    return OCP(**kw)
 
 
 # ---------------------------------------------------------------- bounds

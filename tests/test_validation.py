@@ -18,10 +18,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from problems import BLOCK, BLOCK_P, double_integrator, effort
+from problems import BLOCK, BLOCK_P, block
 
 import kdto
-from kdto import OCP, RESULTS, Guess, SolverOptions
+from kdto import RESULTS, Guess, SolverOptions
 from kdto._solution import DEFAULT_TOLERANCES
 from kdto.ocp import validate_parameters
 
@@ -34,27 +34,7 @@ def _weighted_effort(t, x, u, p):
     return p["w"] * u[0] ** 2
 
 
-W_BLOCK = OCP(
-    dynamics=double_integrator,
-    running_cost=_weighted_effort,
-    x0=[0.0, 0.0],
-    xT=[1.0, 0.0],
-    time_bounds=(1.0, 1.0),
-    num_controls=1,
-)
-
-
-def block(**overrides):
-    kw = dict(
-        dynamics=double_integrator,
-        running_cost=effort,
-        x0=[0.0, 0.0],
-        xT=[1.0, 0.0],
-        time_bounds=(1.0, 1.0),
-        num_controls=1,
-    )
-    kw.update(overrides)
-    return OCP(**kw)
+W_BLOCK = block(running_cost=_weighted_effort)
 
 
 def cost_and_status(ocp, options, num_segments=N):
