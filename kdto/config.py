@@ -13,14 +13,15 @@ __all__ = ["setup", "default_cache_dir", "avoid_cpu_pool_deadlock", "cpu_pool_si
 # kernels (`lapack_dpotrf_ffi` & co., what a vmapped `jnp.linalg.cholesky` / `solve` becomes)
 # then split their batch over that same pool (`jax::ParallelBatchMap`) and block until the pieces
 # are done.  When every worker is inside such a kernel, no worker is left to run the pieces:
-# every thread parks on a futex, forever (jaxlib 0.10.2; on 2 cores 4 of 5 runs of the
+# every thread parks on a futex, forever (jaxlib 0.10.2, 2 cores: 20 of 20 runs of the
 # reproducer).  `--xla_cpu_multi_thread_eigen=false` does not touch that pool, and
 # `--xla_cpu_use_thunk_runtime=false` is ignored by jaxlib 0.10 (the legacy runtime is gone).
 # A pool of one worker runs the batch inline and cannot wedge; XLA sizes its pools from `NPROC`
 # when set (abseil's CPU count), else from the process's CPU affinity (`taskset -c 0` worked for
 # that reason, pinning the whole process to one core).  kdto sets `NPROC=1`: one XLA worker
 # thread, free to run on any core; the other threads (Python, compilation) are unaffected.
-# Costs nothing measurable for kdto (its kernels are small; batches parallelize over processes).
+# The cost (no intra-op parallelism) was not measured separately; kdto's kernels are small, and
+# work that wants both cores should parallelize over processes.
 _EIGEN_FLAG = "--xla_cpu_multi_thread_eigen=false"
 
 
