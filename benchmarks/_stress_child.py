@@ -46,7 +46,7 @@ def mjx():
     import numpy as np
     from bench_simulate import hold_plan, prepared
 
-    from kdto import simulate as S
+    from kdto.detumble import sim as S
 
     sim = S.default_simulator(n_records=20)
     cases = prepared(sim, hold_plan(sim, 0.2), 64)

@@ -92,9 +92,9 @@ def take(tree, b, jax):
 
 def paper_check(jax, kdto, ocp, compiled1, args1, segments, method, use_ipopt):
     """kdto (the compiled B = 1 program) vs IPOPT on paper-4.1."""
-    sc = kdto.scenarios.get("paper-4.1")
+    sc = kdto.detumble.scenarios.get("paper-4.1")
     p = jax.tree_util.tree_map(lambda x: jax.numpy.asarray(x)[None], sc.params)
-    g = jax.vmap(kdto.detumble.default_guess)(p)
+    g = jax.vmap(kdto.detumble.problem.default_guess)(p)
     from kdto import _solve as S
 
     dtype = args1[1].s_ini.dtype
@@ -213,7 +213,7 @@ def main(argv=None):
     a.ipopt_problems = a.ipopt_problems or 8
 
     jax = C.setup_jax(a.dtype)
-    import kdto
+    import kdto.detumble
 
     meta = C.machine(jax)
     gpu = meta["platform"] != "cpu"
@@ -230,9 +230,9 @@ def main(argv=None):
     )
     bmax = max(a.batches)
     t0 = time.perf_counter()
-    sc = kdto.scenarios.get(f"{a.family}-{bmax}")
-    ocp = kdto.detumble.detumble_ocp(sc.config)
-    guess_all = jax.vmap(kdto.detumble.default_guess)(sc.params)
+    sc = kdto.detumble.scenarios.get(f"{a.family}-{bmax}")
+    ocp = kdto.detumble.problem.detumble_ocp(sc.config)
+    guess_all = jax.vmap(kdto.detumble.problem.default_guess)(sc.params)
     print(f"  built {a.family}-{bmax} in {time.perf_counter() - t0:.1f} s", flush=True)
 
     # IPOPT on the common first members (done first, while the CPU is otherwise idle).

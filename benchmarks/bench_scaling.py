@@ -123,17 +123,17 @@ def main(argv=None):
     ap.add_argument("--out", default=str(C.RESULTS / "bench_scaling.json"))
     a = ap.parse_args(argv)
     jax = C.setup_jax("float64")
-    import kdto
+    import kdto.detumble
 
     meta = C.machine(jax)
     options = kdto.SolverOptions(inner=a.inner)
     print(f"bench_scaling on {meta['device']}; {meta['date']}; load {meta['load_average_1_5_15']}")
     problems = []
     if not a.no_paper:
-        sc = kdto.scenarios.get("paper-4.1")
+        sc = kdto.detumble.scenarios.get("paper-4.1")
         problems.append(
-            ("paper-4.1", kdto.detumble.detumble_ocp(sc.config), sc.params,
-             kdto.detumble.default_guess(sc.params))
+            ("paper-4.1", kdto.detumble.problem.detumble_ocp(sc.config), sc.params,
+             kdto.detumble.problem.default_guess(sc.params))
         )  # fmt: skip
     if a.block:
         problems.append(("block-move", block_ocp(), {}, None))

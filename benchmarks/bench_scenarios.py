@@ -6,7 +6,7 @@ for the Euler-angle state and the quaternion state.
     .venv/bin/python benchmarks/bench_scenarios.py --segments 50 --attitude quaternion
     .venv/bin/python benchmarks/bench_scenarios.py --scenarios paper-4.1 --segments 25 50 100 200
 
-Batch scenarios are planned with one vmapped solve (`kdto.plan.plan_batch`; solve time per case
+Batch scenarios are planned with one vmapped solve (`kdto.detumble.plan.plan_batch`; solve time per case
 = batch time / cases, compile time = first batch call minus a second call).  Rows are merged into
 benchmarks/results/bench_scenarios.json (same scenario/case/segments/attitude replaced), written
 atomically after every scenario, so an interrupted run keeps what it finished.

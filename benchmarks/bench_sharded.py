@@ -40,7 +40,7 @@ def worker(a) -> dict:
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={a.worker}"
         os.environ["JAX_PLATFORMS"] = "cpu"
     jax = C.setup_jax(a.dtype)
-    import kdto
+    import kdto.detumble
 
     n = a.worker
     devs = jax.devices()[:n]
@@ -48,25 +48,25 @@ def worker(a) -> dict:
         raise SystemExit(f"only {len(devs)} devices, asked for {n}")
     b = n * a.per_device
     if a.distinct:
-        sc = kdto.scenarios.get(f"random-{b}")
+        sc = kdto.detumble.scenarios.get(f"random-{b}")
         params = sc.params
     else:
         # The same per-device members on every device: each shard does identical work (a
         # vmapped solve runs until its slowest member is done), so the efficiency measures the
         # sharding, not which problems a shard happened to get.
-        sc = kdto.scenarios.get(f"random-{a.per_device}")
+        sc = kdto.detumble.scenarios.get(f"random-{a.per_device}")
         params = jax.tree_util.tree_map(lambda x: jax.numpy.concatenate([x] * n), sc.params)
-    ocp = kdto.detumble.detumble_ocp(sc.config)
-    guess = jax.vmap(kdto.detumble.default_guess)(params)
+    ocp = kdto.detumble.problem.detumble_ocp(sc.config)
+    guess = jax.vmap(kdto.detumble.problem.default_guess)(params)
     options = kdto.SolverOptions(inner=a.inner, dtype=a.dtype)
-    # The program `solve_batch(devices=devs)` runs (kdto.distributed), compiled ahead of time
+    # The program `solve_batch(devices=devs)` runs (kdto.batching.sharded), compiled ahead of time
     # once: `solve_sharded` wraps a fresh `filter_jit` on every call, so calling it twice would
     # compile twice (see RESULTS.md).  The batch is a multiple of n, so nothing is padded.
     import numpy as np
     from jax.sharding import Mesh
 
     from kdto import _solve as S
-    from kdto import distributed as D
+    from kdto.batching import sharded as D
 
     dtype = S._dtype(options)
     tr = S._transcription(a.segments, a.method, None, dtype)

@@ -1,4 +1,4 @@
-"""Throughput of the plan execution in `kdto.simulate`: MuJoCo's C engine (`mj_step` loop) vs MJX
+"""Throughput of the plan execution in `kdto.detumble.sim`: MuJoCo's C engine (`mj_step` loop) vs MJX
 (jit + vmap + lax.scan) at several batch sizes, and the MJX compile time.
 
     .venv/bin/python benchmarks/bench_simulate.py                      # batches 1 64 (CPU)
@@ -161,7 +161,7 @@ def main(argv=None):
         "timestep_s": float(cases[0][0].timestep),
         "note": "steps_per_s = batch * steps / wall (simulated steps per second, all cases)",
     }
-    print(f"kdto.simulate throughput on {meta['device']} ({meta['cpu_count']} CPU cores), "
+    print(f"kdto.detumble.sim throughput on {meta['device']} ({meta['cpu_count']} CPU cores), "
           f"{steps} steps of {meta['timestep_s'] * 1e3:.3f} ms per case")  # fmt: skip
     print(f"{'engine':40s} {'batch':>6s} {'wall [s]':>9s} {'steps/s':>10s} {'compile [s]':>12s}")
     for r in rows:

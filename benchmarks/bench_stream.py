@@ -41,22 +41,22 @@ def main(argv=None):
     jax = C.setup_jax(a.dtype)
     import dataclasses
 
-    import kdto
+    import kdto.detumble
 
     meta = C.machine(jax)
     kw = dict(linear_solver=a.linear_solver, dtype=a.dtype)
     if a.max_iterations:
         kw["max_iterations"] = a.max_iterations
-    options = dataclasses.replace(kdto.plan.DEFAULT_OPTIONS, **kw)
+    options = dataclasses.replace(kdto.detumble.plan.DEFAULT_OPTIONS, **kw)
     print(
         f"bench_stream on {meta['device']}; jax {meta['jax']}; {meta['date']}; "
         f"random-{a.problems}, {a.segments} segments, {a.dtype}, "
         f"max_iterations={options.max_iterations}, linear_solver={options.linear_solver}",
         flush=True,
     )
-    sc = kdto.scenarios.get(f"random-{a.problems}")
-    ocp = kdto.detumble.detumble_ocp(sc.config)
-    guess = jax.vmap(kdto.detumble.default_guess)(sc.params)
+    sc = kdto.detumble.scenarios.get(f"random-{a.problems}")
+    ocp = kdto.detumble.problem.detumble_ocp(sc.config)
+    guess = jax.vmap(kdto.detumble.problem.default_guess)(sc.params)
     common = dict(num_segments=a.segments, guess=guess, guess_batched=True, options=options)
     ipopt = None
     if a.ipopt_problems:

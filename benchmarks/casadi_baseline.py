@@ -1,6 +1,6 @@
 r"""An independent CasADi + IPOPT baseline for kdto's detumbling NLP (paper Section 3, eqs. 21-31).
 
-The same direct-collocation NLP that `kdto.detumble.detumble_ocp` (attitude="euler",
+The same direct-collocation NLP that `kdto.detumble.problem.detumble_ocp` (attitude="euler",
 joints=False, so $w_3 = 0$) hands to kdto's solver, transcribed here with CasADi SX symbols and
 solved by IPOPT with exact Hessians.  It shares no code with kdto (only numbers), so it is both
 a timing baseline and a reference optimum.
@@ -21,7 +21,7 @@ a timing baseline and a reference optimum.
 - Boundary states $s(0) = s_{ini}$, $s(T) = s_{fin}$ are *eliminated* (the first and last
   point are CasADi parameters, as kdto overwrites them on unpacking), so re-solving for a new
   $s_{ini}$ reuses the same graph and IPOPT instance.  The weights are parameters too.
-- The arms' reach (kdto's default workspace constraint; numbers from `kdto.robot.arm_reach`
+- The arms' reach (kdto's default workspace constraint; numbers from `kdto.detumble.robot.arm_reach`
   passed as `reach=(shoulder (2, 3), wrist (2, 3), reach (2,), fraction)`):
   $|p + R\,w_k - S_k|^2 / L_k^2 \le \eta^2$ at every other point.  Without `reach`, the box alone.
 - Boxes on every other point: Table 3 positions, $|\alpha|, |\gamma| \le \pi$,
@@ -475,7 +475,7 @@ def build(
 
 def reach_numbers(fraction=0.9):
     """(shoulder, wrist, reach, fraction) of kdto's workspace constraint for the MJCF robot: the
-    only numbers this baseline takes from kdto (`kdto.robot.arm_reach`)."""
+    only numbers this baseline takes from kdto (`kdto.detumble.robot.arm_reach`)."""
     import os
     import sys
 
@@ -483,9 +483,9 @@ def reach_numbers(fraction=0.9):
         # An IPOPT worker process: read the numbers on the CPU and leave the GPU to kdto (on
         # the H100 every worker grabbing the card ran it out of memory).
         os.environ.setdefault("JAX_PLATFORMS", "cpu")
-    import kdto
+    import kdto.detumble
 
-    a = kdto.robot.arm_reach(kdto.models.load())
+    a = kdto.detumble.robot.arm_reach(kdto.detumble.models.load())
     return np.asarray(a.shoulder), np.asarray(a.wrist), np.asarray(a.reach), fraction
 
 

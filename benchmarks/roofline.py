@@ -1,10 +1,10 @@
 r"""Roofline estimate of one barrier-Newton inner iteration on the detumbling NLP.
 
-Per problem and per inner iteration, kdto's Newton inner solver (`kdto._newton.barrier_newton`)
+Per problem and per inner iteration, kdto's Newton inner solver (`kdto.solvers.newton.barrier_newton`)
 
 1. assembles the stage-structured Hessian (`CollocationNLP.newton_system`: per-point Hessians
    of the dynamics/cost terms by `jax.hessian`, per-segment $\mu J_k^T J_k$),
-2. factors it by the block-tridiagonal Cholesky recursion of `kdto._banded` (a `lax.scan` over
+2. factors it by the block-tridiagonal Cholesky recursion of `kdto.solvers.linear` (a `lax.scan` over
    $K$ superblocks of size $b$: Hermite-Simpson pairs point $2k$ with midpoint $2k+1$, so
    $K = N + 1$, $b = 2(n+m) = 48$; trapezoidal $K = N+1$, $b = n+m = 24$) and solves for two
    right-hand sides (the step and the final-time border),
@@ -97,8 +97,9 @@ def _components(ocp, params, guess, segments, method, options):
     import jax
     import jax.numpy as jnp
 
-    from kdto import _auglag, _newton
     from kdto import _solve as S
+    from kdto.solvers import auglag as _auglag
+    from kdto.solvers import newton as _newton
 
     dtype = S._dtype(options)
     tr = S._transcription(segments, method, None, dtype)
@@ -170,11 +171,11 @@ def _time(jax, compiled, args, repeats: int) -> float:
 
 
 def analyze(jax, batch: int, segments: int, method: str, dtype: str, options, repeats=5) -> dict:
-    import kdto
+    import kdto.detumble
 
-    sc = kdto.scenarios.get(f"random-{batch}")
-    ocp = kdto.detumble.detumble_ocp(sc.config)
-    guess = jax.vmap(kdto.detumble.default_guess)(sc.params)
+    sc = kdto.detumble.scenarios.get(f"random-{batch}")
+    ocp = kdto.detumble.problem.detumble_ocp(sc.config)
+    guess = jax.vmap(kdto.detumble.problem.default_guess)(sc.params)
     fns, ocp_c, tr = _components(ocp, sc.params, guess, segments, method, options)
     word = 8 if dtype == "float64" else 4
     sizes = nlp_sizes(ocp_c, tr)
@@ -262,7 +263,7 @@ def main(argv=None):
     ap.add_argument("--out", default=str(C.RESULTS / "roofline.json"))
     a = ap.parse_args(argv)
     jax = C.setup_jax(a.dtype)
-    import kdto
+    import kdto.detumble
 
     options = kdto.SolverOptions(inner="newton", dtype=a.dtype)
     meta = C.machine(jax)

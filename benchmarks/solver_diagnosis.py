@@ -32,13 +32,13 @@ def main(argv=None):
     ap.add_argument("--no-time-guess", action="store_true", help="solve from the generic guess")
     a = ap.parse_args(argv)
     jax = C.setup_jax("float64")
-    import kdto
-    from kdto import detumble as dt
-    from kdto import scenarios as S
+    import kdto.detumble
+    from kdto.detumble import problem as dt
+    from kdto.detumble import scenarios as S
 
-    model = kdto.models.load()
+    model = kdto.detumble.models.load()
     ocp = dt.detumble_ocp(dt.DetumbleConfig())
-    opts = kdto.plan.DEFAULT_OPTIONS
+    opts = kdto.detumble.plan.DEFAULT_OPTIONS
     print(f"solver diagnosis, {a.segments} segments; {C.machine(jax)['date']}")
     for name, (idx, val) in CASES.items():
         s = np.array(S.S_INI_41)
@@ -47,7 +47,7 @@ def main(argv=None):
         tg = float(dt.time_guess(p))
         t0 = time.perf_counter()
         # With the detumbling client's guess (final time from the momentum bound), as
-        # `kdto.plan` solves it; `--no-time-guess` leaves the generic default (mid-range T).
+        # `kdto.detumble.plan` solves it; `--no-time-guess` leaves the generic default (mid-range T).
         g = None if a.no_time_guess else dt.default_guess(p)
         free = kdto.solve(ocp, p, num_segments=a.segments, options=opts, guess=g)
         t_free = time.perf_counter() - t0

@@ -41,7 +41,16 @@ PY = sys.executable
 
 def _command(path: str, out: Path) -> list[str]:
     if path == "cli":
-        return [PY, "-m", "kdto.cli", "solve", "paper-4.1", "--no-figures", "--out", str(out)]
+        return [
+            PY,
+            "-m",
+            "kdto.detumble.cli",
+            "solve",
+            "paper-4.1",
+            "--no-figures",
+            "--out",
+            str(out),
+        ]
     if path == "reproducer":
         return [PY, str(HERE / "hang_reproducer.py"), "--stall", "20"]
     return [PY, str(HERE / "_stress_child.py"), path]

@@ -32,6 +32,7 @@ import math
 import time
 
 import kdto
+import kdto.detumble
 
 LAMBDA = 0.5  # N m per second of manoeuvre
 P_NORM = 8.0  # smooth maximum over the collocation points
@@ -42,24 +43,28 @@ def build(num_segments: int):
     import jax
     import jax.numpy as jnp
 
-    import kdto.detumble as dt
-    import kdto.plan
-    import kdto.scenarios
+    import kdto.detumble.plan
+    import kdto.detumble.problem as dt
+    import kdto.detumble.scenarios
 
-    sc = kdto.scenarios.get("paper-4.1")
+    sc = kdto.detumble.scenarios.get("paper-4.1")
     config, p0 = sc.config, sc.params
     ocp = dt.detumble_ocp(config)
 
     def disturbance_torque(p, x, u):
         pos, R, *_ = dt.split_state(config, x)
-        F_t = kdto.target.total_wrench(p.robot.target, R, u)
-        return kdto.target.disturbance_wrench(pos, F_t)[3:]
+        F_t = kdto.detumble.target.total_wrench(p.robot.target, R, u)
+        return kdto.detumble.target.disturbance_wrench(pos, F_t)[3:]
 
     def objective(theta, guess):
         """D(w2 = exp(theta)) and, as aux, (T*, peak torque, solve status)."""
         p = eqx.tree_at(lambda r: r.w2, p0, jnp.exp(theta))
         sol = kdto.solve(
-            ocp, p, num_segments=num_segments, options=kdto.plan.DEFAULT_OPTIONS, guess=guess
+            ocp,
+            p,
+            num_segments=num_segments,
+            options=kdto.detumble.plan.DEFAULT_OPTIONS,
+            guess=guess,
         )
         tau = jax.vmap(lambda x, u: disturbance_torque(p, x, u))(sol.x, sol.u)
         mag = jnp.sqrt(jnp.sum(tau**2, axis=-1) + 1e-12)

@@ -20,9 +20,9 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from . import _ode
-from ._solution import Solution
-from .ocp import OCP
+from kdto import _ode
+from kdto._solution import Solution
+from kdto.ocp import OCP
 
 
 class ContinuousEvaluation(eqx.Module):

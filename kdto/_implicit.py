@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._auglag import Multipliers, _clip
+from kdto.solvers.auglag import Multipliers, _clip
 
 
 def _stage_permutation(nlp) -> np.ndarray:

@@ -14,7 +14,7 @@ with per-point terms $\psi_j = w_j T L_j / f_s + \bar w_j^T\tilde G_j + \mathrm{
 ($\bar w$ the defect multipliers $\lambda + \mu c$ pulled back to the points), per-segment defect
 Jacobians $J_k$, and the boundary term $\psi_B$ (terminal cost and boundary constraints).  In
 stage order ($\zeta_j = (\tilde x_j, \tilde u_j)$) it is block-banded with a dense row and column
-for $\tilde T$; `newton_system` assembles it for `kdto._newton`.  (The cross block between
+for $\tilde T$; `newton_system` assembles it for `kdto.solvers.newton`.  (The cross block between
 $x(0)$ and $x(T)$ that a boundary term may create is left out of that matrix: an approximation
 that only matters when both ends are free and coupled.)
 """
@@ -26,10 +26,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _banded
-from ._auglag import Multipliers, _bound_gaps, _clip, _phr_inequality
-from ._transcription import Transcription
-from .ocp import OCP, ResolvedOCP
+from kdto._transcription import Transcription
+from kdto.ocp import OCP, ResolvedOCP
+from kdto.solvers import linear as _banded
+from kdto.solvers.auglag import Multipliers, _bound_gaps, _clip, _phr_inequality
 
 
 class Scaling(eqx.Module):
@@ -214,10 +214,10 @@ class CollocationNLP(eqx.Module):
         the Lagrangian, the path constraints entering as `nu . g`).  With `gauss_newton` the
         constraint curvature is weighted by the multipliers alone and the penalty enters only as
         $\\mu J^T J$: the condensed primal-dual KKT matrix $\\nabla^2 L + \\mu J^T J$ of
-        `kdto._interior_point`; with `constraints_only` as well, only $\\mu J^T J$ (for
+        `kdto.solvers.interior_point`; with `constraints_only` as well, only $\\mu J^T J$ (for
         least-squares multiplier estimates).  `path_sigma` (M * ng,) adds
         $G_j^T \\mathrm{diag}(\\sigma_j) G_j$ per point, $G_j$ the path-constraint Jacobian: the
-        interior point's eliminated slacks (`kdto._interior_point`)."""
+        interior point's eliminated slacks (`kdto.solvers.interior_point`)."""
         n, m, M = self.n, self.m, self.M
         s = n + m
         zc = _clip(z, self.lower, self.upper)

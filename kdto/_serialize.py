@@ -31,7 +31,7 @@ def provenance() -> dict:
     import jax
     import jaxlib
 
-    from . import __version__
+    from kdto import __version__
 
     try:
         dev = jax.devices()[0]
@@ -52,8 +52,8 @@ def provenance() -> dict:
 
 
 def _flatten(sol) -> dict[str, np.ndarray]:
-    from ._solution import Iterations, Multipliers
-    from ._transcription import Transcription
+    from kdto._solution import Iterations, Multipliers
+    from kdto._transcription import Transcription
 
     out = {}
     for name, value in vars(sol).items():
@@ -68,7 +68,7 @@ def _flatten(sol) -> dict[str, np.ndarray]:
 
 def save_solution(sol, path: str | os.PathLike) -> Path:
     """Write `sol` to `path` (`.npz`), atomically; returns the path."""
-    from . import _io
+    from kdto import _io
 
     tr = sol.transcription
     meta = {
@@ -91,8 +91,8 @@ def load_solution(path: str | os.PathLike):
 
     import jax.numpy as jnp
 
-    from ._solution import Iterations, Multipliers, Solution
-    from ._transcription import Transcription
+    from kdto._solution import Iterations, Multipliers, Solution
+    from kdto._transcription import Transcription
 
     path = Path(path)
     try:

@@ -8,7 +8,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from ._transcription import Transcription
+from kdto._transcription import Transcription
 
 
 class RESULTS(enum.IntEnum):
@@ -58,7 +58,7 @@ class SolverOptions(eqx.Module):
       `dataclasses.replace(options, dtype=...)` keeps the old dtype's values.
     - `inner`: the solver, one documented default for every problem: `"ipm"` (the
       default), a primal-dual interior point (one Newton step on the barrier KKT conditions per
-      iteration, multipliers updated every step; see `kdto._interior_point`; path inequalities
+      iteration, multipliers updated every step; see `kdto.solvers.interior_point`; path inequalities
       get slacks): `max_iterations` Newton steps at most, dual regularization
       `1 / ipm_dual_penalty`, and `ipm_stall` iterations without a 10 % fall of a violation
       above 1e-3 declare the problem infeasible.  It converges on every problem of the test
@@ -67,7 +67,7 @@ class SolverOptions(eqx.Module):
       iteration limit on the minimum-time and the path-constrained problems).  The two others
       run an augmented-Lagrangian loop (PHR; Nocedal & Wright 2006, Algorithm 17.4):
       `"lbfgs"` (optax's L-BFGS with its zoom line search on each subproblem) or `"newton"`
-      (structured Newton on the same subproblem, block-banded Cholesky; see `kdto._newton`),
+      (structured Newton on the same subproblem, block-banded Cholesky; see `kdto.solvers.newton`),
       with `max_newton` Newton iterations per outer iteration; its bounds are handled by a log
       barrier whose weight starts at `barrier_init` and falls superlinearly to `barrier_min`.
     - `max_outer`, `max_inner` (augmented Lagrangian only): outer and inner iteration limits
@@ -242,7 +242,7 @@ class Solution(eqx.Module):
         """Write this solution (batched or not) to `path` (`.npz`, atomic, no pickle) with its
         `schema_version` and provenance (kdto / JAX versions, device, time, command); read it
         back with `kdto.load(path)`."""
-        from ._serialize import save_solution
+        from kdto._serialize import save_solution
 
         return save_solution(self, path)
 

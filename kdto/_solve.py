@@ -22,11 +22,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _auglag
-from ._nlp import CollocationNLP, Scaling
-from ._solution import RESULTS, Iterations, Multipliers, Solution, SolverOptions, status_code
-from ._transcription import Transcription, refine_mesh, uniform_mesh
-from .ocp import OCP, ResolvedOCP, validate_parameters
+from kdto._nlp import CollocationNLP, Scaling
+from kdto._solution import RESULTS, Iterations, Multipliers, Solution, SolverOptions, status_code
+from kdto._transcription import Transcription, refine_mesh, uniform_mesh
+from kdto.ocp import OCP, ResolvedOCP, validate_parameters
+from kdto.solvers import auglag as _auglag
 
 __all__ = ["solve", "solve_batch", "solve_refined", "Guess"]
 
@@ -199,7 +199,7 @@ def _optimize_fwd(perturbed, p, ocp, tr, options, scaling, z0):
 
 @_optimize.def_bwd
 def _optimize_bwd(st, grad_obj, perturbed, p, ocp, tr, options, scaling, z0):
-    from ._implicit import kkt_vjp
+    from kdto._implicit import kkt_vjp
 
     zbar = grad_obj.z if grad_obj.z is not None else jnp.zeros_like(st.z)
     tol = jnp.maximum(1e-7, 1e3 * st.barrier)
@@ -267,7 +267,7 @@ def _prepare(ocp: OCP, p, guess, tr: Transcription, options: SolverOptions):
 
 def _solver(options: SolverOptions):
     if options.inner == "ipm":
-        from ._interior_point import InteriorPoint
+        from kdto.solvers.interior_point import InteriorPoint
 
         return InteriorPoint(options)
     return _auglag.AugmentedLagrangian(options)
@@ -623,7 +623,7 @@ def _ensure_handler():
 def _check_reach(options: SolverOptions) -> None:
     if options.dtype != "float32":
         return
-    from ._solution import FLOAT32_REACH
+    from kdto._solution import FLOAT32_REACH
 
     for name, reach in zip(("constraint_tol", "optimality_tol"), FLOAT32_REACH, strict=True):
         value = getattr(options, name)
@@ -741,10 +741,10 @@ def solve_batch(
 
     `devices` ("all" or a list) shards the batch over several devices, `chunk_size` bounds the
     members per call, `workdir` makes the chunks resumable and `progress(k, n)` is called after
-    each chunk (see `kdto.distributed`).
+    each chunk (see `kdto.batching.sharded`).
     """
     if devices is not None or chunk_size is not None or workdir is not None or progress is not None:
-        from .distributed import solve_sharded
+        from kdto.batching.sharded import solve_sharded
 
         return solve_sharded(
             ocp, p_batch, devices=devices, chunk_size=chunk_size, workdir=workdir, progress=progress,

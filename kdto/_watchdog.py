@@ -102,7 +102,7 @@ class Watchdog:
                 self._report(now - t0, cpu - c0)
                 if self.exit:
                     try:  # the temp files of writes in flight (kdto/_io.py) go with the process
-                        from . import _io
+                        from kdto import _io
 
                         _io._remove_live_temps()
                     except Exception:  # loaded alone by path: no package, nothing to remove

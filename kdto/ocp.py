@@ -9,7 +9,7 @@ $$x_{lo} \le x(t) \le x_{hi}, \quad u_{lo} \le u(t) \le u_{hi}, \quad T_{min} \l
 
 and the fixed components of $x(0)$ and $x(T)$.  The initial time is 0.
 
-This layer knows nothing about robots: the detumbling problem (`kdto.detumble`) is one client.
+This layer knows nothing about robots: the detumbling problem (`kdto.detumble.problem`) is one client.
 """
 
 from __future__ import annotations

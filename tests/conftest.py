@@ -35,13 +35,13 @@ def _release_executables():
 
 @pytest.fixture(scope="session")
 def model():
-    import kdto
+    import kdto.detumble
 
-    return kdto.models.load()
+    return kdto.detumble.models.load()
 
 
 @pytest.fixture(scope="session")
 def mj_model():
-    import kdto
+    import kdto.detumble
 
-    return kdto.models.load_mujoco()
+    return kdto.detumble.models.load_mujoco()

@@ -13,7 +13,8 @@ from pathlib import Path
 import pytest
 
 import kdto
-from kdto import cli
+import kdto.detumble
+from kdto.detumble import cli
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -52,7 +53,7 @@ def test_version(capsys):
 def test_scenarios_lists_every_name_with_a_description(capsys):
     assert cli.main(["scenarios"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
-    names = kdto.scenarios.names()
+    names = kdto.detumble.scenarios.names()
     assert [ln.split()[0] for ln in lines] == names
     assert "random-N" in names and "near-4.1-N" in names
     for ln in lines:
@@ -137,7 +138,7 @@ def test_quiet_and_verbose(argv, shown, hidden, tmp_path, capsys, stub_solve):
 
 def test_unknown_scenario_from_a_shell_has_no_traceback():
     r = subprocess.run(
-        [sys.executable, "-m", "kdto.cli", "solve", "nope"], capture_output=True, text=True,
+        [sys.executable, "-m", "kdto.detumble.cli", "solve", "nope"], capture_output=True, text=True,
         timeout=300, cwd=ROOT,
     )  # fmt: skip
     assert r.returncode == 2, r.stderr

@@ -1,4 +1,4 @@
-"""Tests of kdto.detumble: the OCP of eqs. 21-31 against independent formulas, its bounds and its
+"""Tests of kdto.detumble.problem: the OCP of eqs. 21-31 against independent formulas, its bounds and its
 parameter checks.  Solved plans (the paper's claims) are in test_plan.py."""
 
 import math
@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 import kdto
-from kdto import detumble as dt
-from kdto import scenarios
+import kdto.detumble
+from kdto.detumble import problem as dt
+from kdto.detumble import scenarios
 
 S_INI = scenarios.S_INI_41
 S_FIN = scenarios.S_FIN
@@ -118,12 +119,12 @@ def test_manipulability_integrand_is_the_generalized_jacobian_one(model):
     x = jnp.concatenate([jnp.asarray(S_INI), jnp.asarray(q)])
     u = jnp.asarray(rng.normal(0, 1.0, 12))
     d = float(ocp.running_cost(0.0, x, u, p1) - ocp.running_cost(0.0, x, u, p0))
-    Jg = np.asarray(kdto.robot.generalized_jacobian(model, jnp.asarray(q)))
+    Jg = np.asarray(kdto.detumble.robot.generalized_jacobian(model, jnp.asarray(q)))
     assert d == pytest.approx(-math.sqrt(np.linalg.det(Jg @ Jg.T)), rel=1e-9)
     assert d < 0
     # manip_scale="initial": the same integrand in units of the manipulability at q_ini.
     pn = dt.make_params(model, S_INI, S_FIN, w3=1.0, manip_scale="initial")
-    Jg0 = np.asarray(kdto.robot.generalized_jacobian(model, pn.q_ini))
+    Jg0 = np.asarray(kdto.detumble.robot.generalized_jacobian(model, pn.q_ini))
     m0 = math.sqrt(np.linalg.det(Jg0 @ Jg0.T))
     assert float(pn.manip_scale) == pytest.approx(m0, rel=1e-9)
     dn = float(ocp.running_cost(0.0, x, u, pn) - ocp.running_cost(0.0, x, u, p0))
@@ -149,12 +150,12 @@ def test_workspace_rows_are_the_arms_reach_ratios(p41):
     both attitude forms, and `reach_limit=False` leaves the paper's box alone."""
     s = np.array(S_INI)
     s[:6] = (0.1, -0.05, 0.45, 0.2, -0.3, 0.1)
-    R = kdto.rotations.euler_zyx_to_matrix(jnp.asarray(s[3:6]))
-    ratio = np.asarray(kdto.robot.reach_ratios(p41.robot, jnp.asarray(s[:3]), R))
+    R = kdto.detumble.rotations.euler_zyx_to_matrix(jnp.asarray(s[3:6]))
+    ratio = np.asarray(kdto.detumble.robot.reach_ratios(p41.robot, jnp.asarray(s[:3]), R))
     u = jnp.zeros(12)
     g = dt.detumble_ocp(dt.DetumbleConfig()).path_constraints(0.0, jnp.asarray(s), u, p41)
     np.testing.assert_allclose(np.asarray(g), ratio**2 - 0.9**2, rtol=1e-12)
-    sq = kdto.target.euler_to_quat_state(jnp.asarray(s))
+    sq = kdto.detumble.target.euler_to_quat_state(jnp.asarray(s))
     gq = dt.detumble_ocp(dt.DetumbleConfig(attitude="quaternion")).path_constraints(0.0, sq, u, p41)
     np.testing.assert_allclose(np.asarray(gq), np.asarray(g), rtol=1e-10)
     assert dt.detumble_ocp(dt.DetumbleConfig(reach_limit=False)).path_constraints is None
@@ -169,10 +170,10 @@ def test_default_joint_angles_close_the_chain_on_the_initial_pose(model):
     s = np.array(S_INI)
     s[:6] = (0.06, -0.04, 0.42, 0.15, -0.1, 0.1)
     p = dt.make_params(model, s)
-    res = kdto.robot.closure_residual(model, p.q_ini, jnp.asarray(s))
+    res = kdto.detumble.robot.closure_residual(model, p.q_ini, jnp.asarray(s))
     assert float(jnp.max(jnp.abs(res))) < 1e-10
     # In float32 the same closes to float32 accuracy (1e-9 is out of its reach).
-    m32 = kdto.models.load(dtype=jnp.float32)
+    m32 = kdto.detumble.models.load(dtype=jnp.float32)
     p32 = dt.make_params(m32, s)
     assert p32.q_ini.dtype == jnp.float32
     np.testing.assert_allclose(np.asarray(p32.q_ini), np.asarray(p.q_ini), atol=1e-4)
@@ -188,11 +189,11 @@ def test_quaternion_dynamics_agree_with_euler(model):
     oe = dt.detumble_ocp(dt.DetumbleConfig(attitude="euler"))
     oq = dt.detumble_ocp(dt.DetumbleConfig(attitude="quaternion"))
     se = jnp.asarray(s)
-    sq = kdto.target.euler_to_quat_state(se)
+    sq = kdto.detumble.target.euler_to_quat_state(se)
     de = oe.dynamics(0.0, se, u, p)
     dq = oq.dynamics(0.0, sq, u, p)
     # push the Euler derivative through the (differentiable) map to the quaternion state
-    _, dq_from_e = jax.jvp(kdto.target.euler_to_quat_state, (se,), (de,))
+    _, dq_from_e = jax.jvp(kdto.detumble.target.euler_to_quat_state, (se,), (de,))
     np.testing.assert_allclose(dq, dq_from_e, rtol=1e-8, atol=1e-10)
     ce = oe.running_cost(0.0, se, u, p)
     cq = oq.running_cost(0.0, sq, u, p)
@@ -211,8 +212,8 @@ def test_joint_states_follow_eq_18(model):
     x = jnp.concatenate([jnp.asarray(s), model.q_initial])
     xdot = ocp.dynamics(0.0, x, jnp.zeros(12), p)
     qdot = np.asarray(xdot[12:])
-    Jm = np.asarray(kdto.robot.manipulator_jacobians(model, model.q_initial))
-    tw = np.asarray(kdto.target.end_effector_twists(model.target, jnp.asarray(s)))
+    Jm = np.asarray(kdto.detumble.robot.manipulator_jacobians(model, model.q_initial))
+    tw = np.asarray(kdto.detumble.target.end_effector_twists(model.target, jnp.asarray(s)))
     for k in range(2):
         np.testing.assert_allclose(Jm[k] @ qdot[7 * k : 7 * k + 7], tw[k], atol=1e-4)
     assert np.linalg.norm(qdot) > 0.05
@@ -265,7 +266,7 @@ def test_scenarios_are_parameter_batches(model):
     assert r.size == 5 and r.params.s_ini.shape == (5, 12)
     # Their joint angles (one vmapped IK for the batch) close each member's chain.
     for i in range(5):
-        res = kdto.robot.closure_residual(model, r.params.q_ini[i], r.params.s_ini[i])
+        res = kdto.detumble.robot.closure_residual(model, r.params.q_ini[i], r.params.s_ini[i])
         assert float(jnp.max(jnp.abs(res))) < 1e-9
     # near-4.1-N: perturbations of paper-4.1's initial state within the documented ranges.
     near = scenarios.get("near-4.1-40", model)

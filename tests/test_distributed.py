@@ -1,4 +1,4 @@
-"""Sharding a batch over devices (kdto.distributed), on CPU with four forced host devices.
+"""Sharding a batch over devices (kdto.batching.sharded), on CPU with four forced host devices.
 
 `XLA_FLAGS=--xla_force_host_platform_device_count=4` must be set before JAX starts, so the checks
 run in a subprocess and report back as JSON.
@@ -19,7 +19,7 @@ SCRIPT = textwrap.dedent(
     import jax, jax.numpy as jnp, numpy as np
     jax.config.update("jax_enable_x64", True)
     import kdto
-    from kdto import distributed
+    from kdto.batching import sharded as distributed
 
     ocp = kdto.OCP(
         dynamics=lambda t, x, u, p: jnp.array([x[1], u[0]]),

@@ -19,7 +19,7 @@ Closed forms (Hermite-Simpson, so the cubic-state problems are represented exact
 - `MIN_TIME_P`: $\ddot x = u$, $|u| \le u_{max}$, rest to rest over $d$, $\min T$: bang-bang,
   $T^* = 2\sqrt{d/u_{max}}$ (every control but the switching segment's on a bound).
 
-The detumbling problem (`paper-4.1`, 20 segments, `kdto.plan.DEFAULT_OPTIONS`) is checked
+The detumbling problem (`paper-4.1`, 20 segments, `kdto.detumble.plan.DEFAULT_OPTIONS`) is checked
 against finite differences only: $dJ^*/dm_{target}$, $dT^*/dv_{0x}$ and a node state's
 sensitivity to the initial velocity $v_{0x}$ = `s_ini[6]`.
 
@@ -38,6 +38,7 @@ import pytest
 from problems import BLOCK_P, double_integrator, effort
 
 import kdto
+import kdto.detumble
 from kdto import OCP, SolverOptions
 
 pytestmark = pytest.mark.xdist_group("implicit")
@@ -342,11 +343,11 @@ def detumble():
     difference quotient of a state carries ~1e-8/h of noise: at h = 1e-4 m/s, dv_x(t_10)/dv_0
     (0.138) scatters by ~1e-4 between h = 1e-3, 1e-4 and 1e-5 while J* and T* agree to 1e-6;
     h = 3e-4 balances that against the O(h^2) truncation (1e-5 relative at h = 1e-3)."""
-    import kdto.detumble as dt
-    import kdto.plan
-    import kdto.scenarios
+    import kdto.detumble.plan
+    import kdto.detumble.problem as dt
+    import kdto.detumble.scenarios
 
-    sc = kdto.scenarios.get("paper-4.1")
+    sc = kdto.detumble.scenarios.get("paper-4.1")
     p0 = sc.params
 
     def params(q):
@@ -358,7 +359,7 @@ def detumble():
         ocp,
         lambda s: jnp.stack([s.cost, s.T, s.x[NODE, 0], s.x[NODE, 6]]),
         num_segments=DETUMBLE_SEGMENTS,
-        options=kdto.plan.DEFAULT_OPTIONS,
+        options=kdto.detumble.plan.DEFAULT_OPTIONS,
         guess=dt.default_guess(p0),
         params=params,
     )

@@ -1,4 +1,4 @@
-"""Tests of the primal-dual interior point (`SolverOptions(inner="ipm")`, `kdto._interior_point`):
+"""Tests of the primal-dual interior point (`SolverOptions(inner="ipm")`, `kdto.solvers.interior_point`):
 closed-form optima, agreement with the augmented-Lagrangian solver on a problem with every term
 (its optimum and its multipliers), batch isolation of an infeasible member, gradients through
 the optimum against the analytic derivative, the factor reuse of the second-order correction,
@@ -26,7 +26,8 @@ from problems import (
 from test_newton import rich_boundary, rich_dynamics, rich_running, rich_terminal
 
 import kdto
-from kdto import OCP, RESULTS, SolverOptions, _newton, _solve
+from kdto import OCP, RESULTS, SolverOptions, _solve
+from kdto.solvers import newton as _newton
 
 IPM = SolverOptions(inner="ipm")
 # The defaults stop the block move at J - 12 = -2.6e-5 (scaled defects below 1e-7 summed with
@@ -177,7 +178,7 @@ def test_factor_reuse_solves_the_same_system():
     T0 = jnp.clip(T0, r.T_min, r.T_max)
     nlp = _solve._build_nlp(ocp, tr, {}, _solve._scaling(ocp, r, tr, X0, U0, T0, {}, options))
     z = _newton.interior_point(nlp.pack(X0, U0, T0), nlp.lower, nlp.upper)
-    mult = kdto._auglag.Multipliers(
+    mult = kdto.solvers.auglag.Multipliers(
         lam=jnp.linspace(-1, 1, nlp.evaluate(z)[1].size),
         nu=jnp.zeros(0),
         nu_lo=jnp.zeros_like(z),

@@ -1,4 +1,4 @@
-"""Tests of kdto.models.load: values against the MJCF read independently, error messages, and
+"""Tests of kdto.detumble.models.load: values against the MJCF read independently, error messages, and
 the RobotModel copy helpers."""
 
 import xml.etree.ElementTree as ET
@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 import kdto
-from kdto import models
-from kdto import robot as rb
+import kdto.detumble
+from kdto.detumble import models
+from kdto.detumble import robot as rb
 
 XML = models.DUAL_ARM_SPACE_ROBOT
 LINK_MASSES = [4.0, 2.0, 6.0, 2.0, 6.0, 2.0, 2.0]
@@ -248,7 +249,7 @@ def test_with_target(model):
     m4 = model.with_target(mass=50.0, inertia=np.eye(3) * 7.0, grasp_points=gp)
     _assert_only_changed(model, m4, {".target.mass", ".target.inertia", ".target.grasp_points"})
     np.testing.assert_array_equal(m4.target.grasp_points, gp)
-    assert isinstance(m4.target, kdto.TargetParams)
+    assert isinstance(m4.target, kdto.detumble.TargetParams)
     _assert_only_changed(model, model.with_target(), set())
 
 

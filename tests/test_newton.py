@@ -1,4 +1,4 @@
-"""Tests of the structured Newton machinery: the block-tridiagonal Cholesky (`kdto._banded`), the
+"""Tests of the structured Newton machinery: the block-tridiagonal Cholesky (`kdto.solvers.linear`), the
 stage-ordered Hessian of the collocation NLP (`CollocationNLP.newton_system`) against automatic
 differentiation of the merit function, the shifted and restricted solves of `NewtonSystem`, and
 the barrier Newton inner solver's interior iterates."""
@@ -10,8 +10,11 @@ import numpy as np
 import pytest
 from problems import MIN_TIME
 
-from kdto import OCP, _auglag, _banded, _newton, _solve
+from kdto import OCP, _solve
 from kdto._nlp import CollocationNLP, NewtonSystem, Scaling
+from kdto.solvers import auglag as _auglag
+from kdto.solvers import linear as _banded
+from kdto.solvers import newton as _newton
 
 METHODS = ("trapezoidal", "hermite_simpson")
 

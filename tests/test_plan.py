@@ -1,4 +1,4 @@
-"""The paper's claims and the physics of solved detumbling plans (kdto.plan on kdto.scenarios).
+"""The paper's claims and the physics of solved detumbling plans (kdto.detumble.plan on kdto.detumble.scenarios).
 
 Every plan here uses 25 Hermite-Simpson segments (the solver and the analysis compile once per
 configuration and batch size; the persistent cache keeps them between runs).  The default
@@ -16,9 +16,10 @@ import numpy as np
 import pytest
 
 import kdto
-from kdto import detumble as dt
-from kdto import plan as P
-from kdto import scenarios
+import kdto.detumble
+from kdto.detumble import plan as P
+from kdto.detumble import problem as dt
+from kdto.detumble import scenarios
 
 N = 25
 
@@ -94,13 +95,13 @@ def test_disturbance_torque_integral_is_the_angular_momentum_change(single):
         tgt = pl.params.robot.target
         ocp = dt.detumble_ocp(pl.config)
         ints = {
-            f"tau{i}": (lambda t, x, u, p, i=i: kdto.target.disturbance_wrench_from_arms(
+            f"tau{i}": (lambda t, x, u, p, i=i: kdto.detumble.target.disturbance_wrench_from_arms(
                 p.robot.target, x[:12], u)[3 + i])
             for i in range(3)
         }  # fmt: skip
         ev = kdto.evaluate_continuous(ocp, pl.params, pl.solution, integrands=ints)
         integral = np.array([float(ev.integrals[f"tau{i}"]) for i in range(3)])
-        L = lambda s: np.asarray(kdto.target.angular_momentum(tgt, s))
+        L = lambda s: np.asarray(kdto.detumble.target.angular_momentum(tgt, s))
         exact = L(pl.params.s_ini) - L(ev.x_final[:12])
         dl = np.asarray(dt.angular_momentum_change(pl.params))
         err_exact = np.abs(integral - exact).max() / np.linalg.norm(dl)
@@ -328,7 +329,7 @@ def test_singularity_avoidance_raises_the_minimum_manipulability(sec42):
 
 
 # ------------------------------------------------------------- the refinement logic, scripted
-# `kdto.plan.plan`'s decisions (restart, coarse start, same-mesh retry, refinement) exercised
+# `kdto.detumble.plan.plan`'s decisions (restart, coarse start, same-mesh retry, refinement) exercised
 # on scripted solves: the real triggers are slow scenarios (paper-4.2, paper-fig10), so here the
 # solver and the checks are replaced by a script keyed on (segments, kind of guess).
 

@@ -1,6 +1,6 @@
 """Plan JSON that travels (issue "What a user hits first"): `schema_version`, `provenance`, the
-compact form, `kdto.simulate.load_plan` on old, new and compact files, and the progress that
-`kdto.plan.plan` logs.  No solver is compiled: the plan is a stand-in with the real shapes and
+compact form, `kdto.detumble.sim.load_plan` on old, new and compact files, and the progress that
+`kdto.detumble.plan.plan` logs.  No solver is compiled: the plan is a stand-in with the real shapes and
 the refinement runs on the scripted solves of tests/test_plan.py."""
 
 from __future__ import annotations
@@ -12,8 +12,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from kdto import _io, scenarios
-from kdto import plan as P
+from kdto import _io
+from kdto.detumble import plan as P
+from kdto.detumble import scenarios
 
 K, N = 41, 4  # dense samples, segments
 
@@ -95,7 +96,7 @@ def test_compact_plan_json_keeps_the_nodes_and_scalars_only(stand_in):
 
 
 def _case(**extra):
-    """The least `kdto.simulate` reads of a plan case (`simulate._PLAN_KEYS`)."""
+    """The least `kdto.detumble.sim` reads of a plan case (`simulate._PLAN_KEYS`)."""
     t = [0.0, 0.5, 1.0]
     q = [[0.0] * 14] * 3
     return {"T_s": 1.0, "joints": {"t_s": t, "q_rad": q, "qdot_rad_s": q, "qddot_rad_s2": q},
@@ -112,7 +113,7 @@ def _write(tmp_path, doc, name="plan.json"):
 @pytest.fixture(scope="module")
 def load_plan():
     pytest.importorskip("mujoco")
-    from kdto.simulate import load_plan
+    from kdto.detumble.sim import load_plan
 
     return load_plan
 
@@ -161,7 +162,7 @@ def test_loader_says_a_compact_file_lacks_the_dense_samples(tmp_path, load_plan,
 
 def test_the_cli_writes_the_compact_file(tmp_path, stand_in, monkeypatch):
     """`solve_scenario(compact=True)` writes the compact form; the returned dict stays dense."""
-    from kdto import cli
+    from kdto.detumble import cli
 
     monkeypatch.setattr(P, "plan", lambda *a, **kw: stand_in)
     res, paths = cli.solve_scenario("paper-4.1", out=tmp_path, figures=False, compact=True)
@@ -179,16 +180,16 @@ def test_plan_logs_and_beats_each_phase(monkeypatch, caplog):
     phases = []
     monkeypatch.setattr(P, "beat", phases.append)
     monkeypatch.setattr(P, "validate_params", lambda *a, **kw: None)  # the stand-in params
-    logger = logging.getLogger("kdto.plan")
+    logger = logging.getLogger("kdto.detumble.plan")
     logger.addHandler(caplog.handler)  # the CLI's "kdto" logger may not propagate to the root
-    caplog.set_level(logging.INFO, logger="kdto.plan")
+    caplog.set_level(logging.INFO, logger="kdto.detumble.plan")
     try:
         script = {(25, "default"): (R.converged, False), (50, "warm25"): (R.converged, True)}
         pl, calls = _scripted_plan(monkeypatch, script, num_segments=25)
     finally:
         logger.removeHandler(caplog.handler)
     assert pl.checks.ok and calls == [(25, "default"), (50, "warm25")]
-    text = [r.getMessage() for r in caplog.records if r.name == "kdto.plan"]
+    text = [r.getMessage() for r in caplog.records if r.name == "kdto.detumble.plan"]
     joined = "\n".join(text)
     for words in (
         "solving on 25 segments (a new mesh compiles",

@@ -17,7 +17,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kdto import _io, _resume, cli
+from kdto import _io
+from kdto.batching import store as _resume
+from kdto.detumble import cli
 
 ROOT = Path(__file__).resolve().parents[1]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -42,7 +44,7 @@ def no_solve(monkeypatch):
 
 
 def _figure():
-    from kdto import plotting
+    from kdto.detumble import plotting
 
     plt = plotting._plt()
     fig, ax = plt.subplots()
@@ -51,7 +53,7 @@ def _figure():
 
 
 def test_figure_writer_does_not_follow_a_symlink_planted_at_its_temp_name(tmp_path):
-    from kdto import plotting
+    from kdto.detumble import plotting
 
     victim = tmp_path / "victim.txt"
     victim.write_text("precious")
@@ -70,7 +72,7 @@ def test_figure_writer_does_not_follow_a_symlink_planted_at_its_temp_name(tmp_pa
 
 
 def test_writer_refuses_a_symlink_at_the_final_name(tmp_path):
-    from kdto import plotting
+    from kdto.detumble import plotting
 
     victim = tmp_path / "victim.txt"
     victim.write_text("precious")
@@ -163,7 +165,7 @@ def test_damaged_json_chunks_are_recomputed_with_a_warning(tmp_path, caplog):
 def test_damaged_npz_chunks_are_recomputed_with_a_warning(tmp_path, caplog):
     import jax
 
-    from kdto import distributed as D
+    from kdto.batching import sharded as D
 
     leaves = [np.arange(12.0).reshape(4, 3), np.arange(4), np.asarray(2.5)]
     template = [jax.ShapeDtypeStruct((1, *x.shape[1:]), x.dtype) if x.ndim else
@@ -192,7 +194,7 @@ def test_damaged_npz_chunks_are_recomputed_with_a_warning(tmp_path, caplog):
 
 
 def test_bad_plan_json_names_the_file_and_the_key(tmp_path):
-    from kdto import simulate as S
+    from kdto.detumble import sim as S
 
     good = {"T_s": 2.0, "joints": {"t_s": [0, 1], "q_rad": [[0] * 14] * 2,
             "qdot_rad_s": [[0] * 14] * 2, "qddot_rad_s2": [[0] * 14] * 2},
@@ -231,8 +233,8 @@ def test_kdto_simulate_on_a_truncated_plan_is_one_line_naming_the_file(tmp_path,
 
 
 def test_random_n_is_bounded_before_any_work(monkeypatch, capsys, no_solve):
-    from kdto import models
-    from kdto import scenarios as S
+    from kdto.detumble import models
+    from kdto.detumble import scenarios as S
 
     def boom(*a, **k):
         raise AssertionError("states were being generated")
@@ -339,7 +341,7 @@ def test_stale_temp_files_are_removed_at_cli_start(tmp_path, monkeypatch, capsys
 
 @pytest.fixture(scope="module")
 def params(model):
-    from kdto import scenarios
+    from kdto.detumble import scenarios
 
     return scenarios.get("paper-4.1", model).params, scenarios.get("paper-table4", model).params
 
@@ -348,7 +350,7 @@ def test_plan_rejects_parameters_edited_after_make_params(params, monkeypatch):
     import equinox as eqx
     import jax.numpy as jnp
 
-    from kdto import plan as P
+    from kdto.detumble import plan as P
 
     def boom(*a, **k):
         raise AssertionError("solved edited parameters")
@@ -381,7 +383,7 @@ def _sequential_random_states(model, n, seed=0):
     """The one-state-at-a-time sampler that `random_params` replaced (kdto 0.1.0)."""
     import jax.numpy as jnp
 
-    from kdto import detumble as dt
+    from kdto.detumble import problem as dt
 
     rng = np.random.default_rng(seed)
     states = []
@@ -399,8 +401,8 @@ def _sequential_random_states(model, n, seed=0):
 
 
 def test_random_n_is_vectorized_with_progress_and_keeps_its_states(model, monkeypatch, caplog):
-    from kdto import detumble as dt
-    from kdto import scenarios as S
+    from kdto.detumble import problem as dt
+    from kdto.detumble import scenarios as S
 
     want = _sequential_random_states(model, 6)
     made = []
@@ -415,7 +417,7 @@ def test_random_n_is_vectorized_with_progress_and_keeps_its_states(model, monkey
     msgs = [r.getMessage() for r in caplog.records]
     assert any("random states 6/6" in m for m in msgs), msgs
     assert any("inverse kinematics 6/6" in m for m in msgs), msgs
-    from kdto import robot
+    from kdto.detumble import robot
 
     res = [robot.closure_residual(model, p.q_ini[i], p.s_ini[i]) for i in range(6)]
     assert max(float(np.max(np.abs(np.asarray(r)))) for r in res) < 1e-9

@@ -1,4 +1,4 @@
-"""Tests of kdto.robot against finite differences and against MuJoCo's own kinematics and mass
+"""Tests of kdto.detumble.robot against finite differences and against MuJoCo's own kinematics and mass
 matrix for the same MJCF file."""
 
 import jax
@@ -7,8 +7,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from kdto import robot as rb
-from kdto import target as tgt
+from kdto.detumble import robot as rb
+from kdto.detumble import target as tgt
 
 H = 1e-6
 FD_TOL = 1e-7

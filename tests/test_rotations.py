@@ -1,11 +1,11 @@
-"""Tests of kdto.rotations against independent numpy constructions and finite differences."""
+"""Tests of kdto.detumble.rotations against independent numpy constructions and finite differences."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from kdto import rotations as rot
+from kdto.detumble import rotations as rot
 
 H = 1e-5  # central-difference step (error ~ h^2 ~ 1e-10, roundoff ~ 1e-11)
 FD_TOL = 1e-7

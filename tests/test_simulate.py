@@ -1,4 +1,4 @@
-"""Tests of kdto.simulate: plans executed on the full free-floating system in MJX, checked against
+"""Tests of kdto.detumble.sim: plans executed on the full free-floating system in MJX, checked against
 conservation laws, the planner's own predictions and MuJoCo's C engine.
 
 One MJX compile serves the whole file: every MJX call here is a batch of two cases on the
@@ -14,8 +14,9 @@ import numpy as np
 import pytest
 
 import kdto
+import kdto.detumble
 from kdto import _io
-from kdto import simulate as S
+from kdto.detumble import sim as S
 
 pytestmark = pytest.mark.xdist_group("simulate")
 
@@ -26,15 +27,15 @@ V0 = float(np.hypot(0.1, 0.05))  # the paper's initial target speed (Table 3), m
 def _plan(name):
     import time
 
-    import kdto.plan
-    import kdto.scenarios
+    import kdto.detumble.plan
+    import kdto.detumble.scenarios
 
     t0 = time.perf_counter()
-    sc = kdto.scenarios.get(name)
-    pl = kdto.plan.plan(sc.params, sc.config, num_segments=SEGMENTS, measure_compile=False)
+    sc = kdto.detumble.scenarios.get(name)
+    pl = kdto.detumble.plan.plan(sc.params, sc.config, num_segments=SEGMENTS, measure_compile=False)
     print(f"planned {name} in {time.perf_counter() - t0:.0f} s")
     # through JSON, as `kdto simulate` reads it
-    return json.loads(json.dumps(_io.to_jsonable(kdto.plan.plan_json(pl, name))))
+    return json.loads(json.dumps(_io.to_jsonable(kdto.detumble.plan.plan_json(pl, name))))
 
 
 @pytest.fixture(scope="session")
@@ -146,7 +147,7 @@ def test_initial_state_holds_the_welds_and_carries_the_planned_momentum(plans, e
     plan, r = plans["paper-4.1"], executed[0]
     assert r["initial_weld_violation"]["position_m"] < 1e-12
     assert r["initial_weld_violation"]["rotation_rad"] < 1e-12
-    m = kdto.models.load_mujoco()
+    m = kdto.detumble.models.load_mujoco()
     qpos, qvel = S.initial_state(plan, m)
     d = mujoco.MjData(m)
     d.qpos[:], d.qvel[:] = qpos, qvel
@@ -155,9 +156,9 @@ def test_initial_state_holds_the_welds_and_carries_the_planned_momentum(plans, e
     # planner's model: base + arms by eq. 6 (about the base CoM = world origin at t = 0)
     q0, qd0 = (jnp.asarray(plan["joints"][k][0]) for k in ("q_rad", "qdot_rad_s"))
     s0 = jnp.asarray(plan["problem"]["s_ini"])
-    PL = kdto.robot.momentum(model, q0, jnp.zeros(6), qd0)
-    P = PL[:3] + kdto.target.linear_momentum(model.target, s0)
-    L = PL[3:] + kdto.target.angular_momentum(model.target, s0)
+    PL = kdto.detumble.robot.momentum(model, q0, jnp.zeros(6), qd0)
+    P = PL[:3] + kdto.detumble.target.linear_momentum(model.target, s0)
+    L = PL[3:] + kdto.detumble.target.angular_momentum(model.target, s0)
     np.testing.assert_allclose(r["momentum"]["linear_N_s"][0], P, atol=1e-6)
     np.testing.assert_allclose(r["momentum"]["angular_N_m_s"][0], L, atol=1e-6)
     assert np.linalg.norm(P) > 10.0
@@ -175,7 +176,9 @@ def test_the_plan_brings_the_target_to_rest_with_the_welds_closed(plans, execute
     """
     r = executed[0]
     s = np.asarray(plans["paper-4.1"]["dense"]["states"])
-    w_peak = np.linalg.norm(kdto.rotations.angular_velocity(s[:, 3:6], s[:, 9:12]), axis=1).max()
+    w_peak = np.linalg.norm(
+        kdto.detumble.rotations.angular_velocity(s[:, 3:6], s[:, 9:12]), axis=1
+    ).max()
     v, w = r["target_residual_velocity_m_s"], r["target_residual_angular_velocity_rad_s"]
     msg = (
         f"residual velocity {v:.2e} m/s ({100 * v / V0:.2f} % of {V0:.3f} m/s), angular "
@@ -328,7 +331,7 @@ def test_simulate_scenario_writes_the_stable_keys_figures_and_renders(
 
 def test_rendering_degrades_gracefully_without_a_gl_backend(executed, tmp_path, capsys):
     """With no working GL backend the renderer writes nothing, says why, and does not raise."""
-    from kdto import _simfigures
+    from kdto.detumble.sim import figures as _simfigures
 
     got = _simfigures.render_snapshots(executed[0], tmp_path / "x", backends=("no-such-gl",))
     assert got == []

@@ -1,4 +1,4 @@
-"""Tests of kdto.target: Newton-Euler dynamics, grasp kinematics, momentum and state maps.
+"""Tests of kdto.detumble.target: Newton-Euler dynamics, grasp kinematics, momentum and state maps.
 
 s = (p, psi, v, psidot) and F = (f_l, tau_l, f_r, tau_r), all in the base frame.
 """
@@ -8,8 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from kdto import rotations as rot
-from kdto import target as tgt
+from kdto.detumble import rotations as rot
+from kdto.detumble import target as tgt
 
 H = 1e-5
 FD_TOL = 1e-7

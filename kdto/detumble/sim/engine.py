@@ -1,6 +1,6 @@
-"""The engine behind `kdto.simulate`: the controller, the MJX rollout (`jit` / `vmap` /
+"""The engine behind `kdto.detumble.sim`: the controller, the MJX rollout (`jit` / `vmap` /
 `lax.scan`) and the same loop on MuJoCo's C engine.  The physics and the design are described in
-`kdto.simulate`; everything here is private machinery.
+`kdto.detumble.sim`; everything here is private machinery.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ def load_mjx():
 
 
 class Gains(eqx.Module):
-    r"""Controller settings (the controller is described in `kdto.simulate`); every field is
+    r"""Controller settings (the controller is described in `kdto.detumble.sim`); every field is
     a traced scalar, so changing one does not recompile.
 
     - `bandwidth_hz`, `damping_ratio`: $f$ and $\zeta$ of both PD parts (joints through the arms'
@@ -179,12 +179,12 @@ def control(ix: Index, nv: int, tr: Traj, g: Gains, t, qpos, qvel, a_base, dyn):
     `a_base` is the base acceleration measured over the last step.  `dyn` = (M_arm (14, nv),
     bias (14,), J (2, 6, 7), R_b, R_t, m_t, I_t (3,)): the arm rows of the mass matrix and bias
     forces, the world-frame tip Jacobians (arm columns), the base and target attitudes, the
-    target's mass and principal inertia.  The three parts (module docstring of `kdto.simulate`):
+    target's mass and principal inertia.  The three parts (module docstring of `kdto.detumble.sim`):
     feedforward, joint PD through $M_{aa}$, target PD through the target's inertia, its wrench
     split between the grasps without internal force.
     """
-    from . import rotations as rot
-    from . import target as tgt
+    from kdto.detumble import rotations as rot
+    from kdto.detumble import target as tgt
 
     M_arm, bias, J, R_b, R_t, m_t, I_t = dyn
     q, qd = qpos[np.array(ix.arm_qpos)], qvel[np.array(ix.arm_dof)]

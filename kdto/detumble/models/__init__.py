@@ -1,7 +1,7 @@
-"""Robot models: the MJCF files and the loader that turns one into a `kdto.robot.RobotModel`.
+"""Robot models: the MJCF files and the loader that turns one into a `kdto.detumble.robot.RobotModel`.
 
 The MJCF file is the only description of the geometry; `load` reads it with the `mujoco`
-package (no numbers are copied by hand) and `kdto.simulate` runs the same file in MJX.
+package (no numbers are copied by hand) and `kdto.detumble.sim` runs the same file in MJX.
 """
 
 from __future__ import annotations
@@ -12,8 +12,8 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-from .. import target as tgt
-from ..robot import Arm, RobotModel
+from kdto.detumble import target as tgt
+from kdto.detumble.robot import Arm, RobotModel
 
 __all__ = ["DUAL_ARM_SPACE_ROBOT", "load", "load_mujoco", "model_path"]
 

@@ -32,10 +32,10 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from ._io import atomic_write
-from ._solution import Solution, SolverOptions
-from ._solve import _batched_solve, _cast, _check_guess, _dtype, _transcription
-from .ocp import OCP, validate_parameters
+from kdto._io import atomic_write
+from kdto._solution import Solution, SolverOptions
+from kdto._solve import _batched_solve, _cast, _check_guess, _dtype, _transcription
+from kdto.ocp import OCP, validate_parameters
 
 __all__ = ["initialize", "resolve_devices", "solve_sharded", "pad_batch"]
 

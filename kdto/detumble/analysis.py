@@ -1,6 +1,6 @@
 r"""What a detumbling plan implies for the whole robot (paper Sections 2-4), and its checks.
 
-Given a solved `kdto.detumble` OCP, `analyze` computes on a dense time grid (the solution's own
+Given a solved `kdto.detumble.problem` OCP, `analyze` computes on a dense time grid (the solution's own
 interpolant, `per_segment` samples per segment):
 
 - the target trajectory and the arms' wrenches; the tool-tip poses and twists (eqs. 14-16);
@@ -30,13 +30,13 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from . import detumble as dt
-from . import robot as rb
-from . import rotations as rot
-from . import target as tgt
-from ._continuous import ContinuousEvaluation, evaluate_continuous
-from ._solution import Solution
-from .ocp import OCP
+from kdto._continuous import ContinuousEvaluation, evaluate_continuous
+from kdto._solution import Solution
+from kdto.detumble import problem as dt
+from kdto.detumble import robot as rb
+from kdto.detumble import rotations as rot
+from kdto.detumble import target as tgt
+from kdto.ocp import OCP
 
 __all__ = ["BaseResponse", "PlanAnalysis", "analyze", "dense_times", "disturbance_metric"]
 

@@ -1,6 +1,6 @@
 r"""Kinematics and momentum of the free-floating dual-arm robot (paper Section 2.1).
 
-A `RobotModel` is built from the MJCF file by `kdto.models.load`; nothing here holds
+A `RobotModel` is built from the MJCF file by `kdto.detumble.models.load`; nothing here holds
 hand-copied geometry.  All quantities are expressed in the base frame $\Sigma_0$, whose origin is
 the base CoM.  Joint vectors `q` have shape (14,): the left arm's 7 joints, then the right's.
 
@@ -15,8 +15,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from . import rotations as rot
-from . import target as tgt
+from kdto.detumble import rotations as rot
+from kdto.detumble import target as tgt
 
 __all__ = [
     "Arm",
@@ -85,7 +85,7 @@ class RobotModel(eqx.Module):
 
     - `base_mass` (), `base_inertia` (3, 3): base mass properties about its CoM.
     - `arms`: `(left, right)` `Arm`s.
-    - `target`: `kdto.target.TargetParams` (mass, inertia, grasp points).
+    - `target`: `kdto.detumble.target.TargetParams` (mass, inertia, grasp points).
     - `grasp_rot` (2, 3, 3): orientation of each grasp frame in the target frame; a weld holds
       the tool-tip frame equal to it.
     - `q_initial` (14,): the MJCF keyframe `initial` (the paper's initial configuration).

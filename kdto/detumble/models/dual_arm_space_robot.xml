@@ -6,8 +6,8 @@
   Section 4 (two central-symmetric 7-DOF S-R-S arms, initial configuration
   left (0, 45, 0, 90, 0, 45, 0) deg, right (0, -45, 0, -90, 0, -45, 0) deg).
 
-  This file is the single description of the robot: kdto.models.load builds the
-  JAX kinematics from it and kdto.simulate runs it in MuJoCo / MJX.
+  This file is the single description of the robot: kdto.detumble.models.load builds the
+  JAX kinematics from it and kdto.detumble.sim runs it in MuJoCo / MJX.
 
   Frames.  The base frame Sigma_0 is the base body frame; its origin is the base
   CoM.  Each arm's mount frame has z_m along the arm at zero joint angles.

@@ -34,7 +34,7 @@ import optax
 import optax.tree_utils as otu
 from jaxtyping import Array, Bool, Float, Int
 
-from ._solution import RESULTS, SolverOptions
+from kdto._solution import RESULTS, SolverOptions
 
 #: Where `SolverOptions(verbose=True)` writes its per-iteration lines (INFO) and `kdto.solve`
 #: its compile times.
@@ -215,7 +215,7 @@ class AugmentedLagrangian(eqx.Module):
         o = self.options
         dtype = z0.dtype
         if o.inner == "newton":
-            from ._newton import interior_point
+            from kdto.solvers.newton import interior_point
 
             z0 = interior_point(z0, nlp.lower, nlp.upper)
         viol, (f, c, g) = violation(nlp, z0)
@@ -253,7 +253,7 @@ class AugmentedLagrangian(eqx.Module):
         newton = o.inner == "newton"
         fun = lambda z: merit(nlp, jnp.where(keep, st.z, z), st.mult, mu, bound_terms=not newton)
         if newton:
-            from ._newton import barrier_newton
+            from kdto.solvers.newton import barrier_newton
 
             res = barrier_newton(
                 nlp, fun, st.z, st.omega, st.mult, mu, st.barrier, o.max_newton, keep,

@@ -1,6 +1,6 @@
 """Plan a detumbling manoeuvre end to end: solve, analyze, check, recover, export.
 
-`plan` solves the `kdto.detumble` OCP, computes what the plan implies (`kdto.analysis`) and
+`plan` solves the `kdto.detumble.problem` OCP, computes what the plan implies (`kdto.detumble.analysis`) and
 checks it in continuous time:
 
 - the solver converged (status, scaled defects);
@@ -37,12 +37,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import analysis as an
-from . import detumble as dt
-from . import robot as rb
-from ._solution import RESULTS, Solution, SolverOptions
-from ._solve import solve, solve_batch
-from ._watchdog import beat
+from kdto._solution import RESULTS, Solution, SolverOptions
+from kdto._solve import solve, solve_batch
+from kdto._watchdog import beat
+from kdto.detumble import analysis as an
+from kdto.detumble import problem as dt
+from kdto.detumble import robot as rb
 
 __all__ = [
     "Checks",
@@ -58,9 +58,9 @@ __all__ = [
     "PLAN_SCHEMA_VERSION",
 ]
 
-log = logging.getLogger(__name__)  # "kdto.plan": the CLI shows the "kdto" logger's INFO
+log = logging.getLogger(__name__)  # "kdto.detumble.plan": the CLI shows the "kdto" logger's INFO
 
-# The version of `plan_json`'s layout: `kdto.simulate.load_plan` refuses a newer one.  1: the
+# The version of `plan_json`'s layout: `kdto.detumble.sim.load_plan` refuses a newer one.  1: the
 # first with `schema_version` and `provenance` (files without the key are read as version 0,
 # the same layout).
 PLAN_SCHEMA_VERSION = 1
@@ -168,14 +168,16 @@ _SHAPES = {
 
 def validate_params(params: dt.DetumbleParams, batched: bool = False) -> None:
     """Check detumbling parameters again as `plan` / `plan_batch` receive them: the checks of
-    `kdto.detumble.make_params` (shapes, finite values, weights >= 0 and w1 > 0, positive
+    `kdto.detumble.problem.make_params` (shapes, finite values, weights >= 0 and w1 > 0, positive
     limits and masses, boxes, 0 < T_min <= T_max, reach_fraction in (0, 1], manip_scale > 0,
     s_ini / s_fin inside the boxes and the arms' reach) and that `q_ini` closes the chain on
     `s_ini`, so parameters edited after `make_params` (`eqx.tree_at`) fail here, in seconds,
     not after a compile.  A `ValueError` names the field (and the batch member).  With
     `batched`, every leaf has a leading batch axis.  Skipped for traced values."""
     if not isinstance(params, dt.DetumbleParams):
-        raise TypeError(f"expected kdto.detumble.DetumbleParams; got {type(params).__name__}")
+        raise TypeError(
+            f"expected kdto.detumble.problem.DetumbleParams; got {type(params).__name__}"
+        )
     if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(params)):
         return
     if not batched:  # one code path: a batch of one
@@ -569,7 +571,7 @@ def plan_json(pl: Plan, scenario: str, method: str | None = None, *, dense: bool
     br = _base_json(A.base_rigid)
     bm["t_s"] = A.t
     br["t_s"] = A.t
-    from ._serialize import provenance
+    from kdto._serialize import provenance
 
     out = {
         "schema_version": PLAN_SCHEMA_VERSION,

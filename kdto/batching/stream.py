@@ -23,9 +23,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._solution import Solution, SolverOptions
-from ._solve import _batch_inputs, _build_nlp, _finish, _prepare, _solver
-from .ocp import OCP
+from kdto._solution import Solution, SolverOptions
+from kdto._solve import _batch_inputs, _build_nlp, _finish, _prepare, _solver
+from kdto.ocp import OCP
 
 __all__ = ["solve_stream"]
 

@@ -19,7 +19,7 @@ $$(W + \Sigma + \delta I + \rho J^T J)\,d_z = -(\nabla\varphi_\beta + J^T(\lambd
 \qquad d_\lambda = \rho\,(c + J d_z),$$
 
 a symmetric matrix with the stage structure of `CollocationNLP.newton_system` (`gauss_newton=
-True`), factored by the block-banded Cholesky of `kdto._banded`.  With slacks ($\Sigma_s = v/s$,
+True`), factored by the block-banded Cholesky of `kdto.solvers.linear`.  With slacks ($\Sigma_s = v/s$,
 $r_g = g + s$, $G = \partial g/\partial z$ block-diagonal over the collocation points), the slack
 and multiplier rows eliminate to
 
@@ -55,8 +55,9 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from ._auglag import NLP, Multipliers, Violation, _maxabs, log_iteration, violation
-from ._newton import (
+from kdto._solution import RESULTS, SolverOptions
+from kdto.solvers.auglag import NLP, Multipliers, Violation, _maxabs, log_iteration, violation
+from kdto.solvers.newton import (
     _TAU,
     _barrier_masks,
     _max_step,
@@ -67,7 +68,6 @@ from ._newton import (
     multiplier_step,
     regularized_step,
 )
-from ._solution import RESULTS, SolverOptions
 
 _KAPPA_EPS = 10.0
 _SLACK_PUSH = 1e-2

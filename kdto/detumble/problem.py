@@ -3,7 +3,7 @@ r"""The kinodynamic detumbling problem (paper Section 3, eqs. 21-31, Table 3) as
 Only the target's trajectory is optimized.  State $s = (p, \psi, v, \dot\psi)$ in $\Sigma_0$
 (eq. 21), control $F = (f_l, \tau_l, f_r, \tau_r)$, the arms' wrenches at the grasp points.
 
-- Dynamics: eq. 22 with the Euler maps of eqs. 23-25 (`kdto.target.state_derivative`).
+- Dynamics: eq. 22 with the Euler maps of eqs. 23-25 (`kdto.detumble.target.state_derivative`).
 - Boundary states: $s(0) = s_{ini}$, $s(T) = s_{fin}$ (eq. 26).
 - Boxes (eqs. 27-28, Table 3): $|p_{x,y}| \le 0.6$ m, $0.2 \le p_z \le 0.6$ m, each Euler angle
   in $[-\pi, \pi]$, $|f| \le 30$ N and $|\tau| \le 10$ N m per component and arm.
@@ -23,7 +23,7 @@ Only the target's trajectory is optimized.  State $s = (p, \psi, v, \dot\psi)$ i
 
 Workspace.  Table 3's box approximates the workspace (the paper's words); this robot's S-R-S
 arms reach a wrist-centre distance $|W_k - S_k| \le L_1 + L_2$ from the shoulder
-(`kdto.robot.arm_reach`), and part of the box lies beyond it.  So the exact reach is a path
+(`kdto.detumble.robot.arm_reach`), and part of the box lies beyond it.  So the exact reach is a path
 inequality, $|W_k(p, R) - S_k| \le \eta\,(L_1 + L_2)$ for both arms at every collocation
 point, $\eta$ = `reach_fraction` (default 0.9, which keeps the elbow at least 52 deg from
 straight); `DetumbleConfig(reach_limit=False)` drops it (the box alone, as in the paper).
@@ -46,7 +46,7 @@ along the nodes, the feedback is the closure correction, and $q(t)$ is a differe
 of the target trajectory (its defects pin it down; it has no freedom of its own).  The paper
 does not give $M_{J_g}$ a unit; `manip_scale` $m_s$ is one ($w_3\int M_{J_g}/m_s\,dt$, default
 1: the raw value).  Beware that the term is negative, so a large $w_3/m_s$ rewards a longer
-manoeuvre; `kdto.scenarios` (`paper-4.2`) says which unit it uses and why.
+manoeuvre; `kdto.detumble.scenarios` (`paper-4.2`) says which unit it uses and why.
 """
 
 from __future__ import annotations
@@ -60,12 +60,12 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from . import robot as rb
-from . import rotations as rot
-from . import target as tgt
-from ._solve import Guess
-from .ocp import OCP
-from .robot import RobotModel
+from kdto._solve import Guess
+from kdto.detumble import robot as rb
+from kdto.detumble import rotations as rot
+from kdto.detumble import target as tgt
+from kdto.detumble.robot import RobotModel
+from kdto.ocp import OCP
 
 __all__ = [
     "DetumbleParams",
@@ -91,7 +91,7 @@ class DetumbleParams(eqx.Module):
     - `robot`: the `RobotModel` (base, arms, target mass properties and grasp points).
     - `s_ini`, `s_fin` (12,): boundary states (p, psi, v, psidot) of eq. 26, m / rad / s.
     - `q_ini` (14,): the arms' joint angles at t = 0 (rad); by default (`make_params`) the
-      configuration that closes the chain on `s_ini`'s pose (`kdto.robot.closing_configuration`;
+      configuration that closes the chain on `s_ini`'s pose (`kdto.detumble.robot.closing_configuration`;
       the MJCF keyframe for the paper's initial pose).
     - `w1, w2, w3`: weights of time, base disturbance and manipulability (eq. 31); `wf, wt`:
       force and torque weights inside $W$; `w_force`: the min-force term of ref. [21];

@@ -1,6 +1,6 @@
 r"""Physical cross-check: execute a detumbling plan on the full free-floating system in MJX.
 
-The planner (`kdto.plan`) works in the base frame $\Sigma_0$, treats it as inertial in the target
+The planner (`kdto.detumble.plan`) works in the base frame $\Sigma_0$, treats it as inertial in the target
 dynamics, and predicts the base motion from momentum conservation.  Here the plan is executed on
 the whole multibody system of `kdto/models/dual_arm_space_robot.xml` (free base, two 7-DOF arms,
 a free target welded to both tool tips, zero gravity, RK4) and the base disturbance is measured.
@@ -33,7 +33,7 @@ $$\tau_k = \underbrace{M_{k,:}\,a_{ff} + b_k + J_k^T F_k}_{\text{feedforward}}
   the target's pose relative to the base (position and rotation-vector error against the planned
   $s(t)$, twist error), $\Delta F_t = M_t(\omega^2 e_x + 2\zeta\omega\dot e_x)$ with the target's
   spatial inertia, split between the grasps without internal force
-  (`kdto.target.min_norm_split`).  Together they give every mode of the closed chain the stiffness
+  (`kdto.detumble.target.min_norm_split`).  Together they give every mode of the closed chain the stiffness
   $\omega^2$ times its own inertia: the arms' (self-motion) and the target's (its motion, which
   the light wrists alone could not hold: at the initial configuration the arms' inertia gives the
   target's roll about the grasp axis less than 1 % of $\omega$).
@@ -72,10 +72,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _io, models
-from . import _simengine as E
-from . import _simfigures as F
-from ._simengine import OFF, Gains, momentum
+from kdto import _io
+from kdto.detumble import models
+from kdto.detumble.sim import engine as E
+from kdto.detumble.sim import figures as F
+from kdto.detumble.sim.engine import OFF, Gains, momentum
 
 __all__ = [
     "Gains",
@@ -224,7 +225,7 @@ def mass_properties(case: dict, mj_model=None) -> dict:
 
 
 def _scenario_inertia(case, masses):
-    from . import scenarios
+    from kdto.detumble import scenarios
 
     try:
         sc = scenarios.get(case.get("scenario", ""))
@@ -241,7 +242,7 @@ def _scenario_inertia(case, masses):
 
 def initial_state(case: dict, mj_model, ix: E.Index | None = None):
     """(qpos, qvel) consistent with the plan at t = 0 (see the module docstring)."""
-    from . import rotations as rot
+    from kdto.detumble import rotations as rot
 
     ix = ix or E.index(mj_model)
     s = np.asarray(case["problem"]["s_ini"] if "problem" in case else case["dense"]["states"][0])
@@ -315,7 +316,7 @@ def _quat_mat(q):
 
 
 def _euler(R):
-    """z-y-x Euler angles (alpha, beta, gamma) of rotation matrices (as kdto.rotations)."""
+    """z-y-x Euler angles (alpha, beta, gamma) of rotation matrices (as kdto.detumble.rotations)."""
     a = np.arctan2(R[..., 1, 0], R[..., 0, 0])
     b = np.arcsin(np.clip(-R[..., 2, 0], -1.0, 1.0))
     g = np.arctan2(R[..., 2, 1], R[..., 2, 2])
@@ -467,7 +468,7 @@ def analyze(rec: dict, case: dict | None, props: dict, sim: Simulator, engine: s
 # -- public entry points --------------------------------------------------------------------------
 
 
-# What `simulate` reads of a plan case (`kdto.plan.plan_json`): key path -> array rank.
+# What `simulate` reads of a plan case (`kdto.detumble.plan.plan_json`): key path -> array rank.
 _PLAN_KEYS = {
     ("T_s",): 0,
     ("joints", "t_s"): 1,
@@ -483,7 +484,7 @@ _PLAN_KEYS = {
 def _check_schema(doc, where: str) -> None:
     """A file without `schema_version` is an older plan of the same layout; a newer version
     than this kdto writes is refused."""
-    from .plan import PLAN_SCHEMA_VERSION
+    from kdto.detumble.plan import PLAN_SCHEMA_VERSION
 
     if not isinstance(doc, dict) or "schema_version" not in doc:
         return
@@ -537,7 +538,7 @@ def load_plan(path) -> tuple[list[dict], bool]:
     """The cases of a plan JSON (`kdto solve`'s `NAME.json`: one case, or a batch with `cases`)
     and whether it is a batch.  A truncated or structurally wrong file raises
     `kdto._io.FileFormatError` (a `ValueError`) naming the file and the missing key; so do a
-    `schema_version` newer than `kdto.plan.PLAN_SCHEMA_VERSION` (a file without the key is an
+    `schema_version` newer than `kdto.detumble.plan.PLAN_SCHEMA_VERSION` (a file without the key is an
     older plan, read as before) and a compact plan (`kdto solve --compact`), which lacks the
     dense samples that the simulation follows."""
     plan = _io.read_json(path)
@@ -585,7 +586,7 @@ def simulate(
 
     **Arguments:**
 
-    - `plan`: a case dictionary of `kdto.plan.plan_json`, a list of them, or a batch result
+    - `plan`: a case dictionary of `kdto.detumble.plan.plan_json`, a list of them, or a batch result
       `{"scenario": ..., "cases": [...]}`.  A batch runs as one jitted `vmap` in MJX.
     - `engine`: `"mjx"` or `"mujoco"` (the C engine, `mj_step` in a Python loop, case by case).
     - `gains`: `Gains` (default: 20 Hz bandwidth, damping ratio 1, full feedforward).
@@ -669,7 +670,7 @@ def simulate_scenario(
 ) -> list[Path]:
     """Simulate every case of a planned scenario and write `out/NAME.sim.json` and figures.
 
-    Reads `out/NAME.json` (or plans it with `kdto.cli.solve_scenario` if absent), runs every
+    Reads `out/NAME.json` (or plans it with `kdto.detumble.cli.solve_scenario` if absent), runs every
     case in one vmapped MJX batch and the first case again on the C engine (`cpu_reference`),
     and for `paper-table4` also the nominal plan on the 0 / 10 / 20 % heavier targets
     (`replay_nominal`, the paper's Fig. 9).  Figures (mirroring the paper's Figs. 6, 9, 15) go to
@@ -679,7 +680,7 @@ def simulate_scenario(
     out = Path(out)
     src = out / f"{name}.json"
     if not src.exists():
-        from .cli import solve_scenario
+        from kdto.detumble.cli import solve_scenario
 
         solve_scenario(name, segments=segments, out=out)
     cases, batched = load_plan(src)

@@ -1,6 +1,6 @@
 """Figures mirroring the paper's (Figs. 5-16), drawn from plan JSON dictionaries.
 
-Each function takes the plain dictionaries that `kdto.plan.plan_json` produces (so figures can be
+Each function takes the plain dictionaries that `kdto.detumble.plan.plan_json` produces (so figures can be
 redrawn from saved results), writes one PNG, and returns its path.
 """
 
@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._io import atomic_write
+from kdto._io import atomic_write
 
 __all__ = [
     "fig5_target",

@@ -2,7 +2,7 @@ r"""Barrier Newton inner solver for the augmented-Lagrangian subproblem (the fas
 
 The bounds are handled by a logarithmic barrier (interior-point; Wächter & Biegler 2006, the
 IPOPT paper, for the fraction-to-boundary rule, the inertia correction and the barrier update),
-the equality and path constraints by the PHR merit $\Phi$ of `kdto._auglag`.  The subproblem at
+the equality and path constraints by the PHR merit $\Phi$ of `kdto.solvers.auglag`.  The subproblem at
 fixed multipliers, penalty $\mu$ and barrier parameter $\beta$ is
 
 $$\min_z\; \Psi(z) = \Phi(z) - \beta\sum_{i: l_i > -\infty}\log(z_i - l_i) - \beta\sum_{i: u_i <
@@ -12,7 +12,7 @@ Each Newton iteration assembles the stage-structured Hessian of $\Phi$
 (`CollocationNLP.newton_system`: block-banded plus a border for the final time), adds the barrier
 curvature $\beta/(z-l)^2 + \beta/(u-z)^2$ on the diagonal, and solves
 $(\nabla^2\Psi + \delta E)\,d = -\nabla\Psi$ by the block-tridiagonal Cholesky recursion of
-`kdto._banded` (O(N (n+m)^3)).  $\delta$ is the smallest shift, tried upwards eightfold from a
+`kdto.solvers.linear` (O(N (n+m)^3)).  $\delta$ is the smallest shift, tried upwards eightfold from a
 third of the last one, for which the factor is finite (the matrix positive definite).  The step
 is cut to keep $\tau = 0.995$ of the distance to every bound, then backtracked (Armijo) on
 $\Psi$.  Once the predicted decrease is below the rounding level of $\Psi$'s value, a step is
@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array
 
-from ._auglag import InnerResult, _maxabs
+from kdto.solvers.auglag import InnerResult, _maxabs
 
 _DELTA_MIN = 1e-10
 _TRIES = 20

@@ -9,7 +9,7 @@ import logging
 from collections.abc import Callable
 from pathlib import Path
 
-from ._io import read_json, write_json
+from kdto._io import read_json, write_json
 
 __all__ = ["run_chunked", "chunk_ranges"]
 

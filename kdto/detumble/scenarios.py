@@ -1,6 +1,6 @@
 r"""Named detumbling scenarios from the paper (Section 4, Tables 3-4, Figs. 5-16).
 
-Each scenario is a set of `kdto.detumble.DetumbleParams` (a batch is a leading axis on every
+Each scenario is a set of `kdto.detumble.problem.DetumbleParams` (a batch is a leading axis on every
 leaf, solved with one `vmap`), the static `DetumbleConfig`, and labels.
 
 - `paper-4.1`: s_ini = (0, 0, 0.4, 0, 0, 0; 0.1, 0.05, 0, 0, 0, 0), s_fin = (0, 0, 0.3, 0...),
@@ -45,9 +45,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import detumble as dt
-from . import robot as rb
-from .robot import RobotModel
+from kdto.detumble import problem as dt
+from kdto.detumble import robot as rb
+from kdto.detumble.robot import RobotModel
 
 __all__ = [
     "Scenario",
@@ -116,9 +116,9 @@ def _params_of_states(model: RobotModel, states, **kw) -> dt.DetumbleParams:
     """`make_params` for many initial states, vectorized: the chain-closing joint angles of all
     of them from vmapped inverse kinematics in blocks of `_BLOCK` (one call per member took
     minutes at N = 1024), one `make_params` for the shared fields, and the batch checked at
-    once (`kdto.plan.validate_params`).  A member whose chain the batch IK does not close goes
+    once (`kdto.detumble.plan.validate_params`).  A member whose chain the batch IK does not close goes
     through `make_params` on its own (which retries and names the failure)."""
-    from . import plan as _plan
+    from kdto.detumble import plan as _plan
 
     S = np.asarray(np.stack(states), dtype=np.float64)
     n = len(S)
@@ -169,7 +169,7 @@ def random_params(model: RobotModel, n: int, seed: int = 0, **kw) -> dt.Detumble
     """`n` random tumbling states: position within 0.15 m of (0, 0, 0.4), small Euler angles,
     linear velocity up to 0.15 m/s per axis, Euler rates up to 0.05 rad/s; the paper's 4.1
     weights and s_fin.  A pose is drawn again while an arm would be stretched beyond 0.85 of
-    its reach (`kdto.robot.reach_ratios`), so every start lies inside the workspace constraint
+    its reach (`kdto.detumble.robot.reach_ratios`), so every start lies inside the workspace constraint
     with room to stop.  Batched along the leading axis.
 
     Vectorized: blocks of `_BLOCK` draws of 6 numbers each have their reach checked at once,
@@ -250,7 +250,7 @@ def parse(name: str) -> tuple[str, int | None]:
 
 def get(name: str, model: RobotModel | None = None, attitude: str = "euler") -> Scenario:
     """The scenario called `name` (see the module docstring); `random-8` etc. for random-N."""
-    from . import models
+    from kdto.detumble import models
 
     kind, n = parse(name)  # before any work: a bad name fails at once
     model = model or models.load()

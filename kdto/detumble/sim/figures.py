@@ -1,4 +1,4 @@
-"""Figures and offscreen renders of `kdto.simulate` results (private): the paper's Figs. 6, 9 and
+"""Figures and offscreen renders of `kdto.detumble.sim` results (private): the paper's Figs. 6, 9 and
 15 drawn from simulated vs planned data, and Fig. 4-like snapshots with a GIF.
 """
 
@@ -12,10 +12,11 @@ from pathlib import Path
 
 import numpy as np
 
-from . import _io, models
+from kdto import _io
+from kdto.detumble import models
 
 # One figure writer (`kdto._io.atomic_write`: unique temp file + rename) for the planner's and the simulator's figures.
-from .plotting import _plt, _save  # noqa: E402
+from kdto.detumble.plotting import _plt, _save  # noqa: E402
 
 
 def _rows(results, title, panels, path):

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import io
 import logging
 import os
 import sys
@@ -39,15 +38,12 @@ class CLIError(Exception):
 
 
 def _setup_jax():
-    from .config import setup
+    from kdto.config import setup
 
     setup()
 
 
-def quiet_mjx_import():
-    """Import MJX with its two 'Failed to import warp' lines kept out of our output."""
-    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-        from mujoco import mjx  # noqa: F401
+from kdto.detumble import quiet_mjx_import  # noqa: E402
 
 
 def _progress(prefix):
@@ -61,7 +57,7 @@ def _progress(prefix):
 
 
 def _case_dicts(pls, scenario, method):
-    from . import plan as P
+    from kdto.detumble import plan as P
 
     return [P.plan_json(pl, scenario, method) for pl in pls]
 
@@ -80,15 +76,16 @@ def solve_scenario(
 ):
     """Plan a named scenario and write DIR/NAME.json and figures; returns (result dict, paths).
 
-    `compact`: write the compact form (`kdto.plan.plan_json(..., dense=False)`: the nodes, no
+    `compact`: write the compact form (`kdto.detumble.plan.plan_json(..., dense=False)`: the nodes, no
     dense samples); the figures and the returned dict still come from the dense result."""
     import jax
 
-    from . import _io, _resume
-    from . import plan as P
-    from . import scenarios as S
-    from ._serialize import provenance
-    from ._watchdog import beat
+    from kdto import _io
+    from kdto._serialize import provenance
+    from kdto._watchdog import beat
+    from kdto.batching import store as _resume
+    from kdto.detumble import plan as P
+    from kdto.detumble import scenarios as S
 
     beat(f"planning {name}")
     out = _io.check_output_dir(out)
@@ -165,8 +162,8 @@ def solve_scenario(
 
 
 def _compact_result(result: dict) -> dict:
-    """A `solve_scenario` result in the compact form (`kdto.plan.compact`, per case)."""
-    from . import plan as P
+    """A `solve_scenario` result in the compact form (`kdto.detumble.plan.compact`, per case)."""
+    from kdto.detumble import plan as P
 
     if "cases" not in result:
         return P.compact(result)
@@ -180,8 +177,8 @@ def _compact_result(result: dict) -> dict:
 
 
 def _replays(pls, sc):
-    from . import _io
-    from . import plan as P
+    from kdto import _io
+    from kdto.detumble import plan as P
 
     out = []
     nominal = pls[0]
@@ -207,7 +204,8 @@ def _replays(pls, sc):
 
 
 def _figures(name, result, out):
-    from . import _io, plotting
+    from kdto import _io
+    from kdto.detumble import plotting
 
     paths = []
     f = out / "figures"
@@ -280,7 +278,7 @@ def _summary_row(d):
 
 
 def _check_scenario(name: str) -> None:
-    from . import scenarios as S
+    from kdto.detumble import scenarios as S
 
     try:
         S.parse(name)
@@ -291,7 +289,7 @@ def _check_scenario(name: str) -> None:
 def _prepare_out(out, *files) -> Path:
     """`--out` usable (see the module docstring) and every result name in it writable; stale
     temp files of killed runs removed."""
-    from . import _io
+    from kdto import _io
 
     try:
         out = _io.check_output_dir(out)
@@ -323,14 +321,14 @@ def cmd_solve(args):
 
 
 def cmd_simulate(args):
-    from . import _io
+    from kdto import _io
 
     if not (Path(args.out) / f"{args.scenario}.json").exists():
         _check_scenario(args.scenario)  # it will be planned first
     _prepare_out(args.out, f"{args.scenario}.sim.json")
     _setup_jax()
     quiet_mjx_import()
-    from . import simulate as sim
+    from kdto.detumble import sim as sim
 
     try:
         paths = sim.simulate_scenario(args.scenario, out=args.out, segments=args.segments)
@@ -341,7 +339,7 @@ def cmd_simulate(args):
 
 
 def cmd_scenarios(args):
-    from . import scenarios as S
+    from kdto.detumble import scenarios as S
 
     rows = S.catalog()
     width = max(len(n) for n, _ in rows)
@@ -360,7 +358,7 @@ def cmd_demo(args):
         rows.append(_summary_row(res))
         written += paths
     # Redraw the comparison figures now that both plans exist.
-    from . import _io
+    from kdto import _io
 
     written += _figures("paper-4.1", _io.read_json(out / "paper-4.1.json"), out)
     print()
@@ -375,7 +373,7 @@ def cmd_demo(args):
     if not args.no_simulate:
         try:
             quiet_mjx_import()
-            from . import simulate as sim
+            from kdto.detumble import sim as sim
 
             for name in ("paper-4.1", "paper-4.1-min-force"):
                 written += sim.simulate_scenario(name, out=out, segments=args.segments)
@@ -427,8 +425,8 @@ def _segments(p) -> None:
 
 
 def _parser() -> argparse.ArgumentParser:
-    from . import __version__
-    from . import scenarios as S
+    from kdto import __version__
+    from kdto.detumble import scenarios as S
 
     names = ", ".join(S.names())
     ap = _Parser(prog="kdto", description=__doc__.split("\n")[0])
@@ -512,7 +510,7 @@ def main(argv=None) -> int:
     if args.quiet and args.verbose:
         ap.error("--quiet and --verbose exclude each other")
     _setup_logging(args)
-    from ._watchdog import Watchdog
+    from kdto._watchdog import Watchdog
 
     dog = Watchdog(args.watchdog) if args.watchdog > 0 else contextlib.nullcontext()
     try:

@@ -20,7 +20,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from . import rotations as rot
+from kdto.detumble import rotations as rot
 
 __all__ = [
     "TargetParams",

@@ -1,0 +1,1 @@
+"""The NLP solvers of `kdto.solve`."""
