@@ -39,6 +39,79 @@ def setup_jax(dtype: str = "float64"):
     return jax
 
 
+#: The solvers a benchmark's `--inner` picks, by the short names its result rows carry under
+#: "inner": the interior point, the augmented Lagrangian with barrier Newton or L-BFGS.
+INNER = ("ipm", "newton", "lbfgs")
+#: `--linear-solver`: the KKT factorization, block Cholesky (a scan) or cyclic reduction.
+LINEAR_SOLVERS = ("scan", "cyclic")
+
+
+def make_solver(
+    inner: str = "ipm",
+    *,
+    linear_solver: str = "scan",
+    max_iterations: int | None = None,
+    constraint_tol: float | None = None,
+    optimality_tol: float | None = None,
+    barrier_min: float | None = None,
+):
+    """The kdto solver object of an `--inner` name with the benchmark's options (None: the
+    solver's default).  `max_iterations` caps the interior point's steps (the augmented
+    Lagrangian keeps its own limits); `linear_solver` applies where a Newton system is
+    factored (interior point, barrier Newton); `barrier_min` where there is a barrier."""
+    import kdto
+
+    if inner not in INNER:
+        raise ValueError(f"inner must be one of {INNER}; got {inner!r}")
+    if linear_solver not in LINEAR_SOLVERS:
+        raise ValueError(f"linear_solver must be one of {LINEAR_SOLVERS}; got {linear_solver!r}")
+    # The default (BlockCholesky) is left to the solver, so that its repr stays short.
+    lin = {"linear_solver": kdto.CyclicReduction()} if linear_solver == "cyclic" else {}
+    tols = {k: v for k, v in (("constraint_tol", constraint_tol),
+                              ("optimality_tol", optimality_tol)) if v is not None}  # fmt: skip
+    barrier = {} if barrier_min is None else {"barrier_min": barrier_min}
+    if inner == "ipm":
+        steps = {} if max_iterations is None else {"max_steps": max_iterations}
+        return kdto.InteriorPoint(**lin, **steps, **barrier, **tols)
+    if inner == "newton":
+        return kdto.AugmentedLagrangian(inner=kdto.BarrierNewton(**lin, **barrier), **tols)
+    return kdto.AugmentedLagrangian(inner=kdto.LBFGS(), **tols)
+
+
+def inner_name(solver) -> str:
+    """The short name ("ipm", "newton", "lbfgs") of a kdto solver object (result rows)."""
+    import kdto
+
+    if isinstance(solver, kdto.InteriorPoint):
+        return "ipm"
+    if isinstance(solver, kdto.AugmentedLagrangian):
+        return "newton" if isinstance(solver.inner, kdto.BarrierNewton) else "lbfgs"
+    return type(solver).__name__
+
+
+def linear_solver_name(solver) -> str:
+    """ "scan" (`BlockCholesky`) or "cyclic" (`CyclicReduction`): the factorization the solver's
+    Newton systems use (result rows)."""
+    import kdto
+
+    return "cyclic" if isinstance(solver.linear_solver, kdto.CyclicReduction) else "scan"
+
+
+def solver_repr(solver) -> str:
+    """The solver object on one line, its non-default options spelled out (result rows)."""
+    import equinox as eqx
+
+    return eqx.tree_pformat(solver, width=10**6)
+
+
+def max_iterations_of(solver) -> int | None:
+    """The interior point's step limit (`InteriorPoint.max_steps`, the old
+    `max_iterations`); None for the augmented Lagrangian (its limits are per loop)."""
+    import kdto
+
+    return solver.max_steps if isinstance(solver, kdto.InteriorPoint) else None
+
+
 def block_ocp():
     """The generic block move (tests/problems.py's `BLOCK`): x'' = u, rest at 0 to rest at 1 in
     T = 1, min int u^2 (J* = 12)."""

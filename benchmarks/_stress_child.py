@@ -25,7 +25,7 @@ def batch():
     import jax.numpy as jnp
     from _common import block_ocp
 
-    opts = kdto.SolverOptions(inner="ipm")
+    solver = kdto.InteriorPoint()
     p = {"w": jnp.linspace(1.0, 2.0, 64)}
     ocp = kdto.OCP(
         dynamics=block_ocp().dynamics,
@@ -35,7 +35,7 @@ def batch():
         time_bounds=(1.0, 1.0),
         num_controls=1,
     )
-    sol = kdto.solve_batch(ocp, p, num_segments=20, options=opts)
+    sol = kdto.solve_batch(ocp, p, num_segments=20, solver=solver)
     sol.cost.block_until_ready()
     ok = bool(jnp.all(sol.status == 0))
     print(f"batch: 64 members, all converged: {ok}, cost[0] = {float(sol.cost[0]):.6f}")

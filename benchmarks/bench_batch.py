@@ -43,34 +43,37 @@ KEYS = (
 )  # fmt: skip
 
 
-def solver_options(kdto, a):
+def make_solver(a):
+    """The solver of `--inner` with this run's options (the dtype and the batch mode are
+    arguments of `solve_batch`: `a.dtype`, `a.batch_mode`)."""
     kw = dict(
-        inner=a.inner, dtype=a.dtype, batch=a.batch_mode,
         linear_solver=getattr(a, "linear_solver", "scan"),
-    )  # fmt: skip
-    if getattr(a, "max_iterations", None) is not None:
-        kw["max_iterations"] = a.max_iterations
-    if a.constraint_tol is not None:
-        kw["constraint_tol"] = a.constraint_tol
-    if a.optimality_tol is not None:
-        kw["optimality_tol"] = a.optimality_tol
+        max_iterations=getattr(a, "max_iterations", None),
+        constraint_tol=a.constraint_tol,
+        optimality_tol=a.optimality_tol,
+    )
     if a.dtype == "float32":
         # float64's 1e-7 / 1e-6 are at or below float32 rounding (eps 1.2e-7): loosen them.
-        kw.setdefault("constraint_tol", 1e-5)
-        kw.setdefault("optimality_tol", 1e-4)
-        kw.setdefault("barrier_min", 1e-7)
-    return kdto.SolverOptions(**kw)
+        kw["constraint_tol"] = kw["constraint_tol"] or 1e-5
+        kw["optimality_tol"] = kw["optimality_tol"] or 1e-4
+        kw["barrier_min"] = 1e-7
+    return C.make_solver(a.inner, **kw)
 
 
-def compile_batch(jax, ocp, params, guess, segments, method, options):
-    """AOT-compile `solve_batch`'s program for this batch; returns (callable, args, timings)."""
+def compile_batch(jax, ocp, params, guess, segments, method, solver, dtype, batch_mode):
+    """AOT-compile `solve_batch`'s program for this batch (`kdto._solve._batched_solve`, jitted
+    as `solve_batch` jits it); returns (callable, args, timings)."""
+    import equinox as eqx
+
     from kdto import _solve as S
 
-    dtype = S._dtype(options)
+    dtype = S._dtype(dtype)
     tr = S._transcription(segments, method, None, dtype)
-    args = (S._cast(ocp, dtype), S._cast(params, dtype), S._cast(guess, dtype), tr, options, True)
+    setup = S._Setup(solver)
+    args = (S._cast(ocp, dtype), S._cast(params, dtype), S._cast(guess, dtype), tr, setup, True,
+            batch_mode)  # fmt: skip
     t0 = time.perf_counter()
-    lowered = S._solve_batch_jit.lower(*args)
+    lowered = eqx.filter_jit(S._batched_solve).lower(*args)
     t1 = time.perf_counter()
     compiled = lowered.compile()
     t2 = time.perf_counter()
@@ -171,26 +174,32 @@ def main(argv=None):
         choices=("random", "near-4.1"),
         help="problem family: random-B (default) or near-4.1-B (perturbations of paper-4.1)",
     )
-    ap.add_argument("--inner", default="ipm", choices=("ipm", "newton", "lbfgs"))
+    ap.add_argument(
+        "--inner",
+        default="ipm",
+        choices=C.INNER,
+        help="the solver: kdto.InteriorPoint (ipm), kdto.AugmentedLagrangian with "
+        "kdto.BarrierNewton (newton) or kdto.LBFGS (lbfgs)",
+    )
     ap.add_argument(
         "--batch-mode",
         default="vmap",
         choices=("vmap", "map"),
-        help="SolverOptions.batch: vmap (members step together) or map (one after the other)",
+        help="solve_batch(batch=...): vmap (members step together) or map (one after the other)",
     )
     ap.add_argument(
         "--max-iterations",
         type=int,
         default=None,
-        help="SolverOptions.max_iterations (interior point; default 500): a vmapped batch "
+        help="InteriorPoint.max_steps (interior point; default 500): a vmapped batch "
         "runs until its slowest member stops, so a cap near the converged members' worst "
         "count trades a few marginal members for throughput",
     )
     ap.add_argument(
         "--linear-solver",
         default="scan",
-        choices=("scan", "cyclic"),
-        help="SolverOptions.linear_solver: the KKT factorization (scan or cyclic reduction)",
+        choices=C.LINEAR_SOLVERS,
+        help="the KKT factorization: kdto.BlockCholesky (scan) or kdto.CyclicReduction (cyclic)",
     )
     ap.add_argument("--constraint-tol", type=float, default=None)
     ap.add_argument("--optimality-tol", type=float, default=None)
@@ -218,16 +227,19 @@ def main(argv=None):
     meta = C.machine(jax)
     gpu = meta["platform"] != "cpu"
     repeats = a.repeats or (2 if gpu else 1)
-    options = solver_options(kdto, a)
+    solver = make_solver(a)
+    ctol, otol = solver.tolerances(a.dtype)
     print(
         f"bench_batch on {meta['device']}; jax {meta['jax']}; {meta['date']}; "
         f"load average {meta['load_average_1_5_15']}"
     )
     print(
-        f"  {a.segments} segments, {a.method}, {a.dtype}, inner={a.inner}, "
-        f"linear_solver={options.linear_solver}, max_iterations={options.max_iterations}, "
-        f"constraint_tol={options.constraint_tol:g}, optimality_tol={options.optimality_tol:g}"
+        f"  {a.segments} segments, {a.method}, {a.dtype}, inner={C.inner_name(solver)}, "
+        f"linear_solver={C.linear_solver_name(solver)}, "
+        f"max_iterations={C.max_iterations_of(solver)}, "
+        f"constraint_tol={ctol:g}, optimality_tol={otol:g}; {C.solver_repr(solver)}"
     )
+    compile_args = (a.segments, a.method, solver, a.dtype, a.batch_mode)
     bmax = max(a.batches)
     t0 = time.perf_counter()
     sc = kdto.detumble.scenarios.get(f"{a.family}-{bmax}")
@@ -253,14 +265,14 @@ def main(argv=None):
     check = None
     for b in a.batches:
         params, guess = take(sc.params, b, jax), take(guess_all, b, jax)
-        compiled, args, ct = compile_batch(jax, ocp, params, guess, a.segments, a.method, options)
+        compiled, args, ct = compile_batch(jax, ocp, params, guess, *compile_args)
         print(f"  B={b}: compiled in {ct['compile_s']:.1f} s", flush=True)
         if b == 1:
             compiled1, args1 = compiled, args
         if check is None and not a.no_check:
             if compiled1 is None:
                 p1, g1 = take(sc.params, 1, jax), take(guess_all, 1, jax)
-                compiled1, args1, _ = compile_batch(jax, ocp, p1, g1, a.segments, a.method, options)
+                compiled1, args1, _ = compile_batch(jax, ocp, p1, g1, *compile_args)
             check = paper_check(
                 jax, kdto, ocp, compiled1, args1, a.segments, a.method, not a.no_ipopt
             )
@@ -284,10 +296,11 @@ def main(argv=None):
             "batch": b,
             "device": meta["device"],
             "dtype": a.dtype,
-            "inner": a.inner,
+            "inner": C.inner_name(solver),
+            "solver_repr": C.solver_repr(solver),
             "batch_mode": a.batch_mode,
-            "max_iterations": options.max_iterations,
-            "linear_solver": options.linear_solver,
+            "max_iterations": C.max_iterations_of(solver),
+            "linear_solver": C.linear_solver_name(solver),
             "segments": a.segments,
             "method": a.method,
             "family": a.family,
@@ -297,8 +310,8 @@ def main(argv=None):
             "solves_per_s": b / wall,
             "converged_solves_per_s": st["converged"] / wall,
             **st,
-            "constraint_tol": options.constraint_tol,
-            "optimality_tol": options.optimality_tol,
+            "constraint_tol": ctol,
+            "optimality_tol": otol,
             "date": meta["date"],
             "load_average": C.load_average(),
             "host_cpu": meta["host_cpu"],

@@ -83,14 +83,19 @@ def block_ipopt(segments: int, method: str, repeats: int) -> dict:
     }
 
 
-def kdto_solve(jax, ocp, p, guess, segments, method, options, repeats) -> dict:
+def kdto_solve(jax, ocp, p, guess, segments, method, solver, repeats) -> dict:
+    """`kdto.solve`'s program (`kdto._solve._solve_impl`, jitted as `solve` jits it, without
+    `throw`) compiled ahead of time, then timed."""
+    import equinox as eqx
+
     from kdto import _solve as S
 
-    dtype = S._dtype(options)
+    dtype = S._dtype("float64")
     tr = S._transcription(segments, method, None, dtype)
-    args = (S._cast(ocp, dtype), S._cast(p, dtype), S._cast(guess, dtype), tr, options)
+    setup = S._Setup(solver)
+    args = (S._cast(ocp, dtype), S._cast(p, dtype), S._cast(guess, dtype), tr, setup)
     t0 = time.perf_counter()
-    compiled = S._solve_jit.lower(*args).compile()
+    compiled = eqx.filter_jit(S._solve_impl).lower(*args).compile()
     compile_s = time.perf_counter() - t0
     times, sol = [], None
     for _ in range(max(1, repeats)):
@@ -115,7 +120,13 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--segments", type=int, nargs="+", default=[25, 50, 100, 200])
     ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
-    ap.add_argument("--inner", default="ipm", choices=("ipm", "newton", "lbfgs"))
+    ap.add_argument(
+        "--inner",
+        default="ipm",
+        choices=C.INNER,
+        help="the solver: kdto.InteriorPoint (ipm), kdto.AugmentedLagrangian with "
+        "kdto.BarrierNewton (newton) or kdto.LBFGS (lbfgs)",
+    )
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--block", action="store_true", help="also the block move (J* = 12)")
     ap.add_argument("--no-paper", action="store_true", help="skip paper-4.1 (block move only)")
@@ -126,7 +137,7 @@ def main(argv=None):
     import kdto.detumble
 
     meta = C.machine(jax)
-    options = kdto.SolverOptions(inner=a.inner)
+    solver = C.make_solver(a.inner)
     print(f"bench_scaling on {meta['device']}; {meta['date']}; load {meta['load_average_1_5_15']}")
     problems = []
     if not a.no_paper:
@@ -138,12 +149,14 @@ def main(argv=None):
     if a.block:
         problems.append(("block-move", block_ocp(), {}, None))
     rows = []
-    common = dict(device=meta["device"], dtype="float64", inner=a.inner, date=meta["date"])
+    common = dict(device=meta["device"], dtype="float64", inner=C.inner_name(solver),
+                  date=meta["date"])  # fmt: skip
     for name, ocp, p, guess in problems:
         for method in a.methods:
             for n in a.segments:
-                k = kdto_solve(jax, ocp, p, guess, n, method, options, a.repeats)
+                k = kdto_solve(jax, ocp, p, guess, n, method, solver, a.repeats)
                 row = dict(problem=name, method=method, segments=n, solver="kdto", **common, **k)
+                row["solver_repr"] = C.solver_repr(solver)
                 row["load_average"] = C.load_average()
                 rows.append(row)
                 line = (
@@ -173,7 +186,7 @@ def main(argv=None):
                     else:
                         ip = block_ipopt(n, method, a.repeats)
                     row_i = dict(problem=name, method=method, segments=n, solver="ipopt", **common)
-                    row_i.update(ip, inner=a.inner, load_average=C.load_average())
+                    row_i.update(ip, load_average=C.load_average())
                     row["J_rel_diff_vs_ipopt"] = abs(k["J"] - ip["J"]) / abs(ip["J"])
                     row["speed_ratio_vs_ipopt"] = ip["solve_s"] / k["solve_s"]
                     rows.append(row_i)

@@ -26,8 +26,9 @@ import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
-from kdto import _io, scenarios  # noqa: E402
-from kdto import plan as P  # noqa: E402
+from kdto import _io  # noqa: E402
+from kdto.detumble import plan as P  # noqa: E402
+from kdto.detumble import scenarios  # noqa: E402
 
 OUT = Path(__file__).parent / "results" / "bench_scenarios.json"
 DEFAULT = [

@@ -58,7 +58,7 @@ def worker(a) -> dict:
         params = jax.tree_util.tree_map(lambda x: jax.numpy.concatenate([x] * n), sc.params)
     ocp = kdto.detumble.problem.detumble_ocp(sc.config)
     guess = jax.vmap(kdto.detumble.problem.default_guess)(params)
-    options = kdto.SolverOptions(inner=a.inner, dtype=a.dtype)
+    solver = C.make_solver(a.inner)
     # The program `solve_batch(devices=devs)` runs (kdto.batching.sharded), compiled ahead of time
     # once: `solve_sharded` wraps a fresh `filter_jit` on every call, so calling it twice would
     # compile twice (see RESULTS.md).  The batch is a multiple of n, so nothing is padded.
@@ -68,10 +68,11 @@ def worker(a) -> dict:
     from kdto import _solve as S
     from kdto.batching import sharded as D
 
-    dtype = S._dtype(options)
+    dtype = S._dtype(a.dtype)
     tr = S._transcription(a.segments, a.method, None, dtype)
+    setup = S._Setup(solver)
     dmesh = Mesh(np.asarray(devs), ("batch",))
-    fn, shard = D._sharded_fn(S._cast(ocp, dtype), tr, options, guess, True, dmesh)
+    fn, shard = D._sharded_fn(S._cast(ocp, dtype), tr, setup, guess, True, dmesh, "vmap")
     host = lambda t: jax.tree_util.tree_map(np.asarray, t)
     p_g = D._to_global(S._cast(host(params), dtype), shard)
     g_g = D._to_global(S._cast(host(guess), dtype), shard)
@@ -98,7 +99,8 @@ def worker(a) -> dict:
         "device": meta["device"],
         "device_kinds": sorted({str(getattr(d, "device_kind", d.platform)) for d in devs}),
         "dtype": a.dtype,
-        "inner": a.inner,
+        "inner": C.inner_name(solver),
+        "solver_repr": C.solver_repr(solver),
         "segments": a.segments,
         "method": a.method,
         "compile_s": compile_s,
@@ -124,7 +126,13 @@ def main(argv=None):
         "--method", default="hermite_simpson", choices=("hermite_simpson", "trapezoidal")
     )
     ap.add_argument("--dtype", default="float64", choices=("float64", "float32"))
-    ap.add_argument("--inner", default="ipm", choices=("ipm", "newton", "lbfgs"))
+    ap.add_argument(
+        "--inner",
+        default="ipm",
+        choices=C.INNER,
+        help="the solver: kdto.InteriorPoint (ipm), kdto.AugmentedLagrangian with "
+        "kdto.BarrierNewton (newton) or kdto.LBFGS (lbfgs)",
+    )
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument(
         "--distinct",

@@ -32,7 +32,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from kdto import _io  # noqa: E402
-from kdto import simulate as S  # noqa: E402
+from kdto.detumble import sim as S  # noqa: E402
 
 
 def hold_plan(sim: S.Simulator, T: float) -> dict:

@@ -49,8 +49,8 @@ PROBLEMS = {"block_move": (BLOCK, 12.0), "min_time": (MIN_TIME, 2.0)}
 
 def run_one(name, n, method, inner, repeats=3):
     ocp, truth = PROBLEMS[name]
-    opts = kdto.SolverOptions(inner=inner)
-    f = jax.jit(lambda: kdto.solve(ocp, {}, num_segments=n, method=method, options=opts))
+    solver = C.make_solver(inner)
+    f = jax.jit(lambda: kdto.solve(ocp, {}, num_segments=n, method=method, solver=solver))
     sol, first, times = C.timed(f, repeats)
     wall = statistics.median(times)
     value = float(sol.cost) if name == "block_move" else float(sol.T)
@@ -58,7 +58,8 @@ def run_one(name, n, method, inner, repeats=3):
         "problem": name,
         "segments": n,
         "method": method,
-        "inner": inner,
+        "inner": C.inner_name(solver),
+        "solver_repr": C.solver_repr(solver),
         "status": kdto.RESULTS(int(sol.status)).name,
         "outer_iterations": int(sol.iterations.outer),
         "inner_iterations": int(sol.iterations.inner),
@@ -73,7 +74,7 @@ def run_one(name, n, method, inner, repeats=3):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--segments", type=int, nargs="+", default=[25, 50, 100])
-    ap.add_argument("--inner", nargs="+", default=["ipm", "newton", "lbfgs"])
+    ap.add_argument("--inner", nargs="+", default=list(C.INNER), choices=C.INNER)
     ap.add_argument("--method", default="hermite_simpson")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "bench_solver.json"))
     a = ap.parse_args()

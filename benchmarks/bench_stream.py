@@ -28,8 +28,15 @@ def main(argv=None):
     ap.add_argument("--chunk", type=int, default=20)
     ap.add_argument("--segments", type=int, default=50)
     ap.add_argument("--dtype", default="float64", choices=("float64", "float32"))
-    ap.add_argument("--max-iterations", type=int, default=None)
-    ap.add_argument("--linear-solver", default="scan", choices=("scan", "cyclic"))
+    ap.add_argument(
+        "--max-iterations", type=int, default=None, help="InteriorPoint.max_steps (default 500)"
+    )
+    ap.add_argument(
+        "--linear-solver",
+        default="scan",
+        choices=C.LINEAR_SOLVERS,
+        help="the KKT factorization: kdto.BlockCholesky (scan) or kdto.CyclicReduction (cyclic)",
+    )
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--batch-baseline", action="store_true", help="also one solve_batch of all")
     ap.add_argument(
@@ -44,20 +51,25 @@ def main(argv=None):
     import kdto.detumble
 
     meta = C.machine(jax)
-    kw = dict(linear_solver=a.linear_solver, dtype=a.dtype)
+    kw = {}
+    if a.linear_solver == "cyclic":
+        kw["linear_solver"] = kdto.CyclicReduction()  # (the default: kdto.BlockCholesky())
     if a.max_iterations:
-        kw["max_iterations"] = a.max_iterations
-    options = dataclasses.replace(kdto.detumble.plan.DEFAULT_OPTIONS, **kw)
+        kw["max_steps"] = a.max_iterations
+    solver = dataclasses.replace(kdto.detumble.plan.DEFAULT_SOLVER, **kw)
     print(
         f"bench_stream on {meta['device']}; jax {meta['jax']}; {meta['date']}; "
         f"random-{a.problems}, {a.segments} segments, {a.dtype}, "
-        f"max_iterations={options.max_iterations}, linear_solver={options.linear_solver}",
+        f"max_iterations={C.max_iterations_of(solver)}, "
+        f"linear_solver={C.linear_solver_name(solver)}; {C.solver_repr(solver)}",
         flush=True,
     )
     sc = kdto.detumble.scenarios.get(f"random-{a.problems}")
     ocp = kdto.detumble.problem.detumble_ocp(sc.config)
     guess = jax.vmap(kdto.detumble.problem.default_guess)(sc.params)
-    common = dict(num_segments=a.segments, guess=guess, guess_batched=True, options=options)
+    common = dict(
+        num_segments=a.segments, guess=guess, guess_batched=True, solver=solver, dtype=a.dtype
+    )
     ipopt = None
     if a.ipopt_problems:
         from bench_batch import ipopt_throughput
@@ -89,8 +101,9 @@ def main(argv=None):
             "chunk": a.chunk if kind == "stream" else None,
             "device": meta["device"],
             "dtype": a.dtype,
-            "max_iterations": options.max_iterations,
-            "linear_solver": options.linear_solver,
+            "max_iterations": C.max_iterations_of(solver),
+            "linear_solver": C.linear_solver_name(solver),
+            "solver_repr": C.solver_repr(solver),
             "segments": a.segments,
             "wall_s": wall,
             "first_call_s": first,

@@ -3,7 +3,9 @@
     .venv/bin/python benchmarks/catalogue_iterations.py [--out PATH]
 
 For every problem of `problems.CATALOGUE` (its own small mesh, Hermite-Simpson, float64) and
-every inner solver ("ipm", the default; "newton"; "lbfgs"), with that solver's default options:
+every solver ("ipm": `kdto.InteriorPoint()`, the default; "newton":
+`kdto.AugmentedLagrangian(inner=kdto.BarrierNewton())`; "lbfgs":
+`kdto.AugmentedLagrangian(inner=kdto.LBFGS())`), with that solver's default options:
 status, outer and inner iteration counts, cost and its relative error against the closed-form
 optimum.  Writes benchmarks/results/catalogue_iterations.json and prints a Markdown table.
 """
@@ -17,7 +19,7 @@ import time
 
 import _common as C
 
-SOLVERS = ("ipm", "newton", "lbfgs")
+SOLVERS = C.INNER
 
 
 def main(argv=None):
@@ -34,13 +36,15 @@ def main(argv=None):
     for name, (ocp, p, segments, optimum) in CATALOGUE.items():
         for inner in SOLVERS:
             t0 = time.perf_counter()
-            sol = kdto.solve(ocp, p, num_segments=segments, options=kdto.SolverOptions(inner=inner))
+            solver = C.make_solver(inner)
+            sol = kdto.solve(ocp, p, num_segments=segments, solver=solver)
             cost = float(sol.cost)
             rows.append(
                 {
                     "problem": name,
                     "num_segments": segments,
-                    "inner": inner,
+                    "inner": C.inner_name(solver),
+                    "solver_repr": C.solver_repr(solver),
                     "status": kdto.RESULTS(int(sol.status)).name,
                     "outer": int(sol.iterations.outer),
                     "inner_iterations": int(sol.iterations.inner),

@@ -85,23 +85,27 @@ def nlp_sizes(ocp, tr) -> dict:
 
 
 def banded_estimate(K: int, b: int, word: int, rhs: int = 2) -> dict:
-    """Flops and bytes of `_banded.factor` + `_banded.solve` (rhs right-hand sides)."""
+    """Flops and bytes of `kdto.solvers.linear.factor` + `.solve` (rhs right-hand sides)."""
     flops = K * (b**3 / 3 + b**3 + 2 * b**3) + 2 * K * rhs * (2 * b * b)
     bytes_ = K * 8 * b * b * word + 4 * K * b * rhs * word
     return {"flops": float(flops), "bytes": float(bytes_)}
 
 
-def _components(ocp, params, guess, segments, method, options):
-    """The batched NLP at the default guess and jitted component functions."""
+def _components(ocp, params, guess, segments, method, dtype, solver):
+    """The batched NLP at the default guess and jitted component functions (`solver`: the
+    augmented Lagrangian with barrier Newton whose first iteration is measured)."""
     import equinox as eqx
     import jax
     import jax.numpy as jnp
 
     from kdto import _solve as S
     from kdto.solvers import auglag as _auglag
+    from kdto.solvers import barrier as _barrier
     from kdto.solvers import newton as _newton
+    from kdto.solvers.base import KKTMultipliers
 
-    dtype = S._dtype(options)
+    dtype = S._dtype(dtype)
+    setup = S._Setup(solver)
     tr = S._transcription(segments, method, None, dtype)
     ocp = S._cast(ocp, dtype)
     params, guess = S._cast(params, dtype), S._cast(guess, dtype)
@@ -110,21 +114,19 @@ def _components(ocp, params, guess, segments, method, options):
         r0 = ocp.resolve(p, dtype)
         X0, U0, T0 = S._initial_guess(ocp, r0, tr, g)
         T0 = jnp.clip(T0, r0.T_min, r0.T_max)
-        scaling = S._scaling(ocp, r0, tr, X0, U0, T0, p, options)
-        nlp = S._build_nlp(ocp, tr, p, scaling)
-        z0 = _newton.interior_point(nlp.pack(X0, U0, T0), nlp.lower, nlp.upper)
+        scaling = S._scaling(ocp, r0, tr, X0, U0, T0, p, setup)
+        nlp = S._build_nlp(ocp, tr, p, scaling, solver.linear_solver)
+        z0 = _barrier.interior_point(nlp.pack(X0, U0, T0), nlp.lower, nlp.upper)
         return nlp, z0
 
     nlp_b, z_b = eqx.filter_jit(eqx.filter_vmap(build))(params, guess)
-    mu = jnp.asarray(options.initial_penalty, dtype)
-    beta = jnp.asarray(options.barrier_init, dtype)
+    mu = jnp.asarray(solver.initial_penalty, dtype)
+    beta = jnp.asarray(solver.inner.barrier_init, dtype)
 
     def mult_of(nlp, z):
         _, c, g = nlp.evaluate(z)
         zero = jnp.zeros_like(z)
-        return _auglag.Multipliers(
-            lam=jnp.zeros_like(c), nu=jnp.zeros_like(g), nu_lo=zero, nu_hi=zero
-        )
+        return KKTMultipliers(lam=jnp.zeros_like(c), nu=jnp.zeros_like(g), nu_lo=zero, nu_hi=zero)
 
     def fun_of(nlp, z):
         mult = mult_of(nlp, z)
@@ -170,13 +172,13 @@ def _time(jax, compiled, args, repeats: int) -> float:
     return best
 
 
-def analyze(jax, batch: int, segments: int, method: str, dtype: str, options, repeats=5) -> dict:
+def analyze(jax, batch: int, segments: int, method: str, dtype: str, solver, repeats=5) -> dict:
     import kdto.detumble
 
     sc = kdto.detumble.scenarios.get(f"random-{batch}")
     ocp = kdto.detumble.problem.detumble_ocp(sc.config)
     guess = jax.vmap(kdto.detumble.problem.default_guess)(sc.params)
-    fns, ocp_c, tr = _components(ocp, sc.params, guess, segments, method, options)
+    fns, ocp_c, tr = _components(ocp, sc.params, guess, segments, method, dtype, solver)
     word = 8 if dtype == "float64" else 4
     sizes = nlp_sizes(ocp_c, tr)
     out = {"batch": batch, "segments": segments, "method": method, "dtype": dtype, **sizes}
@@ -265,14 +267,14 @@ def main(argv=None):
     jax = C.setup_jax(a.dtype)
     import kdto.detumble
 
-    options = kdto.SolverOptions(inner="newton", dtype=a.dtype)
+    solver = kdto.AugmentedLagrangian(inner=kdto.BarrierNewton())
     meta = C.machine(jax)
     print(
         f"roofline of one Newton inner iteration on {meta['device']}; load {meta['load_average_1_5_15']}"
     )
     rows = []
     for b in a.batches:
-        r = analyze(jax, b, a.segments, a.method, a.dtype, options, a.repeats)
+        r = analyze(jax, b, a.segments, a.method, a.dtype, solver, a.repeats)
         r.update(device=meta["device"], date=meta["date"], load_average=meta["load_average_1_5_15"])
         rows.append(r)
         print_rows([r])

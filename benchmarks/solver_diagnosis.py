@@ -38,7 +38,7 @@ def main(argv=None):
 
     model = kdto.detumble.models.load()
     ocp = dt.detumble_ocp(dt.DetumbleConfig())
-    opts = kdto.detumble.plan.DEFAULT_OPTIONS
+    solver = kdto.detumble.plan.DEFAULT_SOLVER
     print(f"solver diagnosis, {a.segments} segments; {C.machine(jax)['date']}")
     for name, (idx, val) in CASES.items():
         s = np.array(S.S_INI_41)
@@ -49,10 +49,10 @@ def main(argv=None):
         # With the detumbling client's guess (final time from the momentum bound), as
         # `kdto.detumble.plan` solves it; `--no-time-guess` leaves the generic default (mid-range T).
         g = None if a.no_time_guess else dt.default_guess(p)
-        free = kdto.solve(ocp, p, num_segments=a.segments, options=opts, guess=g)
+        free = kdto.solve(ocp, p, num_segments=a.segments, solver=solver, guess=g)
         t_free = time.perf_counter() - t0
         pf = dt.make_params(model, s, S.S_FIN, T_min=tg, T_max=tg)
-        fixed = kdto.solve(ocp, pf, num_segments=a.segments, options=opts, guess=g)
+        fixed = kdto.solve(ocp, pf, num_segments=a.segments, solver=solver, guess=g)
         st = lambda sol: kdto.RESULTS(int(sol.status)).name
         print(
             f"{name:32s} free: {st(free):14s} {int(free.iterations.outer):3d}/"

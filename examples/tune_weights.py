@@ -63,7 +63,7 @@ def build(num_segments: int):
             ocp,
             p,
             num_segments=num_segments,
-            options=kdto.detumble.plan.DEFAULT_OPTIONS,
+            solver=kdto.detumble.plan.DEFAULT_SOLVER,
             guess=guess,
         )
         tau = jax.vmap(lambda x, u: disturbance_torque(p, x, u))(sol.x, sol.u)

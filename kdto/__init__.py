@@ -10,7 +10,8 @@
   inner solver; linear solvers `BlockCholesky`, `CyclicReduction`.
 - Gradients through the optimum (`jax.grad` of anything computed from a `Solution`), by the
   implicit function theorem; `evaluate_continuous` re-checks a solution between the nodes.
-- `setup()`, `watchdog()`: float64, the compilation cache, a stalled process exits loudly.
+- `setup()`, `watchdog()` / `beat()`: float64, the compilation cache, a stalled process exits
+  loudly; `io`: atomic files; `provenance()`: what wrote a result.
 
 The detumbling client (the space robot, the paper's problem, the planner, the CLI and the MJX
 cross-check) is `kdto.detumble`; `import kdto` loads none of it, and no MuJoCo.
@@ -21,14 +22,24 @@ from kdto.config import avoid_cpu_pool_deadlock as _avoid_cpu_pool_deadlock
 # Before anything can start JAX's CPU backend: its thread pools are sized once (kdto/config.py).
 _avoid_cpu_pool_deadlock()
 
-from kdto import config
+from kdto import config, io
 from kdto._continuous import ContinuousEvaluation, evaluate_continuous
-from kdto._serialize import load_solution as load
-from kdto._solution import RESULTS, Solution, SolverOptions
-from kdto._solve import Guess, solve, solve_batch, solve_refined
-from kdto._watchdog import watchdog
+from kdto._serialize import provenance
+from kdto._solution import RESULTS, Multipliers, Solution
+from kdto._solution import load_solution as load
+from kdto._solve import Guess, solve, solve_refined
+from kdto._version import __version__
+from kdto._watchdog import Watchdog, beat, watchdog
+from kdto.batching.batch import solve_batch
 from kdto.batching.stream import solve_stream
 from kdto.config import setup
 from kdto.ocp import OCP
-
-__version__ = "0.1.0"
+from kdto.solvers import (
+    LBFGS,
+    AbstractSolver,
+    AugmentedLagrangian,
+    BarrierNewton,
+    BlockCholesky,
+    CyclicReduction,
+    InteriorPoint,
+)

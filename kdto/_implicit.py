@@ -28,7 +28,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from kdto.solvers.auglag import Multipliers, _clip
+from kdto.solvers.base import KKTMultipliers as Multipliers
+from kdto.solvers.base import clip as _clip
 
 
 def _stage_permutation(nlp) -> np.ndarray:

@@ -28,8 +28,11 @@ import numpy as np
 
 from kdto._transcription import Transcription
 from kdto.ocp import OCP, ResolvedOCP
-from kdto.solvers import linear as _banded
-from kdto.solvers.auglag import Multipliers, _bound_gaps, _clip, _phr_inequality
+from kdto.solvers.base import AbstractNLP, KKTMultipliers
+from kdto.solvers.base import bound_gaps as _bound_gaps
+from kdto.solvers.base import clip as _clip
+from kdto.solvers.base import phr_inequality as _phr_inequality
+from kdto.solvers.linear import AbstractLinearSolver, BlockCholesky
 
 
 class Scaling(eqx.Module):
@@ -41,7 +44,7 @@ class Scaling(eqx.Module):
     f_scale: jax.Array
 
 
-class CollocationNLP(eqx.Module):
+class CollocationNLP(AbstractNLP):
     ocp: OCP
     tr: Transcription
     r: ResolvedOCP
@@ -49,7 +52,7 @@ class CollocationNLP(eqx.Module):
     p: object
     lower: jax.Array
     upper: jax.Array
-    linear_solver: str = eqx.field(static=True, default="scan")
+    linear_solver: AbstractLinearSolver = eqx.field(static=True, default=BlockCholesky())
 
     # -- sizes and layout --------------------------------------------------------------------
     @property
@@ -202,7 +205,7 @@ class CollocationNLP(eqx.Module):
     def newton_system(
         self,
         z,
-        mult: Multipliers,
+        mult: KKTMultipliers,
         mu,
         bound_terms: bool = True,
         path_linear: bool = False,
@@ -352,7 +355,7 @@ class NewtonSystem(eqx.Module):
     D: jax.Array
     hermite: bool = eqx.field(static=True)
     free_time: bool = eqx.field(static=True)
-    linear_solver: str = eqx.field(static=True, default="scan")
+    linear_solver: AbstractLinearSolver = eqx.field(static=True, default=BlockCholesky())
 
     def restricted(self, active_Z, active_T, diag_Z, diag_T):
         """The system with the `active` variables removed: their rows and columns zeroed and
@@ -396,15 +399,14 @@ class NewtonSystem(eqx.Module):
         """Factor H + delta I (block-banded Cholesky, then the Schur complement of the final
         time); NaN in the factor means the matrix is not positive definite."""
         Dblk, Eblk, Cblk = self.superblocks(delta)
-        cyclic = self.linear_solver == "cyclic"
-        L, F = (_banded.cyclic_factor if cyclic else _banded.factor)(Dblk, Eblk)
+        blocks = self.linear_solver.init(Dblk, Eblk)
         if self.free_time:
-            Y = _banded_solve(self.linear_solver, L, F, Cblk)
+            Y = self.linear_solver.compute(blocks, Cblk)
             schur = self.D + delta - jnp.sum(Cblk * Y)
         else:
             Y, schur = jnp.zeros_like(Cblk), jnp.ones((), Cblk.dtype)
         return Factor(
-            L=L, F=F, C=Cblk, Y=Y, schur=schur, free_time=self.free_time,
+            blocks=blocks, C=Cblk, Y=Y, schur=schur, free_time=self.free_time,
             linear_solver=self.linear_solver,
         )  # fmt: skip
 
@@ -429,28 +431,22 @@ class NewtonSystem(eqx.Module):
         return H.at[M * s, M * s].set(self.D)
 
 
-def _banded_solve(linear_solver, L, F, r):
-    """H_ZZ^{-1} r, r (K, b) in superblock layout, with the factor of either method."""
-    return (_banded.cyclic_solve if linear_solver == "cyclic" else _banded.solve)(L, F, r)
-
-
 class Factor(eqx.Module):
     """A factored `NewtonSystem` (see `NewtonSystem.factor`), reusable for several right-hand
     sides."""
 
-    L: jax.Array
-    F: jax.Array
+    blocks: object  # the linear solver's factor of the banded part
     C: jax.Array
     Y: jax.Array
     schur: jax.Array
     free_time: bool = eqx.field(static=True)
-    linear_solver: str = eqx.field(static=True, default="scan")
+    linear_solver: AbstractLinearSolver = eqx.field(static=True, default=BlockCholesky())
 
     def solve(self, rZ, rT, frozen=False):
         M, s = rZ.shape
         K, b = self.C.shape
         rpad = jnp.concatenate([rZ, jnp.zeros((K * b // s - M, s), rZ.dtype)], 0).reshape(K, b)
-        y = _banded_solve(self.linear_solver, self.L, self.F, rpad)
+        y = self.linear_solver.compute(self.blocks, rpad)
         if self.free_time:
             xT = jnp.where(frozen, 0.0, (rT - jnp.sum(self.C * y)) / self.schur)
             x = y - self.Y * xT

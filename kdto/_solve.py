@@ -1,4 +1,4 @@
-"""`solve` / `solve_batch`: transcribe an `OCP`, scale it, run the solver (`SolverOptions.inner`).
+"""`solve`: transcribe an `OCP`, scale it, run a solver (`kdto.solvers`).
 
 Scaling (automatic, from the bounds): each state or control component with two finite bounds
 is mapped affinely onto [-1, 1]; one with an infinite bound is divided by its typical size (the
@@ -23,12 +23,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from kdto._nlp import CollocationNLP, Scaling
-from kdto._solution import RESULTS, Iterations, Multipliers, Solution, SolverOptions, status_code
+from kdto._solution import FLOAT32_REACH, RESULTS, Iterations, Multipliers, Solution, status_code
 from kdto._transcription import Transcription, refine_mesh, uniform_mesh
 from kdto.ocp import OCP, ResolvedOCP, validate_parameters
-from kdto.solvers import auglag as _auglag
+from kdto.solvers import driver
+from kdto.solvers.base import AbstractSolver, SolverResult, logger
+from kdto.solvers.base import clip as _clip
+from kdto.solvers.interior_point import InteriorPoint
+from kdto.solvers.linear import AbstractLinearSolver, BlockCholesky
 
-__all__ = ["solve", "solve_batch", "solve_refined", "Guess"]
+__all__ = ["solve", "solve_refined", "Guess"]
 
 
 class Guess(eqx.Module):
@@ -43,12 +47,26 @@ class Guess(eqx.Module):
     u: object = None
 
 
-def _dtype(options: SolverOptions):
-    if options.dtype == "float64":
+_DEFAULT_LINEAR = BlockCholesky()
+
+
+class _Setup(eqx.Module):
+    """What a compiled solve is specialized on besides shapes (all static): the solver object
+    and the scale overrides."""
+
+    solver: AbstractSolver = eqx.field(static=True)
+    state_scale: tuple | None = eqx.field(static=True, default=None)
+    control_scale: tuple | None = eqx.field(static=True, default=None)
+
+
+def _dtype(dtype: str):
+    if dtype not in ("float64", "float32"):
+        raise ValueError(f"dtype must be 'float64' or 'float32'; got {dtype!r}")
+    if dtype == "float64":
         if not jax.config.jax_enable_x64:
             raise ValueError(
                 "kdto's reference path is float64: call jax.config.update('jax_enable_x64', True) "
-                "before creating arrays (or pass options=SolverOptions(dtype='float32'))"
+                "before creating arrays (or pass dtype='float32')"
             )
         return jnp.float64
     return jnp.float32
@@ -155,16 +173,16 @@ def _evaluate_points(ocp: OCP, tr: Transcription, X, U, T, p):
     return t, F, terminal + running, g, h
 
 
-def _scaling(ocp: OCP, r, tr: Transcription, X0, U0, T0, p, options: SolverOptions) -> Scaling:
+def _scaling(ocp: OCP, r, tr: Transcription, X0, U0, T0, p, setup: _Setup) -> Scaling:
     typical_x = jnp.maximum(
         jnp.maximum(_finite_abs(r.x0), _finite_abs(r.xT)), jnp.max(jnp.abs(X0), axis=0)
     )
     typical_x = jnp.maximum(
         typical_x, jnp.maximum(_finite_abs(r.state_lo), _finite_abs(r.state_hi))
     )
-    xc, xs = _component_scales(r.state_lo, r.state_hi, typical_x, options.state_scale)
+    xc, xs = _component_scales(r.state_lo, r.state_hi, typical_x, setup.state_scale)
     uc, us = _component_scales(
-        r.control_lo, r.control_hi, jnp.max(jnp.abs(U0), axis=0), options.control_scale
+        r.control_lo, r.control_hi, jnp.max(jnp.abs(U0), axis=0), setup.control_scale
     )
     Ts = jnp.where(T0 > 0, T0, 1.0)
     _, _, f0, _, _ = _evaluate_points(ocp, tr, X0, U0, T0, p)
@@ -174,7 +192,11 @@ def _scaling(ocp: OCP, r, tr: Transcription, X0, U0, T0, p, options: SolverOptio
 
 
 def _build_nlp(
-    ocp: OCP, tr: Transcription, p, scaling: Scaling, linear_solver: str = "scan"
+    ocp: OCP,
+    tr: Transcription,
+    p,
+    scaling: Scaling,
+    linear_solver: AbstractLinearSolver = _DEFAULT_LINEAR,
 ) -> CollocationNLP:
     dtype = tr.mesh.dtype
     r = ocp.resolve(p, dtype)
@@ -185,29 +207,29 @@ def _build_nlp(
 
 
 @eqx.filter_custom_vjp
-def _optimize(p, ocp, tr, options, scaling, z0):
+def _optimize(p, ocp, tr, setup: _Setup, scaling, z0) -> SolverResult:
     """Run the solver; differentiable in `p` by the implicit function theorem."""
-    nlp = _build_nlp(ocp, tr, p, scaling, options.linear_solver)
-    return _solver(options).run(nlp, z0)
+    nlp = _build_nlp(ocp, tr, p, scaling, setup.solver.linear_solver)
+    return driver.run(setup.solver, nlp, z0)
 
 
 @_optimize.def_fwd
-def _optimize_fwd(perturbed, p, ocp, tr, options, scaling, z0):
-    st = _optimize.fn(p, ocp, tr, options, scaling, z0)
+def _optimize_fwd(perturbed, p, ocp, tr, setup, scaling, z0):
+    st = _optimize.fn(p, ocp, tr, setup, scaling, z0)
     return st, st
 
 
 @_optimize.def_bwd
-def _optimize_bwd(st, grad_obj, perturbed, p, ocp, tr, options, scaling, z0):
+def _optimize_bwd(st: SolverResult, grad_obj, perturbed, p, ocp, tr, setup, scaling, z0):
     from kdto._implicit import kkt_vjp
 
     zbar = grad_obj.z if grad_obj.z is not None else jnp.zeros_like(st.z)
     tol = jnp.maximum(1e-7, 1e3 * st.barrier)
     pbar = kkt_vjp(
-        lambda pp: _build_nlp(ocp, tr, pp, scaling, options.linear_solver),
+        lambda pp: _build_nlp(ocp, tr, pp, scaling, setup.solver.linear_solver),
         p,
         st.z,
-        st.mult,
+        st.multipliers,
         zbar,
         tol,
     )
@@ -252,35 +274,27 @@ def _gate_parameters(ok, p):
     return jax.tree_util.tree_map(one, p)
 
 
-def _prepare(ocp: OCP, p, guess, tr: Transcription, options: SolverOptions):
+def _prepare(ocp: OCP, p, guess, tr: Transcription, setup: _Setup):
     """The NLP's scaling and starting point for parameters `p` (held fixed under
     differentiation)."""
     dtype = tr.mesh.dtype
     r0 = ocp.resolve(jax.lax.stop_gradient(p), dtype)
     X0, U0, T0 = jax.lax.stop_gradient(_initial_guess(ocp, r0, tr, guess))
     T0 = jnp.clip(T0, r0.T_min, r0.T_max)
-    scaling = _scaling(ocp, r0, tr, X0, U0, T0, jax.lax.stop_gradient(p), options)
+    scaling = _scaling(ocp, r0, tr, X0, U0, T0, jax.lax.stop_gradient(p), setup)
     nlp0 = _build_nlp(ocp, tr, jax.lax.stop_gradient(p), scaling)
     z0 = jax.lax.stop_gradient(nlp0.pack(X0, U0, T0))
     return scaling, z0
 
 
-def _solver(options: SolverOptions):
-    if options.inner == "ipm":
-        from kdto.solvers.interior_point import InteriorPoint
-
-        return InteriorPoint(options)
-    return _auglag.AugmentedLagrangian(options)
-
-
-def _solve_impl(ocp: OCP, p, guess, tr: Transcription, options: SolverOptions) -> Solution:
-    scaling, z0 = _prepare(ocp, p, guess, tr, options)
-    st = _optimize(p, ocp, tr, options, scaling, z0)
+def _solve_impl(ocp: OCP, p, guess, tr: Transcription, setup: _Setup) -> Solution:
+    scaling, z0 = _prepare(ocp, p, guess, tr, setup)
+    st = _optimize(p, ocp, tr, setup, scaling, z0)
     return _finish(ocp, p, tr, scaling, st)
 
 
-def _finish(ocp: OCP, p, tr: Transcription, scaling: Scaling, st) -> Solution:
-    """The `Solution` of a final solver state `st` (unscaled trajectory, multipliers, checks).
+def _finish(ocp: OCP, p, tr: Transcription, scaling: Scaling, st: SolverResult) -> Solution:
+    """The `Solution` of a solver's result `st` (unscaled trajectory, multipliers, checks).
 
     Two policies are applied here for every solver: `infeasible` needs a stalled violation
     above the dtype's rounding level (`_rounding_violation`; below it the status is
@@ -288,7 +302,7 @@ def _finish(ocp: OCP, p, tr: Transcription, scaling: Scaling, st) -> Solution:
     the status is `converged`."""
     dtype = tr.mesh.dtype
     status = jnp.where(
-        (st.status == RESULTS.infeasible) & (st.viol.total <= _rounding_violation(dtype)),
+        (st.status == RESULTS.infeasible) & (st.violation.total <= _rounding_violation(dtype)),
         RESULTS.max_iterations,
         st.status,
     )
@@ -296,18 +310,18 @@ def _finish(ocp: OCP, p, tr: Transcription, scaling: Scaling, st) -> Solution:
     nlp = _build_nlp(ocp, tr, p, scaling)
     lo, hi = nlp.lower, nlp.upper
     xs, f_scale = scaling.x_scale, scaling.f_scale
-    zc = _auglag._clip(st.z, lo, hi)
+    zc = _clip(st.z, lo, hi)
     X, U, T = nlp.unpack(zc)
     t, F, cost, g, h = _evaluate_points(ocp, tr, X, U, T, p)
     d = tr.defects(X, F, T) / xs
     nd = d.size
-    lam = st.mult.lam
+    lam = st.multipliers.lam
     mult = Multipliers(
         defects=lam[:nd].reshape(d.shape) * f_scale,
         boundary=lam[nd:] * f_scale,
-        path=st.mult.nu.reshape(g.shape) * f_scale,
-        lower=st.mult.nu_lo * f_scale,
-        upper=st.mult.nu_hi * f_scale,
+        path=st.multipliers.nu.reshape(g.shape) * f_scale,
+        lower=st.multipliers.nu_lo * f_scale,
+        upper=st.multipliers.nu_hi * f_scale,
     )
     seg_err = tr.segment_errors(ocp.dynamics, X, U, F, T, p)
     zero = jnp.zeros((), dtype)
@@ -321,13 +335,13 @@ def _finish(ocp: OCP, p, tr: Transcription, scaling: Scaling, st) -> Solution:
         status=status_code(status),
         converged=status == RESULTS.converged,
         max_defect=jnp.max(jnp.abs(d), initial=zero),
-        max_bound_violation=st.viol.bounds,
+        max_bound_violation=st.violation.bounds,
         max_path_violation=jnp.max(jnp.maximum(g, 0.0), initial=zero),
         max_boundary_violation=jnp.max(jnp.abs(h), initial=zero),
-        iterations=Iterations(outer=st.outer, inner=st.inner),
+        iterations=Iterations(outer=st.steps, inner=st.inner_steps),
         kkt_residual=st.kkt,
         multipliers=jax.lax.stop_gradient(mult),
-        penalty=st.mu,
+        penalty=st.penalty,
         z=st.z,
         segment_error=jax.lax.stop_gradient(seg_err / xs),
         transcription=tr,
@@ -356,8 +370,8 @@ def _bounds(nlp: CollocationNLP):
     return jnp.concatenate(lo), jnp.concatenate(hi)
 
 
-def _solve_one(ocp: OCP, p, guess, tr: Transcription, options: SolverOptions, throw: bool):
-    sol = _solve_impl(ocp, p, guess, tr, options)
+def _solve_one(ocp: OCP, p, guess, tr: Transcription, setup: _Setup, throw: bool):
+    sol = _solve_impl(ocp, p, guess, tr, setup)
     if throw:
         # The optimistix way: a runtime error from inside the compiled solve (EQX_ON_ERROR).
         messages = [
@@ -504,11 +518,14 @@ def solve(
     method: str = "hermite_simpson",
     guess=None,
     mesh=None,
-    options: SolverOptions | None = None,
+    solver: AbstractSolver | None = None,
+    dtype: str = "float64",
+    state_scale=None,
+    control_scale=None,
     throw: bool = False,
 ) -> Solution:
     """Solve an `OCP` by direct collocation (by default with the primal-dual interior point,
-    `SolverOptions(inner="ipm")`; see `SolverOptions` for the others).
+    `kdto.InteriorPoint()`).
 
     **Arguments:**
 
@@ -518,7 +535,11 @@ def solve(
     - `guess`: `None` (boundary states interpolated linearly, zero controls), a `Solution` (a
       warm start, interpolated onto this mesh by its own method), or a `Guess`.
     - `mesh`: optional breakpoints in [0, 1] (overrides `num_segments`).
-    - `options`: `SolverOptions`.
+    - `solver`: a `kdto.solvers` solver with its options, e.g. `kdto.InteriorPoint(max_steps=
+      200)` (the default, `InteriorPoint()`), `kdto.AugmentedLagrangian(inner=kdto.LBFGS())`.
+    - `dtype`: `"float64"` (the reference path; needs `jax_enable_x64`) or `"float32"`.
+    - `state_scale`, `control_scale`: one positive number per state / control to override the
+      automatic scaling (module docstring).
     - `throw`: `False` (default): a `Solution` whatever the outcome, with its `status`.  `True`:
       a solve that does not converge raises (`equinox.EquinoxRuntimeError`, from inside the
       compiled solve via `eqx.branched_error_if`, so also under an outer `jit`; under `vmap`
@@ -541,15 +562,15 @@ def solve(
     values reuses the compiled code.
     """
     _check_ocp(ocp)
-    options = options or SolverOptions()
-    dtype = _dtype(options)
-    _check_reach(options)
+    setup = _make_setup(ocp, solver, state_scale, control_scale)
+    dtype = _dtype(dtype)
+    _check_reach(setup.solver, dtype)
     p = {} if p is None else p
     validate_parameters(ocp, p, dtype=dtype)
     guess = _check_guess(ocp, guess)
     tr = _transcription(num_segments, method, mesh, dtype, ocp)
-    args = (_cast(ocp, dtype), _cast(p, dtype), _cast(guess, dtype), tr, options, bool(throw))
-    with _closure_hint(ocp), _compile_log(f"kdto.solve, {tr.num_segments} segments", options):
+    args = (_cast(ocp, dtype), _cast(p, dtype), _cast(guess, dtype), tr, setup, bool(throw))
+    with _closure_hint(ocp), _compile_log(f"kdto.solve, {tr.num_segments} segments", setup):
         return _solve_jit(*args)
 
 
@@ -574,13 +595,12 @@ class _compile_log:
     inside the block compiles (JAX's compile events of this thread: tracing, lowering and the
     XLA compile or its persistent-cache read).  Nothing is watched while INFO is off."""
 
-    def __init__(self, what: str, options: SolverOptions):
+    def __init__(self, what: str, setup: _Setup):
         self.what = what
-        if options.verbose:
+        if setup.solver.verbose:
             _ensure_handler()
 
     def __enter__(self):
-        logger = _auglag.logger
         self.on = logger.isEnabledFor(logging.INFO) and getattr(_watch, "acc", None) is None
         if self.on:
             if not _listening:
@@ -596,7 +616,7 @@ class _compile_log:
         acc, _watch.acc = _watch.acc, None
         if acc["count"]:
             total = acc["trace"] + acc["lower"] + acc["xla"]
-            _auglag.logger.info(
+            logger.info(
                 "compiling the solver (first call for this shape; %s) took %.2f s (trace %.2f s, "
                 "lower %.2f s, XLA %.2f s)", self.what, total, acc["trace"], acc["lower"],
                 acc["xla"],
@@ -610,7 +630,6 @@ _handler = []
 def _ensure_handler():
     """`verbose=True` prints even where logging is not configured: a stderr handler on the
     "kdto" logger (once), and INFO on it unless its level was set."""
-    logger = _auglag.logger
     if not logger.hasHandlers() and not _handler:
         h = logging.StreamHandler()
         h.setFormatter(logging.Formatter("%(message)s"))
@@ -620,16 +639,41 @@ def _ensure_handler():
         logger.setLevel(logging.INFO)
 
 
-def _check_reach(options: SolverOptions) -> None:
-    if options.dtype != "float32":
-        return
-    from kdto._solution import FLOAT32_REACH
+def _make_setup(ocp: OCP, solver, state_scale, control_scale) -> _Setup:
+    """The checked solver (the default when `None`) and scale overrides."""
+    if solver is None:
+        solver = InteriorPoint()
+    if not isinstance(solver, AbstractSolver):
+        raise ValueError(
+            "solver must be a kdto solver (kdto.InteriorPoint(), kdto.AugmentedLagrangian(...)); "
+            f"got {type(solver).__name__}"
+        )
+    scales = []
+    for name, value, size in (
+        ("state_scale", state_scale, ocp.num_states),
+        ("control_scale", control_scale, ocp.num_controls),
+    ):
+        if value is not None:
+            a = np.asarray(value, dtype=np.float64)
+            if a.shape != (size,) or not np.all(np.isfinite(a) & (a > 0)):
+                raise ValueError(
+                    f"{name} must hold {size} positive finite numbers (one per "
+                    f"{name.split('_')[0]}); got {value!r}"
+                )
+            value = tuple(float(v) for v in a)
+        scales.append(value)
+    return _Setup(solver, *scales)
 
+
+def _check_reach(solver: AbstractSolver, dtype) -> None:
+    if jnp.dtype(dtype) != jnp.float32:
+        return
     for name, reach in zip(("constraint_tol", "optimality_tol"), FLOAT32_REACH, strict=True):
-        value = getattr(options, name)
-        if value < reach:
+        value = getattr(solver, name)
+        if value is not None and value < reach:
             warnings.warn(
-                f"options.{name} = {value:g} is below what float32 reaches (~{reach:g}): the "
+                f"{type(solver).__name__}.{name} = {value:g} is below what float32 reaches "
+                f"(~{reach:g}): the "
                 "solve will end at max_iterations, not converged (leave it unset for the float32 "
                 "default)",
                 stacklevel=3,
@@ -697,76 +741,36 @@ class _closure_hint:
         ) from err
 
 
-def _batched_solve(ocp, p_batch, guess, tr, options, guess_batched):
-    if options.batch == "map":
+def _batched_solve(ocp, p_batch, guess, tr, setup: _Setup, guess_batched, batch: str = "vmap"):
+    if batch == "map":
         # The Solution's static fields ride outside lax.map's carry (only arrays are scanned).
         static = {}
 
         def one(args):
             p, g = args if guess_batched else (args, guess)
-            sol = _solve_impl(ocp, p, g, tr, options)
+            sol = _solve_impl(ocp, p, g, tr, setup)
             dyn, static["tree"] = eqx.partition(sol, eqx.is_array)
             return dyn
 
         dyn = jax.lax.map(one, (p_batch, guess) if guess_batched else p_batch)
         return eqx.combine(dyn, static["tree"])
     fn = eqx.filter_vmap(
-        lambda p, g: _solve_impl(ocp, p, g, tr, options), in_axes=(0, 0 if guess_batched else None)
+        lambda p, g: _solve_impl(ocp, p, g, tr, setup), in_axes=(0, 0 if guess_batched else None)
     )
     return fn(p_batch, guess)
 
 
-_solve_batch_jit = eqx.filter_jit(_batched_solve)
-
-
-def solve_batch(
-    ocp: OCP,
-    p_batch,
-    *,
-    num_segments: int = 50,
-    method: str = "hermite_simpson",
-    guess=None,
-    guess_batched: bool = False,
-    mesh=None,
-    options: SolverOptions | None = None,
-    devices=None,
-    chunk_size: int | None = None,
-    workdir=None,
-    progress=None,
-) -> Solution:
-    """`vmap` of `solve` over the leading axis of every leaf of `p_batch`.
-
-    Each element carries its own `status`; an infeasible or diverging element does not change the
-    others' answers.  `guess` is shared unless `guess_batched=True` (then it has a batch axis).
-
-    `devices` ("all" or a list) shards the batch over several devices, `chunk_size` bounds the
-    members per call, `workdir` makes the chunks resumable and `progress(k, n)` is called after
-    each chunk (see `kdto.batching.sharded`).
-    """
-    if devices is not None or chunk_size is not None or workdir is not None or progress is not None:
-        from kdto.batching.sharded import solve_sharded
-
-        return solve_sharded(
-            ocp, p_batch, devices=devices, chunk_size=chunk_size, workdir=workdir, progress=progress,
-            num_segments=num_segments, method=method, guess=guess, guess_batched=guess_batched,
-            mesh=mesh, options=options,
-        )  # fmt: skip
-    ocp, p_batch, guess, tr, options = _batch_inputs(
-        ocp, p_batch, guess, guess_batched, num_segments, method, mesh, options
-    )
-    what = f"kdto.solve_batch, {tr.num_segments} segments"
-    with _closure_hint(ocp), _compile_log(what, options):
-        return _solve_batch_jit(ocp, p_batch, guess, tr, options, guess_batched)
-
-
-def _batch_inputs(ocp, p_batch, guess, guess_batched, num_segments, method, mesh, options):
-    """Checked and cast (ocp, p_batch, guess, transcription, options) of a batched solve."""
+def _batch_inputs(
+    ocp, p_batch, guess, guess_batched, num_segments, method, mesh, solver, dtype, state_scale,
+    control_scale, batch="vmap",
+):  # fmt: skip
+    """Checked and cast (ocp, p_batch, guess, transcription, setup) of a batched solve."""
     _check_ocp(ocp)
-    options = options or SolverOptions()
-    if options.batch not in ("vmap", "map"):
-        raise ValueError(f"SolverOptions.batch must be 'vmap' or 'map'; got {options.batch!r}")
-    dtype = _dtype(options)
-    _check_reach(options)
+    setup = _make_setup(ocp, solver, state_scale, control_scale)
+    if batch not in ("vmap", "map"):
+        raise ValueError(f"batch must be 'vmap' or 'map'; got {batch!r}")
+    dtype = _dtype(dtype)
+    _check_reach(setup.solver, dtype)
     validate_parameters(ocp, p_batch, batched=True, dtype=dtype)
     if not jax.tree_util.tree_leaves(p_batch):
         raise ValueError("p_batch has no arrays to batch over")
@@ -775,7 +779,7 @@ def _batch_inputs(ocp, p_batch, guess, guess_batched, num_segments, method, mesh
     else:
         guess = _check_guess(ocp, guess)
     tr = _transcription(num_segments, method, mesh, dtype, ocp)
-    return _cast(ocp, dtype), _cast(p_batch, dtype), _cast(guess, dtype), tr, options
+    return _cast(ocp, dtype), _cast(p_batch, dtype), _cast(guess, dtype), tr, setup
 
 
 def solve_refined(
@@ -788,14 +792,15 @@ def solve_refined(
     max_rounds: int = 4,
     max_segments: int = 400,
     guess=None,
-    options: SolverOptions | None = None,
+    **solve_kwargs,
 ) -> tuple[Solution, list[Solution]]:
     """Solve, then bisect every segment whose error estimate (`Solution.segment_error`, in
     scaled units) exceeds `error_tol` and re-solve warm-started, up to `max_rounds` times.
 
     Returns the last solution and the history.  Each new mesh size compiles anew.
+    `solve_kwargs` (`solver`, `dtype`, ...) go to every `solve`.
     """
-    sol = solve(ocp, p, num_segments=num_segments, method=method, guess=guess, options=options)
+    sol = solve(ocp, p, num_segments=num_segments, method=method, guess=guess, **solve_kwargs)
     history = [sol]
     for _ in range(max_rounds):
         err = np.asarray(jnp.max(sol.segment_error, axis=1))
@@ -804,6 +809,6 @@ def solve_refined(
         mesh = refine_mesh(np.asarray(sol.transcription.mesh), err, error_tol, max_segments)
         if mesh.size - 1 == sol.num_segments:
             break
-        sol = solve(ocp, p, method=method, guess=sol, mesh=mesh, options=options)
+        sol = solve(ocp, p, method=method, guess=sol, mesh=mesh, **solve_kwargs)
         history.append(sol)
     return sol, history

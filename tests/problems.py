@@ -38,7 +38,16 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
+import kdto
 from kdto import OCP
+
+#: The solvers of `kdto.solve` with their default options, by a readable name (test ids):
+#: the interior point (the default) and the augmented Lagrangian with each inner solver.
+SOLVERS = {
+    "ipm": kdto.InteriorPoint(),
+    "al-newton": kdto.AugmentedLagrangian(inner=kdto.BarrierNewton()),
+    "al-lbfgs": kdto.AugmentedLagrangian(inner=kdto.LBFGS()),
+}
 
 
 def double_integrator(t, x, u, p):

@@ -136,6 +136,22 @@ def test_quiet_and_verbose(argv, shown, hidden, tmp_path, capsys, stub_solve):
     assert stub_solve[0][1]["quiet"] is (argv == ["-q"])
 
 
+def test_the_cli_is_thin_and_the_simulator_does_not_import_it():
+    """The work lives in `kdto.detumble.pipeline`; `cli.solve_scenario` is its re-export, and
+    `kdto.detumble.sim` imports the pipeline, never the CLI (no import cycle)."""
+    from kdto.detumble import pipeline
+
+    assert cli.solve_scenario is pipeline.solve_scenario
+    code = (
+        "import sys, kdto.detumble.sim; "
+        "assert 'kdto.detumble.cli' not in sys.modules; "
+        "assert 'kdto.detumble.pipeline' in sys.modules"
+    )
+    pytest.importorskip("mujoco")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=ROOT)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+
+
 def test_unknown_scenario_from_a_shell_has_no_traceback():
     r = subprocess.run(
         [sys.executable, "-m", "kdto.detumble.cli", "solve", "nope"], capture_output=True, text=True,

@@ -9,14 +9,25 @@ import logging
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from problems import BLOCK, CATALOGUE, CATALOGUE_RTOL, MIN_TIME, MIN_TIME_T, double_integrator
+from problems import (
+    BLOCK,
+    CATALOGUE,
+    CATALOGUE_RTOL,
+    MIN_TIME,
+    MIN_TIME_T,
+    SOLVERS,
+    double_integrator,
+)
 
 import kdto
-from kdto import OCP, RESULTS, SolverOptions
+from kdto import OCP, RESULTS
+from kdto._solve import _make_setup, _Setup
 
 
 def test_the_default_solver_is_the_interior_point():
-    assert SolverOptions().inner == "ipm"
+    assert kdto.solvers.DEFAULT_SOLVER == kdto.InteriorPoint()
+    # What `solve(solver=None)` runs.
+    assert _make_setup(BLOCK, None, None, None).solver == kdto.InteriorPoint()
 
 
 @pytest.mark.parametrize("name", list(CATALOGUE))
@@ -28,24 +39,24 @@ def test_default_solver_converges_on_every_catalogue_problem(name, caplog):
     # verbose is off by default: no iteration lines.
     assert not [r for r in caplog.records if r.getMessage().startswith("kdto ipm")]
     assert abs(float(sol.cost) - optimum) <= CATALOGUE_RTOL * abs(optimum)
-    assert float(sol.max_defect) <= SolverOptions().constraint_tol
+    assert float(sol.max_defect) <= kdto.InteriorPoint().tolerances(jnp.float64)[0]
 
 
-@pytest.mark.parametrize("inner", ["newton", "ipm"])
-def test_float32_free_final_time_runs_in_float32(inner):
+@pytest.mark.parametrize("solver", [SOLVERS["al-newton"], SOLVERS["ipm"]], ids=["al-newton", "ipm"])
+def test_float32_free_final_time_runs_in_float32(solver):
     """The bug: float32 + Newton + a free final time died in tracing (a float64 `jnp.ones(())`
     in `regularized_step` under x64).  Both Newton-based solvers now run in float32."""
-    sol = kdto.solve(MIN_TIME, num_segments=8, options=SolverOptions(inner=inner, dtype="float32"))
+    sol = kdto.solve(MIN_TIME, num_segments=8, solver=solver, dtype="float32")
     for leaf in (sol.x, sol.u, sol.T, sol.cost, sol.multipliers.defects):
         assert leaf.dtype == jnp.float32
     assert np.isfinite(float(sol.T)) and float(sol.max_defect) < 1e-4
-    if inner == "ipm":
+    if isinstance(solver, kdto.InteriorPoint):
         # The default converges in float32 too (measured T = 2.00016 at 8 segments).
         assert int(sol.status) == RESULTS.converged
         assert abs(float(sol.T) - MIN_TIME_T) < 1e-3
     else:
         # The augmented Lagrangian with Newton does not reach float32's tolerances here (its
-        # penalty of 1e5-1e6 magnifies rounding in the merit gradient; measured: max_outer,
+        # penalty of 1e5-1e6 magnifies rounding in the merit gradient; measured: max_steps,
         # T = 2.67): a status, not a crash.
         assert int(sol.status) in (RESULTS.converged, RESULTS.max_iterations)
 
@@ -68,9 +79,9 @@ def _fresh_ocp():
 
 def test_verbose_logs_one_line_per_iteration_and_compiles_are_logged_once(caplog):
     ocp = _fresh_ocp()
-    options = SolverOptions(verbose=True)
+    solver = kdto.InteriorPoint(verbose=True)
     caplog.set_level(logging.INFO, logger="kdto")
-    sol = kdto.solve(ocp, num_segments=4, options=options)
+    sol = kdto.solve(ocp, num_segments=4, solver=solver)
     assert int(sol.status) == RESULTS.converged
     lines = [r.getMessage() for r in caplog.records if r.name == "kdto"]
     its = [m for m in lines if m.startswith("kdto ipm")]
@@ -86,7 +97,7 @@ def test_verbose_logs_one_line_per_iteration_and_compiles_are_logged_once(caplog
 
     # Same shapes again: no compile, the same iteration lines.
     caplog.clear()
-    kdto.solve(ocp, num_segments=4, options=options)
+    kdto.solve(ocp, num_segments=4, solver=solver)
     lines = [r.getMessage() for r in caplog.records if r.name == "kdto"]
     assert not [m for m in lines if m.startswith("compiling")]
     assert [m for m in lines if m.startswith("kdto ipm")] == its
@@ -102,13 +113,13 @@ def test_compile_log_only_when_something_compiles_and_info_is_on(caplog):
     f = jax.jit(lambda a: jnp.sin(a) * 3.0 + 1.0)
     a3, a4 = jnp.ones(3), jnp.ones(4)
     caplog.set_level(logging.WARNING, logger="kdto")
-    with _compile_log("tiny", SolverOptions()) as c:
+    with _compile_log("tiny", _Setup(kdto.InteriorPoint())) as c:
         f(a3)
     assert not c.on and not caplog.records
     caplog.set_level(logging.INFO, logger="kdto")
-    with _compile_log("tiny", SolverOptions()):
+    with _compile_log("tiny", _Setup(kdto.InteriorPoint())):
         f(a4)
-    with _compile_log("tiny", SolverOptions()):
+    with _compile_log("tiny", _Setup(kdto.InteriorPoint())):
         f(a4)
     msgs = [r.getMessage() for r in caplog.records if r.name == "kdto"]
     assert len(msgs) == 1 and msgs[0].startswith(

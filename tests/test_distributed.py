@@ -31,12 +31,12 @@ SCRIPT = textwrap.dedent(
     workdir = sys.argv[2]
     mode = sys.argv[3]
     p = {"w": jnp.linspace(1.0, 2.0, B), "xf": jnp.linspace(0.5, 1.5, B)}
-    o = kdto.SolverOptions(inner="newton")
+    o = kdto.AugmentedLagrangian(inner=kdto.BarrierNewton())
     out = {"devices": len(jax.devices())}
     if mode == "compare":
-        ref = kdto.solve_batch(ocp, p, num_segments=8, options=o)
-        sh = kdto.solve_batch(ocp, p, num_segments=8, options=o, devices="all")
-        two = kdto.solve_batch(ocp, p, num_segments=8, options=o, devices=jax.devices()[:2], chunk_size=3)
+        ref = kdto.solve_batch(ocp, p, num_segments=8, solver=o)
+        sh = kdto.solve_batch(ocp, p, num_segments=8, solver=o, devices="all")
+        two = kdto.solve_batch(ocp, p, num_segments=8, solver=o, devices=jax.devices()[:2], chunk_size=3)
         out["shape"] = list(sh.cost.shape)
         out["diff_cost"] = float(jnp.max(jnp.abs(ref.cost - sh.cost)))
         out["diff_x"] = float(jnp.max(jnp.abs(ref.x - sh.x)))
@@ -51,7 +51,7 @@ SCRIPT = textwrap.dedent(
             if stop_after and k >= stop_after:
                 raise KeyboardInterrupt
         try:
-            sol = kdto.solve_batch(ocp, p, num_segments=8, options=o, devices="all", chunk_size=4,
+            sol = kdto.solve_batch(ocp, p, num_segments=8, solver=o, devices="all", chunk_size=4,
                                    workdir=workdir, progress=progress)
             out["cost"] = np.asarray(sol.cost).tolist()
             out["finished"] = True

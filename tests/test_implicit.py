@@ -19,7 +19,7 @@ Closed forms (Hermite-Simpson, so the cubic-state problems are represented exact
 - `MIN_TIME_P`: $\ddot x = u$, $|u| \le u_{max}$, rest to rest over $d$, $\min T$: bang-bang,
   $T^* = 2\sqrt{d/u_{max}}$ (every control but the switching segment's on a bound).
 
-The detumbling problem (`paper-4.1`, 20 segments, `kdto.detumble.plan.DEFAULT_OPTIONS`) is checked
+The detumbling problem (`paper-4.1`, 20 segments, `kdto.detumble.plan.DEFAULT_SOLVER`) is checked
 against finite differences only: $dJ^*/dm_{target}$, $dT^*/dv_{0x}$ and a node state's
 sensitivity to the initial velocity $v_{0x}$ = `s_ini[6]`.
 
@@ -39,16 +39,20 @@ from problems import BLOCK_P, double_integrator, effort
 
 import kdto
 import kdto.detumble
-from kdto import OCP, SolverOptions
+from kdto import OCP
 
 pytestmark = pytest.mark.xdist_group("implicit")
 
-TIGHT = SolverOptions(inner="newton", constraint_tol=1e-10, optimality_tol=1e-9)
+TIGHT = kdto.AugmentedLagrangian(
+    inner=kdto.BarrierNewton(), constraint_tol=1e-10, optimality_tol=1e-9
+)
 # With the control bound active the block move stalls at a KKT residual ~2e-9 (> TIGHT's 1e-9)
 # and the bang-bang problem short of both (its switching segment); ACTIVE and the defaults
 # converge.
-ACTIVE = SolverOptions(inner="newton", constraint_tol=1e-9, optimality_tol=1e-8)
-NEWTON = SolverOptions(inner="newton")
+ACTIVE = kdto.AugmentedLagrangian(
+    inner=kdto.BarrierNewton(), constraint_tol=1e-9, optimality_tol=1e-8
+)
+NEWTON = kdto.AugmentedLagrangian(inner=kdto.BarrierNewton())
 N = 40  # segments of the small problems
 
 
@@ -143,14 +147,14 @@ class Solver:
     leaf of `p`); the outputs come from the forward solve (jacrev's aux) and the solve must have
     converged.  Finite differences call the same function at shifted `p` (one compile)."""
 
-    def __init__(self, ocp, outputs, num_segments=N, options=TIGHT, guess=None, params=None):
+    def __init__(self, ocp, outputs, num_segments=N, solver=TIGHT, guess=None, params=None):
         def fun(q):
             p = q if params is None else params(q)
-            sol = kdto.solve(ocp, p, num_segments=num_segments, options=options, guess=guess)
+            sol = kdto.solve(ocp, p, num_segments=num_segments, solver=solver, guess=guess)
             out = outputs(sol)
             return out, (out, sol.status)
 
-        self.ocp, self.num_segments, self.options = ocp, num_segments, options
+        self.ocp, self.num_segments, self.solver = ocp, num_segments, solver
         self.outputs = lambda p: fun(p)[0]
         self._fn = jax.jit(jax.jacrev(fun, has_aux=True))
 
@@ -165,7 +169,7 @@ class Solver:
 
 @functools.cache
 def block():
-    return Solver(BLOCK_P, lambda s: (s.cost, s.x[:, 0], s.u[:, 0]), options=ACTIVE)
+    return Solver(BLOCK_P, lambda s: (s.cost, s.x[:, 0], s.u[:, 0]), solver=ACTIVE)
 
 
 @functools.cache
@@ -185,7 +189,7 @@ def path():
 
 @functools.cache
 def min_time():
-    return Solver(MIN_TIME_P, lambda s: (s.T,), options=NEWTON)
+    return Solver(MIN_TIME_P, lambda s: (s.T,), solver=NEWTON)
 
 
 def _p(**kw):
@@ -199,7 +203,7 @@ def test_block_move_gradient_is_exact_when_the_bound_is_inactive():
     solver = block()
     p = _p(xf=0.8, umax=10.0)
     _, (dJ, dx, du) = solver(p)
-    sol = kdto.solve(BLOCK_P, p, num_segments=N, options=ACTIVE)
+    sol = kdto.solve(BLOCK_P, p, num_segments=N, solver=ACTIVE)
     t = np.asarray(sol.t)
     print(f"dJ/dxf = {float(dJ['xf']):.10f} (24 xf = 19.2), dJ/dumax = {float(dJ['umax']):.2e}")
     assert float(dJ["xf"]) == pytest.approx(24 * 0.8, rel=1e-7)
@@ -315,7 +319,7 @@ def test_gradients_under_vmap_equal_per_element_gradients():
     vm = jax.jit(jax.vmap(jax.grad(lambda q: solver.outputs(q)[0])))(batch)
 
     def batch_loss(pb):
-        sols = kdto.solve_batch(BLOCK_P, pb, num_segments=N, options=ACTIVE)
+        sols = kdto.solve_batch(BLOCK_P, pb, num_segments=N, solver=ACTIVE)
         return jnp.sum(sols.cost * jnp.arange(1.0, 4.0))
 
     gb = jax.jit(jax.grad(batch_loss))(batch)
@@ -359,7 +363,7 @@ def detumble():
         ocp,
         lambda s: jnp.stack([s.cost, s.T, s.x[NODE, 0], s.x[NODE, 6]]),
         num_segments=DETUMBLE_SEGMENTS,
-        options=kdto.detumble.plan.DEFAULT_OPTIONS,
+        solver=kdto.detumble.plan.DEFAULT_SOLVER,
         guess=dt.default_guess(p0),
         params=params,
     )

@@ -1,4 +1,4 @@
-"""Tests of the primal-dual interior point (`SolverOptions(inner="ipm")`, `kdto.solvers.interior_point`):
+"""Tests of the primal-dual interior point (`kdto.InteriorPoint`, `kdto.solvers.interior_point`):
 closed-form optima, agreement with the augmented-Lagrangian solver on a problem with every term
 (its optimum and its multipliers), batch isolation of an infeasible member, gradients through
 the optimum against the analytic derivative, the factor reuse of the second-order correction,
@@ -26,21 +26,24 @@ from problems import (
 from test_newton import rich_boundary, rich_dynamics, rich_running, rich_terminal
 
 import kdto
-from kdto import OCP, RESULTS, SolverOptions, _solve
-from kdto.solvers import newton as _newton
+from kdto import OCP, RESULTS, _solve
+from kdto.solvers import barrier
+from kdto.solvers.base import KKTMultipliers
 
-IPM = SolverOptions(inner="ipm")
+IPM = kdto.InteriorPoint()
 # The defaults stop the block move at J - 12 = -2.6e-5 (scaled defects below 1e-7 summed with
 # their multipliers); three more digits in both tolerances make it exact to 1e-8.
-IPM_TIGHT = SolverOptions(inner="ipm", constraint_tol=1e-10, optimality_tol=1e-9)
-NEWTON_TIGHT = SolverOptions(inner="newton", constraint_tol=1e-10, optimality_tol=1e-9)
+IPM_TIGHT = kdto.InteriorPoint(constraint_tol=1e-10, optimality_tol=1e-9)
+NEWTON_TIGHT = kdto.AugmentedLagrangian(
+    inner=kdto.BarrierNewton(), constraint_tol=1e-10, optimality_tol=1e-9
+)
 N_SEG = 40
 
 
 @functools.cache
-def _solved(name, options=IPM, num_segments=N_SEG):
+def _solved(name, solver=IPM, num_segments=N_SEG):
     ocp = {"block": BLOCK, "min_time": MIN_TIME, "lq": LQ, "rich": RICH}[name]
-    return kdto.solve(ocp, num_segments=num_segments, options=options)
+    return kdto.solve(ocp, num_segments=num_segments, solver=solver)
 
 
 # Every term of the generic layer except path inequalities (tested on their own below): nonlinear time-varying dynamics, a
@@ -116,8 +119,8 @@ def test_batch_with_an_infeasible_member_leaves_the_others_unchanged():
     p = _batch_params()
     p_bad = {"xf": p["xf"], "umax": p["umax"].at[bad].set(3.0)}  # covers only 3/4 < xf
     assert float(p["xf"][bad]) > 0.75
-    good = kdto.solve_batch(BLOCK_P, p, num_segments=N_SEG, options=IPM)
-    mixed = kdto.solve_batch(BLOCK_P, p_bad, num_segments=N_SEG, options=IPM)
+    good = kdto.solve_batch(BLOCK_P, p, num_segments=N_SEG, solver=IPM)
+    mixed = kdto.solve_batch(BLOCK_P, p_bad, num_segments=N_SEG, solver=IPM)
     np.testing.assert_array_equal(np.asarray(good.status), RESULTS.converged)
     np.testing.assert_allclose(np.asarray(good.cost), 12 * np.asarray(p["xf"]) ** 2, rtol=1e-5)
     status = np.asarray(mixed.status)
@@ -135,7 +138,7 @@ def test_batch_with_an_infeasible_member_leaves_the_others_unchanged():
         )
     # ... and one member solved alone gives the batch's answer.
     one = kdto.solve(BLOCK_P, jax.tree_util.tree_map(lambda v: v[5], p), num_segments=N_SEG,
-                     options=IPM)  # fmt: skip
+                     solver=IPM)  # fmt: skip
     np.testing.assert_allclose(float(one.cost), float(good.cost[5]), rtol=1e-8)
 
 
@@ -146,7 +149,7 @@ def test_gradient_through_the_optimum_matches_the_analytic_derivative():
 
     def cost(x):
         p = {"xf": x, "umax": jnp.asarray(10.0)}
-        return kdto.solve(BLOCK_P, p, num_segments=N_SEG, options=IPM).cost
+        return kdto.solve(BLOCK_P, p, num_segments=N_SEG, solver=IPM).cost
 
     g = jax.grad(cost)(jnp.asarray(xf))
     np.testing.assert_allclose(float(g), 24 * xf, rtol=1e-4)
@@ -157,28 +160,34 @@ def test_cyclic_reduction_gives_the_same_solve_as_the_scan(name):
     """The interior point with the KKT matrix factored by cyclic reduction follows the same
     iterates as with the scan (same factor up to rounding): same status, iterations, optimum."""
     a = _solved(name, IPM_TIGHT)
-    b = _solved(name, SolverOptions(inner="ipm", constraint_tol=1e-10, optimality_tol=1e-9,
-                                    linear_solver="cyclic"))  # fmt: skip
+    b = _solved(
+        name,
+        kdto.InteriorPoint(
+            constraint_tol=1e-10, optimality_tol=1e-9, linear_solver=kdto.CyclicReduction()
+        ),
+    )
     assert int(a.status) == int(b.status) == RESULTS.converged
     assert abs(int(a.iterations.inner) - int(b.iterations.inner)) <= 1
     np.testing.assert_allclose(float(b.cost), float(a.cost), rtol=1e-9)
     np.testing.assert_allclose(np.asarray(b.x), np.asarray(a.x), rtol=1e-7, atol=1e-8)
-    with pytest.raises(ValueError, match="linear_solver"):
-        SolverOptions(linear_solver="qr")
+    with pytest.raises(ValueError, match="InteriorPoint.linear_solver"):
+        kdto.InteriorPoint(linear_solver="qr")
+    with pytest.raises(ValueError, match="BarrierNewton.linear_solver"):
+        kdto.BarrierNewton(linear_solver="cyclic")
 
 
 def test_factor_reuse_solves_the_same_system():
     """The second-order correction reuses the factor of the Newton step (`regularized_step`'s
     `resolve`): its answer equals a fresh solve of the same regularized matrix."""
     ocp = RICH
-    options = IPM
+    setup = _solve._Setup(IPM)
     tr = _solve._transcription(10, "hermite_simpson", None, jnp.float64)
     r = ocp.resolve({}, jnp.float64)
     X0, U0, T0 = _solve._initial_guess(ocp, r, tr, None)
     T0 = jnp.clip(T0, r.T_min, r.T_max)
-    nlp = _solve._build_nlp(ocp, tr, {}, _solve._scaling(ocp, r, tr, X0, U0, T0, {}, options))
-    z = _newton.interior_point(nlp.pack(X0, U0, T0), nlp.lower, nlp.upper)
-    mult = kdto.solvers.auglag.Multipliers(
+    nlp = _solve._build_nlp(ocp, tr, {}, _solve._scaling(ocp, r, tr, X0, U0, T0, {}, setup))
+    z = barrier.interior_point(nlp.pack(X0, U0, T0), nlp.lower, nlp.upper)
+    mult = KKTMultipliers(
         lam=jnp.linspace(-1, 1, nlp.evaluate(z)[1].size),
         nu=jnp.zeros(0),
         nu_lo=jnp.zeros_like(z),
@@ -189,8 +198,8 @@ def test_factor_reuse_solves_the_same_system():
     sigma = jnp.full(z.shape, 0.5)
     g1 = jnp.cos(jnp.arange(z.size, dtype=z.dtype))
     g2 = jnp.sin(jnp.arange(z.size, dtype=z.dtype))
-    d1, delta, ok, resolve = _newton.regularized_step(nlp, system, sigma, hold, g1, 0.0, True)
-    d2, _, ok2 = _newton.regularized_step(nlp, system, sigma, hold, g2, 3.0 * delta)
+    d1, delta, ok, resolve = barrier.regularized_step(nlp, system, sigma, hold, g1, 0.0, True)
+    d2, _, ok2 = barrier.regularized_step(nlp, system, sigma, hold, g2, 3.0 * delta)
     assert bool(ok) and bool(ok2)
     np.testing.assert_allclose(np.asarray(resolve(g2)), np.asarray(d2), rtol=1e-8, atol=1e-10)
     np.testing.assert_allclose(np.asarray(resolve(g1)), np.asarray(d1), rtol=1e-12, atol=1e-14)
@@ -209,9 +218,9 @@ def test_path_inequality_gives_the_optimum_of_the_same_limit_as_a_state_bound():
         time_bounds=(1.0, 1.0),
         num_controls=1,
     )
-    path = kdto.solve(BLOCK_PATH, num_segments=N_SEG, options=IPM_TIGHT)
-    bound = kdto.solve(box, num_segments=N_SEG, options=IPM_TIGHT)
-    al = kdto.solve(BLOCK_PATH, num_segments=N_SEG, options=NEWTON_TIGHT)
+    path = kdto.solve(BLOCK_PATH, num_segments=N_SEG, solver=IPM_TIGHT)
+    bound = kdto.solve(box, num_segments=N_SEG, solver=IPM_TIGHT)
+    al = kdto.solve(BLOCK_PATH, num_segments=N_SEG, solver=NEWTON_TIGHT)
     for sol in (path, bound, al):
         assert int(sol.status) == RESULTS.converged
     np.testing.assert_allclose(float(path.cost), float(bound.cost), rtol=1e-8)
@@ -240,7 +249,7 @@ def _limited_block(vmax):
         ),
         {"vmax": vmax},
         num_segments=N_SEG,
-        options=IPM_TIGHT,
+        solver=IPM_TIGHT,
     )
 
 
@@ -257,6 +266,8 @@ def test_gradient_through_an_active_path_inequality_matches_finite_differences()
     np.testing.assert_allclose(float(g), 16 / 9 * v**2 * (2 * v - 3) / (v - 1) ** 2, rtol=1e-2)
 
 
-def test_unknown_inner_method_is_refused():
-    with pytest.raises(ValueError, match="ipm"):
-        SolverOptions(inner="sqp")
+def test_unknown_solver_is_refused():
+    with pytest.raises(ValueError, match="solver must be a kdto solver"):
+        kdto.solve(BLOCK, num_segments=N_SEG, solver="sqp")
+    with pytest.raises(ValueError, match="AugmentedLagrangian.inner"):
+        kdto.AugmentedLagrangian(inner="sqp")

@@ -10,9 +10,12 @@ import numpy as np
 import pytest
 from problems import MIN_TIME
 
+import kdto
 from kdto import OCP, _solve
 from kdto._nlp import CollocationNLP, NewtonSystem, Scaling
 from kdto.solvers import auglag as _auglag
+from kdto.solvers import barrier as _barrier
+from kdto.solvers import base as _base
 from kdto.solvers import linear as _banded
 from kdto.solvers import newton as _newton
 
@@ -120,7 +123,7 @@ def evaluate(nlp, z):
 def random_multipliers(nlp, z, rng):
     _, c, g = evaluate(nlp, z)
     nz = z.size
-    return _auglag.Multipliers(
+    return _base.KKTMultipliers(
         lam=jnp.asarray(rng.normal(size=c.size)),
         nu=jnp.asarray(rng.uniform(0.0, 2.0, g.size)),
         # Large enough that some bound terms are active at mu = 10 (nu + mu (l - z) > 0).
@@ -204,7 +207,7 @@ def test_banded_factor_of_indefinite_matrix_is_not_finite():
 
 @pytest.mark.parametrize("K", [1, 2, 3, 6, 7, 8, 51])
 def test_cyclic_reduction_matches_dense_solve_and_the_scan(K):
-    """Block cyclic reduction (`SolverOptions(linear_solver="cyclic")`) solves the same system
+    """Block cyclic reduction (`kdto.CyclicReduction()`) solves the same system
     as the dense solve and the scan, for odd and even block counts (its levels pad an odd
     tail), one and several right-hand sides; 51 is the 50-segment Hermite-Simpson size."""
     b = 4
@@ -227,6 +230,40 @@ def test_cyclic_reduction_matches_dense_solve_and_the_scan(K):
     D[K // 2] -= 100.0 * np.eye(b)
     levels, root = _banded.cyclic_factor(jnp.asarray(D), jnp.asarray(E))
     assert not np.all(np.isfinite(np.asarray(_banded.cyclic_solve(levels, root, jnp.asarray(R)))))
+
+
+@pytest.mark.parametrize("K", [1, 2, 7, 8, 51])
+@pytest.mark.parametrize(
+    "linear_solver", [kdto.BlockCholesky(), kdto.CyclicReduction()], ids=lambda s: type(s).__name__
+)
+def test_linear_solver_objects_match_dense_solve(linear_solver, K):
+    """The linear-solver objects the Newton-type solvers take (`InteriorPoint(linear_solver=)`,
+    `BarrierNewton(linear_solver=)`): `state = init(D, E)` factors, `compute(state, r)` solves,
+    for one and several right-hand sides, the same answer as `numpy.linalg.solve` on the dense
+    matrix to rounding; an indefinite matrix gives a non-finite solve."""
+    assert isinstance(linear_solver, kdto.solvers.AbstractLinearSolver)
+    b = 3
+    rng = np.random.default_rng(100 + K)
+    D, E = random_spd_blocks(rng, K, b)
+    H = np.asarray(_banded.dense(jnp.asarray(D), jnp.asarray(E)))
+    assert np.linalg.eigvalsh(H).min() > 0 and np.linalg.cond(H) < 1e4
+    state = jax.jit(linear_solver.init)(jnp.asarray(D), jnp.asarray(E))
+    compute = jax.jit(linear_solver.compute)
+    r = rng.normal(size=(K, b))
+    x = np.asarray(compute(state, jnp.asarray(r)))
+    x_ref = np.linalg.solve(H, r.ravel()).reshape(K, b)
+    np.testing.assert_allclose(x, x_ref, rtol=1e-10, atol=1e-12 * np.abs(x_ref).max())
+    R = rng.normal(size=(K, b, 3))
+    X = np.asarray(compute(state, jnp.asarray(R)))
+    X_ref = np.linalg.solve(H, R.reshape(K * b, 3)).reshape(K, b, 3)
+    np.testing.assert_allclose(X, X_ref, rtol=1e-10, atol=1e-12 * np.abs(X_ref).max())
+    # The same factor is reused: a second solve with it equals a fresh factor's.
+    state2 = linear_solver.init(jnp.asarray(D), jnp.asarray(E))
+    np.testing.assert_allclose(np.asarray(linear_solver.compute(state2, jnp.asarray(r))), x,
+                               rtol=1e-13, atol=1e-15)  # fmt: skip
+    D[K // 2] -= 100.0 * np.eye(b)
+    bad = linear_solver.compute(linear_solver.init(jnp.asarray(D), jnp.asarray(E)), jnp.asarray(r))
+    assert not np.all(np.isfinite(np.asarray(bad)))
 
 
 # ---------------------------------------------------------------- (b) structured Hessian == AD
@@ -284,7 +321,7 @@ def test_newton_system_equals_ad_hessian_of_merit(ocp, method):
         # The border for T is populated (a dropped T coupling would be noticed).
         assert np.abs(A[-1, :-1]).max() > 1e-3
     # Bound terms actually active somewhere (the diagonal contribution mu).
-    lo, hi = _auglag._bound_gaps(nlp, z)
+    lo, hi = _base.bound_gaps(nlp, z)
     active = (mult.nu_lo + mu * lo > 0) | (mult.nu_hi + mu * hi > 0)
     assert 0 < int(np.sum(active)) < z.size
 
@@ -292,7 +329,7 @@ def test_newton_system_equals_ad_hessian_of_merit(ocp, method):
 # ---------------------------------------------------------------- (c) shifted / restricted solves
 
 
-def random_newton_system(rng, M, s, hermite, free_time):
+def random_newton_system(rng, M, s, hermite, free_time, linear_solver=None):
     P = rng.normal(size=(M, s, s))
     P = P + np.swapaxes(P, 1, 2)
     Q = rng.normal(size=(M - 1, s, s))
@@ -311,15 +348,19 @@ def random_newton_system(rng, M, s, hermite, free_time):
         D=jnp.asarray(D),
         hermite=hermite,
         free_time=free_time,
+        linear_solver=linear_solver or kdto.BlockCholesky(),
     )
 
 
+@pytest.mark.parametrize(
+    "linear_solver", [kdto.BlockCholesky(), kdto.CyclicReduction()], ids=lambda s: type(s).__name__
+)
 @pytest.mark.parametrize("free_time", [True, False], ids=["border", "no_border"])
 @pytest.mark.parametrize("hermite, M", [(False, 6), (True, 9)])
-def test_newton_system_shifted_solve_matches_dense(hermite, M, free_time):
+def test_newton_system_shifted_solve_matches_dense(hermite, M, free_time, linear_solver):
     rng = np.random.default_rng(M + 100 * hermite + 1000 * free_time)
     s = 3
-    sys_ = random_newton_system(rng, M, s, hermite, free_time)
+    sys_ = random_newton_system(rng, M, s, hermite, free_time, linear_solver)
     H = np.asarray(_dense(sys_))
     np.testing.assert_allclose(H, H.T, atol=0)
     if not free_time:
@@ -384,7 +425,7 @@ def test_barrier_newton_iterates_stay_strictly_inside_the_bounds():
         lambda nlp: nlp.pack(*_solve._initial_guess(MIN_TIME, nlp.r, nlp.tr, None))
     )(nlp)
     _, c, g = evaluate(nlp, z0)
-    mult = _auglag.Multipliers(
+    mult = _base.KKTMultipliers(
         lam=jnp.zeros_like(c),
         nu=jnp.zeros_like(g),
         nu_lo=jnp.zeros_like(z0),
@@ -424,7 +465,7 @@ def test_interior_point_moves_inside_and_pins_equal_bounds():
     lo = jnp.asarray([0.0, -jnp.inf, 1.0, 2.0, -1.0])
     hi = jnp.asarray([1.0, 0.0, jnp.inf, 2.0, 1.0])
     z = jnp.asarray([-5.0, 3.0, 0.0, 7.0, 0.3])
-    out = np.asarray(_newton.interior_point(z, lo, hi))
+    out = np.asarray(_barrier.interior_point(z, lo, hi))
     assert 0 < out[0] < 1 and out[1] < 0 and out[2] > 1
     assert out[3] == 2.0  # equal bounds: pinned at the common value
     assert out[4] == 0.3  # already inside by more than the push

@@ -3,6 +3,8 @@ that names the offending field before anything is traced; good input in any arra
 (Python floats, lists, numpy, jax) poses the same problem."""
 
 import math
+import re
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -11,10 +13,12 @@ import pytest
 from problems import BLOCK, BLOCK_COST, BLOCK_P, block, double_integrator, effort
 
 import kdto
-from kdto import OCP, Guess, SolverOptions
+from kdto import OCP, Guess
 from kdto.ocp import validate_parameters
 
-NEWTON_TIGHT = SolverOptions(inner="newton", constraint_tol=1e-10, optimality_tol=1e-9)
+NEWTON_TIGHT = kdto.AugmentedLagrangian(
+    inner=kdto.BarrierNewton(), constraint_tol=1e-10, optimality_tol=1e-9
+)
 
 
 # ---------------------------------------------------------------- bounds
@@ -200,7 +204,25 @@ def test_bad_guesses_raise():
         kdto.solve(BLOCK, guess=[1.0])
 
 
-def test_bad_solve_arguments_raise():
+@pytest.fixture
+def no_compile(monkeypatch):
+    """Fail loudly if a solve gets as far as its compiled function."""
+
+    def boom(*a, **k):
+        raise AssertionError("the solve reached its compiled function before checking its input")
+
+    # The compiled functions of `solve` and `solve_batch`, wherever they live.
+    patched = set()
+    for fn in (kdto.solve, kdto.solve_batch):
+        module = sys.modules[fn.__module__]
+        for name in ("_solve_jit", "_solve_batch_jit"):
+            if hasattr(module, name):
+                monkeypatch.setattr(module, name, boom)
+                patched.add(name)
+    assert patched == {"_solve_jit", "_solve_batch_jit"}
+
+
+def test_bad_solve_arguments_raise(no_compile):
     with pytest.raises(ValueError, match="expected a kdto.OCP; got dict"):
         kdto.solve({"dynamics": double_integrator})
     with pytest.raises(ValueError, match="num_segments must be a positive integer"):
@@ -211,14 +233,76 @@ def test_bad_solve_arguments_raise():
         kdto.solve(BLOCK, mesh=[0.0, 0.6, 0.4, 1.0])
     with pytest.raises(ValueError, match="method must be one of"):
         kdto.solve(BLOCK, method="euler")
-    with pytest.raises(ValueError, match="options.inner must be 'lbfgs', 'newton' or 'ipm'"):
-        SolverOptions(inner="gauss-newton")
-    with pytest.raises(ValueError, match="options.dtype"):
-        SolverOptions(dtype="float16")
-    with pytest.raises(ValueError, match="options.constraint_tol must be positive"):
-        SolverOptions(constraint_tol=0.0)
-    with pytest.raises(ValueError, match="penalty_growth must be > 1"):
-        SolverOptions(penalty_growth=1.0)
+    with pytest.raises(ValueError, match="solver must be a kdto solver"):
+        kdto.solve(BLOCK, solver="ipm")
+    with pytest.raises(ValueError, match="AugmentedLagrangian.inner must be kdto.LBFGS"):
+        kdto.AugmentedLagrangian(inner="gauss-newton")
+    with pytest.raises(ValueError, match="dtype must be 'float64' or 'float32'; got 'float16'"):
+        kdto.solve(BLOCK, dtype="float16")
+    with pytest.raises(ValueError, match="InteriorPoint.constraint_tol must be positive"):
+        kdto.InteriorPoint(constraint_tol=0.0)
+    with pytest.raises(ValueError, match="AugmentedLagrangian.constraint_tol must be positive"):
+        kdto.AugmentedLagrangian(constraint_tol=0.0)
+    with pytest.raises(ValueError, match="AugmentedLagrangian.penalty_growth must be > 1"):
+        kdto.AugmentedLagrangian(penalty_growth=1.0)
+
+
+@pytest.mark.parametrize(
+    "make, message",
+    [
+        (lambda: kdto.InteriorPoint(max_steps=0),
+         "InteriorPoint.max_steps must be a positive integer; got 0"),
+        (lambda: kdto.InteriorPoint(max_steps=2.5), "InteriorPoint.max_steps must be a positive"),
+        (lambda: kdto.InteriorPoint(stall_limit=True), "InteriorPoint.stall_limit must be a"),
+        (lambda: kdto.InteriorPoint(max_linesearch=-1), "InteriorPoint.max_linesearch must be"),
+        (lambda: kdto.InteriorPoint(barrier_init=0.0), "InteriorPoint.barrier_init must be positive"),
+        (lambda: kdto.InteriorPoint(barrier_min=-1e-9), "InteriorPoint.barrier_min must be positive"),
+        (lambda: kdto.InteriorPoint(dual_penalty=0), "InteriorPoint.dual_penalty must be positive"),
+        (lambda: kdto.InteriorPoint(optimality_tol=-1.0), "InteriorPoint.optimality_tol must be"),
+        (lambda: kdto.InteriorPoint(linear_solver="cyclic"), "InteriorPoint.linear_solver must be"),
+        (lambda: kdto.AugmentedLagrangian(max_steps=0), "AugmentedLagrangian.max_steps must be a"),
+        (lambda: kdto.AugmentedLagrangian(penalty_init=0.0), "AugmentedLagrangian.penalty_init"),
+        (lambda: kdto.AugmentedLagrangian(inner_tol_init=0.0), "AugmentedLagrangian.inner_tol_init"),
+        (lambda: kdto.AugmentedLagrangian(optimality_tol=0.0), "AugmentedLagrangian.optimality_tol"),
+        (lambda: kdto.BarrierNewton(max_steps=0), "BarrierNewton.max_steps must be a positive"),
+        (lambda: kdto.BarrierNewton(barrier_min=0.0), "BarrierNewton.barrier_min must be positive"),
+        (lambda: kdto.BarrierNewton(linear_solver="scan"), "BarrierNewton.linear_solver must be"),
+        (lambda: kdto.LBFGS(memory=0), "LBFGS.memory must be a positive integer; got 0"),
+        (lambda: kdto.LBFGS(max_steps=1.5), "LBFGS.max_steps must be a positive integer"),
+        (lambda: kdto.LBFGS(max_linesearch=0), "LBFGS.max_linesearch must be a positive"),
+        (lambda: kdto.AugmentedLagrangian(penalty_max=-1.0), "AugmentedLagrangian.penalty_max"),
+        (lambda: kdto.AugmentedLagrangian(penalty_init=10.0, penalty_max=1.0),
+         "AugmentedLagrangian.penalty_max (1) must be >= the initial penalty (10)"),
+        (lambda: kdto.AugmentedLagrangian(time_continuation=-1),
+         "AugmentedLagrangian.time_continuation must be an integer >= 0; got -1"),
+        (lambda: kdto.InteriorPoint(time_hold=1.5), "InteriorPoint.time_hold must be an integer"),
+        (lambda: kdto.InteriorPoint(time_release_violation=-1.0),
+         "InteriorPoint.time_release_violation must be positive"),
+    ],
+)  # fmt: skip
+def test_bad_solver_options_raise_at_construction_naming_the_field(make, message):
+    with pytest.raises(ValueError, match=re.escape(message)):
+        make()
+
+
+def test_bad_problem_level_settings_raise_naming_the_field_before_any_compile(no_compile):
+    p = {"xf": np.ones(3), "umax": np.full(3, 10.0)}
+    with pytest.raises(ValueError, match="solver must be a kdto solver.*got str"):
+        kdto.solve(BLOCK, solver="newton")
+    with pytest.raises(ValueError, match="solver must be a kdto solver.*got BarrierNewton"):
+        kdto.solve_batch(BLOCK_P, p, solver=kdto.BarrierNewton())
+    with pytest.raises(ValueError, match="dtype must be 'float64' or 'float32'; got 'float16'"):
+        kdto.solve_batch(BLOCK_P, p, dtype="float16")
+    with pytest.raises(ValueError, match="batch must be 'vmap' or 'map'; got 'x'"):
+        kdto.solve_batch(BLOCK_P, p, batch="x")
+    with pytest.raises(ValueError, match=r"state_scale must hold 2 positive finite numbers"):
+        kdto.solve(BLOCK, state_scale=(1.0, 1.0, 1.0))
+    with pytest.raises(ValueError, match=r"state_scale must hold 2 positive finite numbers"):
+        kdto.solve(BLOCK, state_scale=(1.0, 0.0))
+    with pytest.raises(ValueError, match=r"control_scale must hold 1 positive finite numbers"):
+        kdto.solve_batch(BLOCK_P, p, control_scale=(1.0, 2.0))
+    with pytest.raises(ValueError, match=r"control_scale must hold 1 positive finite numbers"):
+        kdto.solve(BLOCK, control_scale=(math.inf,))
 
 
 def test_float64_without_x64_raises():
@@ -258,7 +342,7 @@ def test_scalar_bounds_broadcast_and_array_flavours_agree():
     # 5x larger defects, and the cost error is sum(lambda * defect): measured J - 12 = -4.7e-7,
     # where BLOCK without bounds reaches 3e-11 (looser bounds are worse: +-50 leaves 5e-3 at
     # the default tolerances).
-    sols = [kdto.solve(ocp, num_segments=40, options=NEWTON_TIGHT) for ocp in flavours]
+    sols = [kdto.solve(ocp, num_segments=40, solver=NEWTON_TIGHT) for ocp in flavours]
     for sol in sols:
         assert bool(sol.converged)
         assert abs(float(sol.cost) - BLOCK_COST) < 1e-6
@@ -292,7 +376,7 @@ def test_callable_x0_with_mask():
     assert FREE_V0.x0_fixed == (True, False)
     a = 0.25
     d = 0.5 * (a - 1.0)
-    sol = kdto.solve(FREE_V0, {"a": a}, num_segments=20, options=NEWTON_TIGHT)
+    sol = kdto.solve(FREE_V0, {"a": a}, num_segments=20, solver=NEWTON_TIGHT)
     assert bool(sol.converged)
     np.testing.assert_allclose(float(sol.cost), 3.0 * (1.0 - a) ** 2, atol=1e-8)
     np.testing.assert_allclose(np.asarray(sol.x)[0], [a, -3.0 * d], atol=1e-8)

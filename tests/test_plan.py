@@ -356,7 +356,7 @@ def _scripted_plan(monkeypatch, script, **kw):
         calls.append(key)
         return _FakeSol(n, key[1], *script[key]), 0.0
 
-    def checks(p, sol, A):
+    def checks(p, sol, A, **kw):
         c = dict.fromkeys(("gap_ok", "bound_ok", "resim_ok", "closure_ok"), sol.ok)
         return P.Checks(
             converged=sol.converged, status=kdto.RESULTS(sol.status).name,
@@ -427,6 +427,16 @@ def test_plan_restarts_an_iteration_limit_near_feasibility_from_its_own_iterate(
     pl, calls = _scripted_plan(monkeypatch, script, num_segments=50)
     assert calls == [(50, "default"), (50, "warm50")]
     assert pl.checks.ok and pl.history[0]["status"] == "max_iterations (restarted)"
+
+
+def test_make_checks_refuses_a_state_of_another_layout():
+    """The target's part of the state comes from the config (`num_target_states`), so a
+    solution of another layout than the config's is refused instead of misread."""
+    from types import SimpleNamespace
+
+    sol = SimpleNamespace(x=np.zeros((5, dt.DetumbleConfig(attitude="quaternion").num_states)))
+    with pytest.raises(ValueError, match="13 states"):
+        P.make_checks(None, sol, None)
 
 
 def test_plan_without_refinement_solves_once(monkeypatch):

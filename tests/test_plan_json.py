@@ -1,5 +1,6 @@
 """Plan JSON that travels (issue "What a user hits first"): `schema_version`, `provenance`, the
-compact form, `kdto.detumble.sim.load_plan` on old, new and compact files, and the progress that
+compact form, the plan reader (`kdto.detumble.record.load_plan`, also `kdto.detumble.sim.load_plan`)
+on old, new and compact files and its round trip with the planner's record, and the progress that
 `kdto.detumble.plan.plan` logs.  No solver is compiled: the plan is a stand-in with the real shapes and
 the refinement runs on the scripted solves of tests/test_plan.py."""
 
@@ -85,7 +86,8 @@ def test_compact_plan_json_keeps_the_nodes_and_scalars_only(stand_in):
     assert "ratio_dense" not in c["reach"] and "t_s" not in c["base_momentum_prediction"]
     for k in ("T_s", "cost_grid", "checks", "solver", "problem", "M_d", "min_manipulability",
               "closure_residual_m", "provenance"):  # fmt: skip
-        assert c[k] == full[k] or k == "provenance", k
+        plain = _io.to_jsonable  # arrays as lists: compared by value
+        assert plain(c[k]) == plain(full[k]) or k == "provenance", k
     assert c["base_momentum_prediction"]["M_d"] == full["base_momentum_prediction"]["M_d"]
     np.testing.assert_array_equal(c["nodes"]["states"], full["nodes"]["states"])
     size = lambda d: len(json.dumps(_io.to_jsonable(d)))
@@ -96,7 +98,7 @@ def test_compact_plan_json_keeps_the_nodes_and_scalars_only(stand_in):
 
 
 def _case(**extra):
-    """The least `kdto.detumble.sim` reads of a plan case (`simulate._PLAN_KEYS`)."""
+    """The least a plan case holds for `kdto.detumble.record.from_json` (`record._REQUIRED`)."""
     t = [0.0, 0.5, 1.0]
     q = [[0.0] * 14] * 3
     return {"T_s": 1.0, "joints": {"t_s": t, "q_rad": q, "qdot_rad_s": q, "qddot_rad_s2": q},
@@ -125,6 +127,68 @@ def test_loader_reads_older_and_current_files(tmp_path, load_plan, extra):
     doc = {"scenario": "x", "cases": [_case(**extra), _case(**extra)], **extra}
     cases, batched = load_plan(_write(tmp_path, doc))
     assert len(cases) == 2 and batched
+
+
+def _roundtrip(d):
+    return json.loads(json.dumps(_io.to_jsonable(d)))
+
+
+def _assert_same_record(a, b):
+    import jax
+
+    from kdto.detumble import record as R
+
+    assert isinstance(a, R.PlanRecord) and isinstance(b, R.PlanRecord)
+    assert (a.scenario, a.label) == (b.scenario, b.label)
+    la, ta = jax.tree_util.tree_flatten(a)
+    lb, tb = jax.tree_util.tree_flatten(b)
+    assert ta == tb  # the same fields present (predictions, wrench)
+    for x, y in zip(la, lb, strict=True):
+        np.testing.assert_array_equal(np.asarray(x, dtype=float), np.asarray(y, dtype=float))
+
+
+def test_the_planners_record_survives_its_json(stand_in, tmp_path):
+    """`plan.record` -> `plan_json` -> file -> `record.load_plan`: the same record, masses and
+    inertias included; and the reader's dict entry (`from_json`) agrees."""
+    from kdto.detumble import record as R
+
+    rec = P.record(stand_in, "paper-4.1")
+    assert rec.base_prediction is not None and rec.disturbance_wrench.shape == (K, 6)
+    np.testing.assert_array_equal(
+        rec.target_inertia, np.diag(np.asarray(stand_in.params.robot.target.inertia))
+    )
+    path = tmp_path / "plan.json"
+    _io.write_json(path, P.plan_json(stand_in, "paper-4.1"))
+    [back], batched = R.load_plan(path)
+    assert not batched
+    _assert_same_record(rec, back)
+    _assert_same_record(rec, R.from_json(_roundtrip(R.to_json(rec))))
+
+
+def test_an_older_file_without_inertias_gets_its_scenarios(stand_in):
+    """Files written before the inertias were part of the plan: the named scenario's case with
+    the file's masses gives them (the simulator does not look scenarios up)."""
+    from kdto.detumble import record as R
+
+    d = _roundtrip(P.plan_json(stand_in, "paper-4.1"))
+    for k in ("base_inertia_kg_m2", "target_inertia_kg_m2"):
+        del d["problem"][k]
+    d.pop("schema_version")  # version 0: the same layout
+    _assert_same_record(P.record(stand_in, "paper-4.1"), R.from_json(d))
+
+
+def test_the_loader_checks_the_dense_rows_and_defaults_to_the_mjcf(tmp_path, load_plan):
+    from kdto.detumble import record as R
+
+    [rec], _ = load_plan(_write(tmp_path, _case()))
+    assert isinstance(rec, R.PlanRecord) and rec.base_prediction is None
+    mjcf = R.mjcf_mass_properties()
+    assert rec.mass_properties == {k: np.asarray(v).tolist() for k, v in mjcf.items()}
+    np.testing.assert_array_equal(rec.s_ini, np.zeros(12))  # no `problem`: the first state
+    bad = _case()
+    bad["dense"]["controls"] = [[0.0] * 12] * 2
+    with pytest.raises(_io.FileFormatError, match="'dense.controls' has 2 rows"):
+        load_plan(_write(tmp_path, bad))
 
 
 @pytest.mark.parametrize("where", ["case", "batch", "member"])
@@ -160,12 +224,12 @@ def test_loader_says_a_compact_file_lacks_the_dense_samples(tmp_path, load_plan,
         load_plan(path)
 
 
-def test_the_cli_writes_the_compact_file(tmp_path, stand_in, monkeypatch):
+def test_the_pipeline_writes_the_compact_file(tmp_path, stand_in, monkeypatch):
     """`solve_scenario(compact=True)` writes the compact form; the returned dict stays dense."""
-    from kdto.detumble import cli
+    from kdto.detumble import pipeline
 
     monkeypatch.setattr(P, "plan", lambda *a, **kw: stand_in)
-    res, paths = cli.solve_scenario("paper-4.1", out=tmp_path, figures=False, compact=True)
+    res, paths = pipeline.solve_scenario("paper-4.1", out=tmp_path, figures=False, compact=True)
     on_disk = _io.read_json(paths[0])
     assert on_disk["compact"] is True and "dense" not in on_disk and "dense" in res
     assert on_disk["schema_version"] == P.PLAN_SCHEMA_VERSION and "wall_time_s" in on_disk

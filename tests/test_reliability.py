@@ -12,6 +12,7 @@ import signal
 import subprocess
 import sys
 import time
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -165,28 +166,85 @@ def test_damaged_json_chunks_are_recomputed_with_a_warning(tmp_path, caplog):
 def test_damaged_npz_chunks_are_recomputed_with_a_warning(tmp_path, caplog):
     import jax
 
-    from kdto.batching import sharded as D
-
     leaves = [np.arange(12.0).reshape(4, 3), np.arange(4), np.asarray(2.5)]
     template = [jax.ShapeDtypeStruct((1, *x.shape[1:]), x.dtype) if x.ndim else
                 jax.ShapeDtypeStruct((), x.dtype) for x in leaves]  # fmt: skip
-    path = tmp_path / "chunk_000000000_000000004.npz"
-    D._save_chunk(path, leaves, "tag")
+    codec = _resume.NpzLeaves(template)
+    path = codec.path(tmp_path, 0, 4)
+    assert path == tmp_path / "chunk_000000000_000000004.npz"
+    assert codec.save(path, leaves, "tag", 0, 4) is leaves
+    assert codec.size(leaves) == 4
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2])  # truncated: recomputed, not a BadZipFile
-    assert D._load_chunk(path, "tag", 3) is None
+    assert _resume.load_chunk(codec, path, "tag", None) is None
+    with pytest.raises(zipfile.BadZipFile):  # the codec raises; load_chunk makes it None
+        codec.load(path, "tag", 4)
     path.write_bytes(data)
-    got = D._load_chunk(path, "tag", 3, template, 4)
+    got = _resume.load_chunk(codec, path, "tag", 4)
     assert all(np.array_equal(a, b) for a, b in zip(got, leaves, strict=True))
-    assert D._load_chunk(path, "other", 3, template, 4) is None  # another problem: recomputed
-    assert D._load_chunk(path, "tag", 3, template, 5) is None  # wrong member count
+    assert all(a.dtype == b.dtype for a, b in zip(got, leaves, strict=True))
+    caplog.clear()
+    with caplog.at_level(logging.DEBUG, logger="kdto"):
+        # Another problem: recomputed, quietly (no warning).
+        assert codec.load(path, "other", 4) is None
+        assert _resume.load_chunk(codec, path, "other", 4) is None
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
+    assert _resume.load_chunk(codec, path, "tag", 5) is None  # wrong member count
+    # Another structure (a template of other leaves, shapes or dtypes): recomputed.
+    for other in (template[:2], [template[1], template[0], template[2]],
+                  [jax.ShapeDtypeStruct((1, 4), np.float64), *template[1:]],
+                  [jax.ShapeDtypeStruct((1, 3), np.float32), *template[1:]]):  # fmt: skip
+        assert _resume.load_chunk(_resume.NpzLeaves(other), path, "tag", 4) is None
+    caplog.clear()
     with caplog.at_level(logging.WARNING, logger="kdto"):
         for cut in (len(data) // 2, len(data) - 30, 10):
             path.write_bytes(data[:cut])  # truncated
-            assert D._load_chunk(path, "tag", 3, template, 4) is None
+            assert _resume.load_chunk(codec, path, "tag", 4) is None
         path.write_bytes(b"\0" * len(data))  # garbage
-        assert D._load_chunk(path, "tag", 3, template, 4) is None
+        assert _resume.load_chunk(codec, path, "tag", 4) is None
     assert len([r for r in caplog.records if "recomputing" in r.getMessage()]) >= 4
+    assert _temps(tmp_path) == []
+
+
+def test_npz_chunks_through_run_chunked_resume_and_recompute(tmp_path, caplog):
+    """The unified store with the `NpzLeaves` codec: a rerun reuses every chunk, a damaged one
+    is recomputed with a warning, another problem's chunks are recomputed quietly."""
+    import jax
+
+    calls = []
+
+    def work(a, b):
+        calls.append((a, b))
+        return [np.arange(a, b, dtype=np.float64)[:, None] * np.ones(3), np.arange(a, b),
+                np.asarray(2.5)]  # fmt: skip
+
+    template = [jax.ShapeDtypeStruct((1, 3), np.float64),
+                jax.ShapeDtypeStruct((1,), np.arange(1).dtype),
+                jax.ShapeDtypeStruct((), np.float64)]  # fmt: skip
+    codec = _resume.NpzLeaves(template)
+    meta = {"problem": 2}
+    parts, counts = _resume.run_chunked(work, 10, 4, tmp_path, meta, codec=codec)
+    assert counts == {"computed": 3, "reused": 0}
+    assert [int(p[0].shape[0]) for p in parts] == [4, 4, 2]
+    files = sorted(tmp_path.glob("chunk_*.npz"))
+    assert len(files) == 3
+    data = files[1].read_bytes()
+    files[1].write_bytes(data[: len(data) // 2])  # truncated
+    calls.clear()
+    with caplog.at_level(logging.INFO, logger="kdto"):
+        parts2, counts2 = _resume.run_chunked(work, 10, 4, tmp_path, meta, codec=codec)
+    assert counts2 == {"computed": 1, "reused": 2} and calls == [(4, 8)]
+    for p, q in zip(parts, parts2, strict=True):
+        assert all(np.array_equal(a, b) for a, b in zip(p, q, strict=True))
+    warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warned) == 1 and str(files[1]) in warned[0] and "recomput" in warned[0]
+    assert any("reused 2 of 3" in r.getMessage() for r in caplog.records)
+    caplog.clear()
+    calls.clear()
+    with caplog.at_level(logging.INFO, logger="kdto"):
+        _, counts3 = _resume.run_chunked(work, 10, 4, tmp_path, {"problem": 3}, codec=codec)
+    assert counts3 == {"computed": 3, "reused": 0} and len(calls) == 3
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
     assert _temps(tmp_path) == []
 
 

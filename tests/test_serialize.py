@@ -34,9 +34,9 @@ def _same(a, b):
 
 @pytest.fixture(scope="module")
 def sols():
-    opts = kdto.SolverOptions(inner="newton")
-    one = kdto.solve(_block(), {"w": 1.0}, num_segments=8, options=opts)
-    many = kdto.solve_batch(_block(), {"w": jnp.array([1.0, 2.0])}, num_segments=8, options=opts)
+    solver = kdto.AugmentedLagrangian(inner=kdto.BarrierNewton())
+    one = kdto.solve(_block(), {"w": 1.0}, num_segments=8, solver=solver)
+    many = kdto.solve_batch(_block(), {"w": jnp.array([1.0, 2.0])}, num_segments=8, solver=solver)
     return one, many
 
 

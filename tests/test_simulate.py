@@ -16,6 +16,7 @@ import pytest
 import kdto
 import kdto.detumble
 from kdto import _io
+from kdto.detumble import record as R
 from kdto.detumble import sim as S
 
 pytestmark = pytest.mark.xdist_group("simulate")
@@ -34,12 +35,14 @@ def _plan(name):
     sc = kdto.detumble.scenarios.get(name)
     pl = kdto.detumble.plan.plan(sc.params, sc.config, num_segments=SEGMENTS, measure_compile=False)
     print(f"planned {name} in {time.perf_counter() - t0:.0f} s")
-    # through JSON, as `kdto simulate` reads it
-    return json.loads(json.dumps(_io.to_jsonable(kdto.detumble.plan.plan_json(pl, name))))
+    # The planner's record through its JSON, as `kdto simulate` reads it from the file.
+    doc = json.loads(json.dumps(_io.to_jsonable(kdto.detumble.plan.plan_json(pl, name))))
+    return R.from_json(doc, name)
 
 
 @pytest.fixture(scope="session")
 def plans():
+    """name -> `kdto.detumble.record.PlanRecord`."""
     return {name: _plan(name) for name in ("paper-4.1", "paper-4.1-min-force")}
 
 
@@ -154,8 +157,7 @@ def test_initial_state_holds_the_welds_and_carries_the_planned_momentum(plans, e
     mujoco.mj_forward(m, d)
     assert np.abs(d.efc_J.reshape(d.nefc, m.nv) @ qvel).max() < 1e-7
     # planner's model: base + arms by eq. 6 (about the base CoM = world origin at t = 0)
-    q0, qd0 = (jnp.asarray(plan["joints"][k][0]) for k in ("q_rad", "qdot_rad_s"))
-    s0 = jnp.asarray(plan["problem"]["s_ini"])
+    q0, qd0, s0 = jnp.asarray(plan.q[0]), jnp.asarray(plan.qdot[0]), jnp.asarray(plan.s_ini)
     PL = kdto.detumble.robot.momentum(model, q0, jnp.zeros(6), qd0)
     P = PL[:3] + kdto.detumble.target.linear_momentum(model.target, s0)
     L = PL[3:] + kdto.detumble.target.angular_momentum(model.target, s0)
@@ -175,7 +177,7 @@ def test_the_plan_brings_the_target_to_rest_with_the_welds_closed(plans, execute
     ~1e-3 m/s); at 50 segments the residual is ~10x smaller.
     """
     r = executed[0]
-    s = np.asarray(plans["paper-4.1"]["dense"]["states"])
+    s = np.asarray(plans["paper-4.1"].states)
     w_peak = np.linalg.norm(
         kdto.detumble.rotations.angular_velocity(s[:, 3:6], s[:, 9:12]), axis=1
     ).max()
@@ -249,7 +251,8 @@ def test_batch_members_are_independent_and_masses_are_per_case(plans, executed, 
     heavier target in one batch; the nominal member reproduces the earlier batch (vmap ==
     loop), the heavier one moves the base differently (the feedback carries the extra load)."""
     plan = plans["paper-4.1"]
-    nominal = S.mass_properties(plan, sim.mj_model)
+    nominal = S.mass_properties(plan)
+    assert nominal == plan.mass_properties and nominal["target_mass"] == float(plan.target_mass)
     heavy = dict(nominal, target_mass=120.0, target_inertia=[24.0, 24.0, 24.0])
     a, b = S.simulate([plan, plan], mass_properties=[nominal, heavy], simulator=sim)
     np.testing.assert_allclose(a["qpos"], executed[0]["qpos"], rtol=0, atol=1e-12)
@@ -260,7 +263,8 @@ def test_batch_members_are_independent_and_masses_are_per_case(plans, executed, 
 
 
 def test_mass_properties_of_table4_cases():
-    """Base 100 kg / 20 kg m^2 and targets 100/110/120 kg with 20/22/24 kg m^2 (Table 4): the
+    """Base 100 kg / 20 kg m^2 and targets 100/110/120 kg with 20/22/24 kg m^2 (Table 4), from
+    an older plan case without inertias (read by `kdto.detumble.record.masses_from_json`): the
     inertias come from the scenario, the masses from the plan's `problem`."""
     for m, I in ((100.0, 20.0), (110.0, 22.0), (120.0, 24.0)):
         case = {
@@ -280,6 +284,42 @@ def test_mass_properties_of_table4_cases():
     assert mm.body_subtreemass[0] == pytest.approx(100.0 + 110.0 + 2 * 24.0)
 
 
+def test_plan_dicts_go_through_the_plan_reader(plans):
+    """`simulate` and friends take plan case dicts too: the reader's record of them."""
+    rec = plans["paper-4.1"]
+    d = json.loads(json.dumps(_io.to_jsonable(R.to_json(rec))))
+    back = S._as_record(d)
+    np.testing.assert_array_equal(back.q, rec.q)
+    assert back.mass_properties == rec.mass_properties
+    m = kdto.detumble.models.load_mujoco()
+    for a, b in zip(S.initial_state(d, m), S.initial_state(rec, m), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_the_numpy_rotations_match_the_jax_ones():
+    """The simulator's host-side rotations (`kdto.detumble.rotations`' NumPy section) against
+    the JAX functions of the same conventions."""
+    rot = kdto.detumble.rotations
+    rng = np.random.default_rng(3)
+    q = rng.normal(size=(5, 4))  # not normalised: both normalise
+    np.testing.assert_allclose(
+        rot.np_quat_to_matrix(q), rot.quat_to_matrix(jnp.asarray(q)), atol=1e-14
+    )
+    R_ = rot.np_quat_to_matrix(q)
+    np.testing.assert_allclose(
+        rot.np_matrix_to_euler_zyx(R_), rot.matrix_to_euler_zyx(jnp.asarray(R_)), atol=1e-14
+    )
+    qn = q / np.linalg.norm(q, axis=1, keepdims=True)
+    angle = np.linalg.norm(
+        np.asarray(jnp.stack([rot.rotation_vector(jnp.asarray(r)) for r in R_])), axis=1
+    )
+    np.testing.assert_allclose(rot.np_quat_angle(q), angle, atol=1e-12)
+    np.testing.assert_allclose(rot.np_quat_angle(qn), rot.np_quat_angle(q), atol=1e-15)
+    v = rng.normal(size=(5, 3))
+    np.testing.assert_allclose(rot.np_rotate(R_, v), np.einsum("kij,kj->ki", R_, v), atol=1e-15)
+    np.testing.assert_allclose(rot.np_rotate_inverse(R_, rot.np_rotate(R_, v)), v, atol=1e-14)
+
+
 def test_simulate_rejects_an_unknown_engine(plans):
     with pytest.raises(ValueError, match="engine"):
         S.simulate(plans["paper-4.1"], engine="bullet")
@@ -294,7 +334,8 @@ def test_simulate_scenario_writes_the_stable_keys_figures_and_renders(
     """A batch file of both plans: `simulate_scenario` writes NAME.sim.json with the stable
     keys (per case and at top level), the figures, and either the snapshots and GIF or a clear
     message that no GL backend works; the JSON reproduces the in-memory results."""
-    _io.write_json(tmp_path / "pair.json", {"scenario": "pair", "cases": list(plans.values())})
+    cases = [R.to_json(r) for r in plans.values()]  # the record's keys are all it needs
+    _io.write_json(tmp_path / "pair.json", {"scenario": "pair", "cases": cases})
     paths = S.simulate_scenario("pair", out=tmp_path)
     doc = _io.read_json(tmp_path / "pair.sim.json")
     assert doc["scenario"] == "pair" and doc["engine"] == "mjx"

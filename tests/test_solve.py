@@ -1,7 +1,7 @@
 """End-to-end tests of `kdto.solve` / `solve_batch` / `solve_refined` on problems with closed-form
 optima (`tests/problems.py`), the status codes, and the continuous-time re-evaluation.
 
-Every distinct (OCP, num_segments, method, options) compiles a new solver (5-10 s here), so the
+Every distinct (OCP, num_segments, method, solver) compiles a new solver (5-10 s here), so the
 tests share a few module-level configurations through `solved` (one solve per process)."""
 
 import functools
@@ -22,6 +22,7 @@ from problems import (
     MIN_TIME_T,
     PULSE,
     PULSE_COST,
+    SOLVERS,
     block_u,
     block_x,
     double_integrator,
@@ -30,26 +31,30 @@ from problems import (
 )
 
 import kdto
-from kdto import OCP, RESULTS, SolverOptions
+from kdto import OCP, RESULTS
 from kdto._continuous import evaluate_continuous
 
-NEWTON = SolverOptions(inner="newton")
+NEWTON = SOLVERS["al-newton"]
 # The defaults (constraint_tol 1e-7, optimality_tol 1e-6) stop the block move at J - 12 = -2.7e-7
 # (the last outer iteration leaves a scaled defect ~3e-10 and a KKT residual ~6e-7, and the cost
 # error is of the order of the residual); three more digits in both reach J - 12 = 3e-11.
-NEWTON_TIGHT = SolverOptions(inner="newton", constraint_tol=1e-10, optimality_tol=1e-9)
+NEWTON_TIGHT = kdto.AugmentedLagrangian(
+    inner=kdto.BarrierNewton(), constraint_tol=1e-10, optimality_tol=1e-9
+)
+# One outer iteration: stops at max_iterations.
+ONE_OUTER = kdto.AugmentedLagrangian(inner=kdto.BarrierNewton(), max_steps=1)
 N_SEG = 40
 
 
-def solved(name, num_segments=N_SEG, method="hermite_simpson", options=NEWTON):
+def solved(name, num_segments=N_SEG, method="hermite_simpson", solver=NEWTON):
     """The solution of a catalogue problem, computed once per test process."""
-    return _solved(name, num_segments, method, options)
+    return _solved(name, num_segments, method, solver)
 
 
 @functools.cache
-def _solved(name, num_segments, method, options):
+def _solved(name, num_segments, method, solver):
     ocp = {"block": BLOCK, "min_time": MIN_TIME, "path": BLOCK_PATH, "lq": LQ}[name]
-    return kdto.solve(ocp, num_segments=num_segments, method=method, options=options)
+    return kdto.solve(ocp, num_segments=num_segments, method=method, solver=solver)
 
 
 def _batch_params():
@@ -59,7 +64,7 @@ def _batch_params():
 
 @functools.cache
 def solved_batch():
-    return kdto.solve_batch(BLOCK_P, _batch_params(), num_segments=N_SEG, options=NEWTON)
+    return kdto.solve_batch(BLOCK_P, _batch_params(), num_segments=N_SEG, solver=NEWTON)
 
 
 def _member(p, i):
@@ -70,7 +75,7 @@ def _member(p, i):
 
 
 def test_block_move_hermite_simpson_is_exact():
-    sol = solved("block", options=NEWTON_TIGHT)
+    sol = solved("block", solver=NEWTON_TIGHT)
     assert int(sol.status) == RESULTS.converged and bool(sol.converged)
     assert abs(float(sol.cost) - BLOCK_COST) < 1e-8
     assert float(sol.T) == 1.0
@@ -145,7 +150,7 @@ def test_active_path_constraint():
 
 
 def test_lbfgs_inner_solver_converges_on_the_block_move():
-    sol = kdto.solve(BLOCK, num_segments=N_SEG, options=SolverOptions(inner="lbfgs"))
+    sol = kdto.solve(BLOCK, num_segments=N_SEG, solver=SOLVERS["al-lbfgs"])
     assert int(sol.status) == RESULTS.converged
     # L-BFGS stops at moderate accuracy (measured J - 12 = -5.7e-5 after ~13000 iterations).
     assert abs(float(sol.cost) - BLOCK_COST) < 1e-4
@@ -188,7 +193,7 @@ def test_solve_batch_equals_separate_solves():
     np.testing.assert_array_equal(np.asarray(batch.status), RESULTS.converged)
     np.testing.assert_allclose(np.asarray(batch.cost), 12.0 * np.asarray(p["xf"]) ** 2, rtol=1e-6)
     for i in range(16):
-        one = kdto.solve(BLOCK_P, _member(p, i), num_segments=N_SEG, options=NEWTON)
+        one = kdto.solve(BLOCK_P, _member(p, i), num_segments=N_SEG, solver=NEWTON)
         np.testing.assert_allclose(float(batch.cost[i]), float(one.cost), rtol=1e-8, atol=1e-8)
         np.testing.assert_allclose(float(batch.T[i]), float(one.T), rtol=1e-8, atol=1e-8)
         np.testing.assert_allclose(np.asarray(batch.x[i]), np.asarray(one.x), atol=1e-8)
@@ -201,7 +206,7 @@ def test_batch_with_an_infeasible_member_leaves_the_others_unchanged():
     assert float(p["xf"][bad]) > 3.0 / 4  # a bang-bang move with |u| <= 3 covers only 3/4
     p_bad = {"xf": p["xf"], "umax": p["umax"].at[bad].set(3.0)}
     good = solved_batch()
-    mixed = kdto.solve_batch(BLOCK_P, p_bad, num_segments=N_SEG, options=NEWTON)
+    mixed = kdto.solve_batch(BLOCK_P, p_bad, num_segments=N_SEG, solver=NEWTON)
     status = np.asarray(mixed.status)
     assert status[bad] != RESULTS.converged
     assert status[bad] in (RESULTS.max_iterations, RESULTS.infeasible)
@@ -224,16 +229,15 @@ def test_batch_with_an_infeasible_member_leaves_the_others_unchanged():
 
 
 def test_batch_map_mode_equals_vmap_with_per_member_iterations():
-    """`SolverOptions(batch="map")` (lax.map, each member stops on its own) returns what the
+    """`solve_batch(..., batch="map")` (lax.map, each member stops on its own) returns what the
     vmapped batch returns, bad member included, with a shared and with a batched guess."""
     p = _batch_params()
     p_bad = {"xf": p["xf"], "umax": p["umax"].at[5].set(3.0)}
-    opts = SolverOptions(inner="newton", batch="map")
     g = kdto.Guess(T=jnp.linspace(1.0, 2.0, 16))
     for guess, batched in ((None, False), (g, True)):
         kw = dict(num_segments=N_SEG, guess=guess, guess_batched=batched)
-        vm = kdto.solve_batch(BLOCK_P, p_bad, options=NEWTON, **kw)
-        mp = kdto.solve_batch(BLOCK_P, p_bad, options=opts, **kw)
+        vm = kdto.solve_batch(BLOCK_P, p_bad, solver=NEWTON, **kw)
+        mp = kdto.solve_batch(BLOCK_P, p_bad, solver=NEWTON, batch="map", **kw)
         np.testing.assert_array_equal(np.asarray(mp.status), np.asarray(vm.status))
         assert int(mp.status[5]) != RESULTS.converged
         np.testing.assert_array_equal(
@@ -243,21 +247,20 @@ def test_batch_map_mode_equals_vmap_with_per_member_iterations():
             np.testing.assert_allclose(
                 np.asarray(getattr(mp, field)), np.asarray(getattr(vm, field)), rtol=1e-8, atol=1e-8
             )
-    with pytest.raises(ValueError, match="batch"):
-        kdto.solve_batch(BLOCK_P, p, num_segments=N_SEG, options=SolverOptions(batch="pmap"))
+    with pytest.raises(ValueError, match="batch must be 'vmap' or 'map'; got 'pmap'"):
+        kdto.solve_batch(BLOCK_P, p, num_segments=N_SEG, batch="pmap")
 
 
-@pytest.mark.parametrize("inner", ["newton", "ipm"])
-def test_solve_stream_equals_solve_batch_member_by_member(inner):
+@pytest.mark.parametrize("solver", [SOLVERS["al-newton"], SOLVERS["ipm"]], ids=["al-newton", "ipm"])
+def test_solve_stream_equals_solve_batch_member_by_member(solver):
     """`solve_stream` with fewer slots than members (finished slots refilled every `chunk`
     iterations) returns, in member order, what `solve_batch` returns: same statuses and
     iteration counts, the bad member included."""
     p = _batch_params()
     p_bad = {"xf": p["xf"], "umax": p["umax"].at[5].set(3.0)}
-    opts = SolverOptions(inner=inner)
     # A batched guess under the interior point (refills copy each member's own guess).
-    guess = kdto.Guess(T=jnp.ones(16)) if inner == "ipm" else None
-    kw = dict(num_segments=N_SEG, options=opts, guess=guess, guess_batched=guess is not None)
+    guess = kdto.Guess(T=jnp.ones(16)) if isinstance(solver, kdto.InteriorPoint) else None
+    kw = dict(num_segments=N_SEG, solver=solver, guess=guess, guess_batched=guess is not None)
     ref = kdto.solve_batch(BLOCK_P, p_bad, **kw)
     seen = []
     st = kdto.solve_stream(
@@ -290,7 +293,7 @@ def test_batch_guess_shapes_are_checked():
     """A guess with a batch axis passed as a shared one, a batched guess whose axis does not
     match the batch, or guess_batched without a guess: a ValueError before anything compiles."""
     p = _batch_params()
-    kw = dict(num_segments=N_SEG, options=NEWTON)
+    kw = dict(num_segments=N_SEG, solver=NEWTON)
     with pytest.raises(ValueError, match="guess_batched=True"):
         kdto.solve_batch(BLOCK_P, p, guess=kdto.Guess(T=jnp.ones(16)), **kw)
     with pytest.raises(ValueError, match="batch axis of size 16"):
@@ -309,7 +312,7 @@ def test_solve_under_outer_jit_and_vmap_equals_eager_and_solve_batch():
     @jax.jit
     @jax.vmap
     def run(q):
-        sol = kdto.solve(BLOCK_P, q, num_segments=N_SEG, options=NEWTON)
+        sol = kdto.solve(BLOCK_P, q, num_segments=N_SEG, solver=NEWTON)
         return sol.cost, sol.x, sol.status
 
     cost, x, status = (np.asarray(a) for a in run(p))
@@ -318,7 +321,7 @@ def test_solve_under_outer_jit_and_vmap_equals_eager_and_solve_batch():
     np.testing.assert_allclose(x, np.asarray(batch.x), atol=1e-10)
     np.testing.assert_array_equal(status, np.asarray(batch.status))
     for i in (0, 9):
-        eager = kdto.solve(BLOCK_P, _member(p, i), num_segments=N_SEG, options=NEWTON)
+        eager = kdto.solve(BLOCK_P, _member(p, i), num_segments=N_SEG, solver=NEWTON)
         assert int(eager.status) == RESULTS.converged
         np.testing.assert_allclose(cost[i], float(eager.cost), rtol=1e-8)
         np.testing.assert_allclose(x[i], np.asarray(eager.x), atol=1e-8)
@@ -336,7 +339,7 @@ def test_warm_start_takes_fewer_iterations(num_segments):
     """From a previous `Solution` (interpolated onto the new mesh by its own method)."""
     first = solved("min_time", N_SEG)
     cold = solved("min_time", num_segments)
-    warm = kdto.solve(MIN_TIME, num_segments=num_segments, guess=first, options=NEWTON)
+    warm = kdto.solve(MIN_TIME, num_segments=num_segments, guess=first, solver=NEWTON)
     assert int(cold.status) == int(warm.status) == RESULTS.converged
     assert _total_iterations(warm) < _total_iterations(cold)
     assert abs(float(warm.T) - MIN_TIME_T) < 1e-5
@@ -347,7 +350,7 @@ def test_warm_start_takes_fewer_iterations(num_segments):
 def test_solve_refined_bisects_where_the_error_is():
     tol = 1e-3
     sol, history = kdto.solve_refined(
-        PULSE, num_segments=10, error_tol=tol, max_rounds=1, options=NEWTON
+        PULSE, num_segments=10, error_tol=tol, max_rounds=1, solver=NEWTON
     )
     assert len(history) == 2 and sol is history[-1]
     for h in history:
@@ -374,7 +377,7 @@ def test_solve_refined_bisects_where_the_error_is():
 
 
 def test_segment_error_vanishes_where_the_method_is_exact():
-    sol = solved("block", options=NEWTON_TIGHT)
+    sol = solved("block", solver=NEWTON_TIGHT)
     assert sol.segment_error.shape == (N_SEG, 2)
     # The block move is exact for Hermite-Simpson: no residual anywhere.
     assert float(sol.segment_error.max()) < 1e-8
@@ -384,7 +387,7 @@ def test_segment_error_vanishes_where_the_method_is_exact():
 
 
 def test_continuous_evaluation_of_hermite_simpson_block_move_is_exact():
-    sol = solved("block", options=NEWTON_TIGHT)
+    sol = solved("block", solver=NEWTON_TIGHT)
     ev = evaluate_continuous(BLOCK, {}, sol)
     assert bool(ev.success)
     np.testing.assert_allclose(np.asarray(ev.x_final), [1.0, 0.0], atol=1e-9)
@@ -446,7 +449,7 @@ def test_results_codes_are_distinct_ints_with_messages():
 
 
 def test_tiny_iteration_budget_reports_max_iterations():
-    sol = kdto.solve(BLOCK, num_segments=N_SEG, options=SolverOptions(inner="newton", max_outer=1))
+    sol = kdto.solve(BLOCK, num_segments=N_SEG, solver=ONE_OUTER)
     assert int(sol.status) == RESULTS.max_iterations
     assert not bool(sol.converged)
     assert int(sol.iterations.outer) == 1
@@ -469,7 +472,7 @@ NAN_OCP = OCP(
 
 
 def test_nan_dynamics_report_diverged_without_raising():
-    sol = kdto.solve(NAN_OCP, num_segments=10, options=NEWTON)
+    sol = kdto.solve(NAN_OCP, num_segments=10, solver=NEWTON)
     assert int(sol.status) == RESULTS.diverged
     assert not bool(sol.converged)
     assert "non-finite" in sol.message()

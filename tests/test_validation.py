@@ -10,6 +10,7 @@ float32, the issue's case) and few option sets, so the file compiles a handful o
 the validation tests compile nothing (they raise before `jit`).
 """
 
+import dataclasses
 import math
 import warnings
 
@@ -18,15 +19,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from problems import BLOCK, BLOCK_P, block
+from problems import BLOCK, BLOCK_P, SOLVERS, block
 
 import kdto
-from kdto import RESULTS, Guess, SolverOptions
+from kdto import RESULTS, Guess
 from kdto._solution import DEFAULT_TOLERANCES
 from kdto.ocp import validate_parameters
 
-NEWTON = SolverOptions(inner="newton")
-ONE_OUTER = SolverOptions(inner="newton", max_outer=1)  # stops at max_iterations
+NEWTON = SOLVERS["al-newton"]
+ONE_OUTER = kdto.AugmentedLagrangian(inner=kdto.BarrierNewton(), max_steps=1)  # max_iterations
 N = 10
 
 
@@ -37,9 +38,9 @@ def _weighted_effort(t, x, u, p):
 W_BLOCK = block(running_cost=_weighted_effort)
 
 
-def cost_and_status(ocp, options, num_segments=N):
+def cost_and_status(ocp, solver, num_segments=N):
     def f(p):
-        sol = kdto.solve(ocp, p, num_segments=num_segments, options=options)
+        sol = kdto.solve(ocp, p, num_segments=num_segments, solver=solver)
         return sol.cost, sol.status
 
     return jax.value_and_grad(f, has_aux=True)
@@ -69,7 +70,7 @@ def test_gradient_of_an_infeasible_solve_is_nan():
     assert np.isfinite(float(J))
     assert math.isnan(float(g["xf"])) and math.isnan(float(g["umax"]))
     # Every output of the solve follows the policy, not only the cost.
-    gx = jax.grad(lambda q: kdto.solve(BLOCK_P, q, num_segments=N, options=NEWTON).x[3, 0])(p)
+    gx = jax.grad(lambda q: kdto.solve(BLOCK_P, q, num_segments=N, solver=NEWTON).x[3, 0])(p)
     assert math.isnan(float(gx["xf"]))
 
 
@@ -77,7 +78,7 @@ def test_nan_gradients_only_for_the_members_that_did_not_converge():
     xf = jnp.array([0.5, 1.0, 3.0, 0.8])  # member 2 is infeasible
 
     def f(p):
-        sol = kdto.solve_batch(BLOCK_P, p, num_segments=N, options=NEWTON)
+        sol = kdto.solve_batch(BLOCK_P, p, num_segments=N, solver=NEWTON)
         return jnp.sum(sol.cost), sol.status
 
     (_, status), g = jax.value_and_grad(f, has_aux=True)({"xf": xf, "umax": jnp.full(4, 10.0)})
@@ -92,8 +93,8 @@ def test_nan_gradients_only_for_the_members_that_did_not_converge():
 
 def test_throw_raises_on_a_non_converged_solve_and_is_silent_otherwise():
     with pytest.raises(eqx.EquinoxRuntimeError, match="did not converge.*max_iterations"):
-        kdto.solve(W_BLOCK, {"w": 1.0}, num_segments=N, options=ONE_OUTER, throw=True)
-    sol = kdto.solve(W_BLOCK, {"w": 1.0}, num_segments=N, options=NEWTON, throw=True)
+        kdto.solve(W_BLOCK, {"w": 1.0}, num_segments=N, solver=ONE_OUTER, throw=True)
+    sol = kdto.solve(W_BLOCK, {"w": 1.0}, num_segments=N, solver=NEWTON, throw=True)
     assert int(sol.status) == RESULTS.converged
     assert abs(float(sol.cost) - 12.0) < 1e-5
 
@@ -102,7 +103,7 @@ def test_throw_raises_on_a_non_converged_solve_and_is_silent_otherwise():
 
 
 def _solve(ocp, p=None, **kw):
-    return kdto.solve(ocp, p, num_segments=N, options=NEWTON, **kw)
+    return kdto.solve(ocp, p, num_segments=N, solver=NEWTON, **kw)
 
 
 @pytest.mark.parametrize(
@@ -136,7 +137,7 @@ def test_user_functions_must_return_real_arrays_of_the_solve_dtype():
         _solve(block(running_cost=lambda t, x, u, p: (1 + 1j) * u[0] ** 2))
     wide = block(dynamics=lambda t, x, u, p: jnp.stack([x[1], u[0]]).astype(jnp.float64))
     with pytest.raises(ValueError, match="'dynamics' returns float64 in a float32 solve"):
-        kdto.solve(wide, num_segments=N, options=SolverOptions(dtype="float32"))
+        kdto.solve(wide, num_segments=N, dtype="float32")
 
 
 def test_a_missing_parameter_key_is_named():
@@ -145,7 +146,7 @@ def test_a_missing_parameter_key_is_named():
     ):
         _solve(W_BLOCK, {"v": 1.0})
     with pytest.raises(ValueError, match="reads the key 'xf'"):
-        kdto.solve_batch(BLOCK_P, {"umax": jnp.ones(3)}, num_segments=N, options=NEWTON)
+        kdto.solve_batch(BLOCK_P, {"umax": jnp.ones(3)}, num_segments=N, solver=NEWTON)
 
 
 def test_an_exception_in_a_user_function_names_the_field_and_the_call():
@@ -163,7 +164,7 @@ def test_user_functions_are_checked_for_traced_parameters_too():
     with pytest.raises(ValueError, match="'running_cost' must return a scalar"):
         jax.jit(lambda p: _solve(bad, p).cost)({"w": 1.0})
     with pytest.raises(ValueError, match="'running_cost' must return a scalar"):
-        kdto.solve_batch(bad, {"w": jnp.ones(3)}, num_segments=N, options=NEWTON)
+        kdto.solve_batch(bad, {"w": jnp.ones(3)}, num_segments=N, solver=NEWTON)
 
 
 def test_callable_fields_are_shape_checked_with_eval_shape():
@@ -256,7 +257,7 @@ def test_complex_parameters_and_non_finite_guesses_raise():
 def test_num_segments_has_an_upper_bound_with_a_memory_estimate():
     big = 10**7
     with pytest.raises(ValueError, match=r"num_segments = 10000000 exceeds the limit") as info:
-        kdto.solve(BLOCK, num_segments=big, options=NEWTON)
+        kdto.solve(BLOCK, num_segments=big, solver=NEWTON)
     message = str(info.value)
     # 2 * 10^7 + 1 Hermite-Simpson points x 3 variables, 8-byte floats: > 20 GiB of solver arrays.
     assert "20000001 collocation points x 3 variables" in message
@@ -271,19 +272,20 @@ def test_num_segments_has_an_upper_bound_with_a_memory_estimate():
 # ---------------------------------------------------------------- float32
 
 
-def test_float32_tolerances_default_to_what_float32_reaches():
-    f64, f32 = SolverOptions(), SolverOptions(dtype="float32")
-    assert (f64.constraint_tol, f64.optimality_tol) == DEFAULT_TOLERANCES["float64"] == (1e-7, 1e-6)
-    assert (f32.constraint_tol, f32.optimality_tol) == DEFAULT_TOLERANCES["float32"]
-    explicit = SolverOptions(dtype="float32", constraint_tol=1e-7, optimality_tol=1e-6)
-    assert (explicit.constraint_tol, explicit.optimality_tol) == (1e-7, 1e-6)
+@pytest.mark.parametrize("solver", list(SOLVERS.values()), ids=list(SOLVERS))
+def test_float32_tolerances_default_to_what_float32_reaches(solver):
+    assert solver.tolerances(jnp.float64) == DEFAULT_TOLERANCES["float64"] == (1e-7, 1e-6)
+    assert solver.tolerances(jnp.float32) == DEFAULT_TOLERANCES["float32"]
+    explicit = dataclasses.replace(solver, constraint_tol=1e-7, optimality_tol=1e-6)
+    assert explicit.tolerances(jnp.float32) == (1e-7, 1e-6)
 
 
 def test_float32_interior_point_converges_on_the_block_move_with_its_defaults():
-    options = SolverOptions(inner="ipm", dtype="float32")
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # the defaults are reachable: no warning
-        sol = kdto.solve(W_BLOCK, {"w": 1.0}, num_segments=50, options=options)
+        sol = kdto.solve(
+            W_BLOCK, {"w": 1.0}, num_segments=50, solver=kdto.InteriorPoint(), dtype="float32"
+        )
     assert sol.cost.dtype == jnp.float32
     assert int(sol.status) == RESULTS.converged
     assert abs(float(sol.cost) - 12.0) < 12.0 * 1e-4
@@ -293,11 +295,11 @@ def test_float32_exact_optimum_is_never_reported_infeasible():
     # The issue's case: Newton inner solver, float32, float64's tolerances (now explicit).  The
     # solve reaches the optimum up to rounding but not the tolerances: max_iterations, with a
     # warning at entry, never `infeasible`.
-    options = SolverOptions(
-        inner="newton", dtype="float32", constraint_tol=1e-7, optimality_tol=1e-6
+    solver = kdto.AugmentedLagrangian(
+        inner=kdto.BarrierNewton(), constraint_tol=1e-7, optimality_tol=1e-6
     )
     with pytest.warns(UserWarning, match="below what float32 reaches"):
-        sol = kdto.solve(W_BLOCK, {"w": 1.0}, num_segments=50, options=options)
+        sol = kdto.solve(W_BLOCK, {"w": 1.0}, num_segments=50, solver=solver, dtype="float32")
     assert int(sol.status) != RESULTS.infeasible
     assert abs(float(sol.cost) - 12.0) < 12.0 * 1e-4
     assert float(sol.max_defect) < 1e-5

@@ -19,7 +19,6 @@ read (truncated, corrupt) is recomputed with a warning, and a resume logs what i
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 import math
 from collections.abc import Callable, Sequence
@@ -32,10 +31,10 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from kdto._io import atomic_write
-from kdto._solution import Solution, SolverOptions
-from kdto._solve import _batched_solve, _cast, _check_guess, _dtype, _transcription
-from kdto.ocp import OCP, validate_parameters
+from kdto._solution import Solution
+from kdto._solve import _batch_inputs, _batched_solve, _cast
+from kdto.batching import store
+from kdto.ocp import OCP
 
 __all__ = ["initialize", "resolve_devices", "solve_sharded", "pad_batch"]
 
@@ -84,11 +83,11 @@ def pad_batch(tree, multiple: int):
     return jax.tree_util.tree_map(pad, tree), b
 
 
-def _sharded_fn(ocp, tr, options, guess, guess_batched, mesh):
+def _sharded_fn(ocp, tr, setup, guess, guess_batched, mesh, batch):
     shard = NamedSharding(mesh, P("batch"))
 
     def run(p, g):
-        return _batched_solve(ocp, p, g, tr, options, guess_batched)
+        return _batched_solve(ocp, p, g, tr, setup, guess_batched, batch)
 
     return eqx.filter_jit(run), shard
 
@@ -146,40 +145,6 @@ def _fingerprint(obj) -> str:
     return h.hexdigest()
 
 
-def _meta_key(meta: dict) -> str:
-    return hashlib.sha256(json.dumps(meta, sort_keys=True, default=str).encode()).hexdigest()[:16]
-
-
-def _save_chunk(path: Path, leaves: list, tag: str) -> None:
-    arrays = {f"l{i}": np.asarray(x) for i, x in enumerate(leaves)}
-    atomic_write(path, lambda f: np.savez(f, tag=np.array(tag), **arrays))
-
-
-def _load_chunk(path: Path, tag: str, n_leaves: int, template=None, size: int | None = None):
-    """A finished chunk's leaves, or None to recompute it: another problem's chunk, or one that
-    cannot be read (truncated or corrupt `.npz`, missing leaves, wrong shapes or dtypes against
-    `template` / `size` members: any error, with a warning)."""
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            if str(z["tag"]) != tag:
-                log.debug("kdto: %s belongs to another problem definition; recomputing", path)
-                return None
-            leaves = [np.asarray(z[f"l{i}"]) for i in range(n_leaves)]
-            if len(z.files) != n_leaves + 1:
-                raise ValueError(f"{len(z.files) - 1} leaves, expected {n_leaves}")
-        for i, x in enumerate(leaves if template is not None else ()):
-            t = template[i]
-            want = t.shape if len(t.shape) == 0 or size is None else (size, *t.shape[1:])
-            if x.shape != tuple(want) or x.dtype != t.dtype:
-                raise ValueError(
-                    f"leaf {i}: {x.dtype}{list(x.shape)}, expected {t.dtype}{list(want)}"
-                )
-        return leaves
-    except Exception as e:  # a damaged chunk is recomputed, never fatal
-        log.warning("kdto: chunk %s is unreadable (%s); recomputing it", path, e)
-        return None
-
-
 def solve_sharded(
     ocp: OCP,
     p_batch,
@@ -193,21 +158,24 @@ def solve_sharded(
     guess=None,
     guess_batched: bool = False,
     mesh=None,
-    options: SolverOptions | None = None,
+    solver=None,
+    dtype: str = "float64",
+    state_scale=None,
+    control_scale=None,
+    batch: str = "vmap",
 ) -> Solution:
     """`kdto.solve_batch` spread over `devices` (None: one device; "all": every device JAX sees,
     across hosts; or a list), in chunks of `chunk_size` members (rounded up to a multiple of the
     device count), resumable through `workdir`.  Returns the gathered `Solution` with the
-    original batch size; per-member status is kept."""
-    if not isinstance(ocp, OCP):
-        raise ValueError(f"expected a kdto.OCP; got {type(ocp).__name__}")
-    options = options or SolverOptions()
-    dtype = _dtype(options)
-    validate_parameters(ocp, p_batch, batched=True)
-    guess = guess if guess_batched else _check_guess(ocp, guess)
+    original batch size; per-member status is kept.  Other arguments as `kdto.solve_batch`."""
+    # The same checks and casts as an unsharded batch (one function does both).
+    ocp_c, _, guess, tr, setup = _batch_inputs(
+        ocp, p_batch, guess, guess_batched, num_segments, method, mesh, solver, dtype,
+        state_scale, control_scale, batch,
+    )  # fmt: skip
+    dtype = tr.mesh.dtype
     devs = resolve_devices(devices)
     nd = len(devs)
-    tr = _transcription(num_segments, method, mesh, dtype)
     dmesh = Mesh(np.asarray(devs), ("batch",))
     p_host = jax.tree_util.tree_map(np.asarray, p_batch)
     b = _batch_size(p_host)
@@ -215,73 +183,48 @@ def solve_sharded(
     if chunk < 1:
         raise ValueError("chunk_size must be >= 1")
     chunk = int(math.ceil(min(chunk, b) / nd) * nd)
-    ocp_c, opts = _cast(ocp, dtype), options
-    fn, shard = _sharded_fn(ocp_c, tr, opts, guess, guess_batched, dmesh)
+    fn, shard = _sharded_fn(ocp_c, tr, setup, guess, guess_batched, dmesh, batch)
     g_host = jax.tree_util.tree_map(np.asarray, guess) if guess is not None else None
 
     # The structure of one result, for loading saved chunks.
     template = jax.eval_shape(
-        lambda p, g: _batched_solve(ocp_c, p, g, tr, opts, guess_batched),
+        lambda p, g: _batched_solve(ocp_c, p, g, tr, setup, guess_batched, batch),
         _cast(jax.tree_util.tree_map(lambda x: x[:1], p_host), dtype),
         _cast(jax.tree_util.tree_map(lambda x: x[:1], g_host), dtype)
         if guess_batched
         else _cast(g_host, dtype),
     )
     leaves_t, treedef = jax.tree_util.tree_flatten(template)
-    tag = _meta_key(
-        {
-            "segments": tr.num_segments,
-            "method": method,
-            "options": repr(options),
-            "ocp": _fingerprint(ocp),
-            "p": hashlib.sha256(
-                b"".join(
-                    np.ascontiguousarray(x).tobytes() for x in jax.tree_util.tree_leaves(p_host)
-                )
-            ).hexdigest(),
-        }
+    meta = {
+        "segments": tr.num_segments,
+        "method": method,
+        "setup": repr(setup),
+        "batch": batch,
+        "dtype": str(jnp.dtype(dtype)),
+        "ocp": _fingerprint(ocp),
+        "p": hashlib.sha256(
+            b"".join(np.ascontiguousarray(x).tobytes() for x in jax.tree_util.tree_leaves(p_host))
+        ).hexdigest(),
+    }
+
+    def work(a, stop):
+        sub = jax.tree_util.tree_map(lambda x: x[a:stop], p_host)
+        sub, n_real = pad_batch(sub, nd)
+        gsub = g_host
+        if guess_batched:
+            gsub, _ = pad_batch(jax.tree_util.tree_map(lambda x: x[a:stop], g_host), nd)
+            gsub = _to_global(_cast(gsub, dtype), shard)
+        elif gsub is not None:
+            gsub = _cast(gsub, dtype)
+        out = _gather(fn(_to_global(_cast(sub, dtype), shard), gsub))
+        return [
+            np.asarray(x)[:n_real] if np.ndim(x) > 0 else np.asarray(x)
+            for x in jax.tree_util.tree_leaves(out)
+        ]
+
+    parts, _ = store.run_chunked(
+        work, b, chunk, workdir, meta, progress, codec=store.NpzLeaves(leaves_t)
     )
-    wd = Path(workdir) if workdir is not None else None
-    if wd is not None:
-        wd.mkdir(parents=True, exist_ok=True)
-    starts = list(range(0, b, chunk))
-    parts = []
-    reused = 0
-    for k, a in enumerate(starts):
-        stop = min(a + chunk, b)
-        path = wd / f"chunk_{a:09d}_{stop:09d}.npz" if wd is not None else None
-        leaves = (
-            _load_chunk(path, tag, len(leaves_t), leaves_t, stop - a)
-            if path is not None and path.exists()
-            else None
-        )
-        if leaves is not None:
-            reused += 1
-        else:
-            sub = jax.tree_util.tree_map(lambda x: x[a:stop], p_host)
-            sub, n_real = pad_batch(sub, nd)
-            gsub = g_host
-            if guess_batched:
-                gsub, _ = pad_batch(jax.tree_util.tree_map(lambda x: x[a:stop], g_host), nd)
-                gsub = _to_global(_cast(gsub, dtype), shard)
-            elif gsub is not None:
-                gsub = _cast(gsub, dtype)
-            out = fn(_to_global(_cast(sub, dtype), shard), gsub)
-            out = _gather(out)
-            leaves = [
-                np.asarray(x)[:n_real] if np.ndim(x) > 0 else np.asarray(x)
-                for x in jax.tree_util.tree_leaves(out)
-            ]
-            if path is not None:
-                _save_chunk(path, leaves, tag)
-        parts.append(leaves)
-        if progress is not None:
-            progress(k + 1, len(starts))
-    if reused:
-        log.info(
-            "kdto: resumed from %s: reused %d of %d chunk(s), computed %d",
-            wd, reused, len(starts), len(starts) - reused,
-        )  # fmt: skip
     joined = [
         np.concatenate([pt[i] for pt in parts], axis=0) if np.ndim(parts[0][i]) > 0 else parts[0][i]
         for i in range(len(leaves_t))

@@ -1,7 +1,7 @@
 """A stream of problems through a fixed number of batch slots (`kdto.solve_stream`).
 
 A vmapped `solve_batch` runs until its slowest member is done: on random detumbling states
-the iteration counts spread from ~15 to ~230 (benchmarks/RESULTS.md), so most of a large batch's
+the iteration counts spread from ~15 to ~230 (docs/archive/results-history.md, "Iteration counts of a batch"), so most of a large batch's
 member-iterations are spent on members that have already finished.  Here `slots` problems are in
 flight at once; every `chunk` iterations the finished ones leave and waiting problems take their
 slots (a fresh `init` there), so the batch stays full of unfinished work.
@@ -23,36 +23,36 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from kdto._solution import Solution, SolverOptions
-from kdto._solve import _batch_inputs, _build_nlp, _finish, _prepare, _solver
+from kdto._solution import Solution
+from kdto._solve import _batch_inputs, _build_nlp, _finish, _prepare
 from kdto.ocp import OCP
+from kdto.solvers import driver
 
 __all__ = ["solve_stream"]
 
 
-def _init_one(ocp, p, guess, tr, options):
-    scaling, z0 = _prepare(ocp, p, guess, tr, options)
-    nlp = _build_nlp(ocp, tr, p, scaling, options.linear_solver)
-    return scaling, _solver(options).init(nlp, z0)
+def _init_one(ocp, p, guess, tr, setup):
+    scaling, z0 = _prepare(ocp, p, guess, tr, setup)
+    nlp = _build_nlp(ocp, tr, p, scaling, setup.solver.linear_solver)
+    return scaling, setup.solver.init(nlp, z0)
 
 
-def _run_one(ocp, p, scaling, st, tr, options, k):
-    """At most `k` more steps of one member's solver (none once it has terminated)."""
-    nlp = _build_nlp(ocp, tr, p, scaling, options.linear_solver)
-    solver = _solver(options)
-
-    def cond(c):
-        return ~solver.terminate(nlp, c[0]) & (c[1] < k)
-
-    def body(c):
-        return solver.step(nlp, c[0]), c[1] + 1
-
-    return jax.lax.while_loop(cond, body, (st, jnp.zeros((), jnp.int32)))[0]
+def _run_one(ocp, p, scaling, st, tr, setup, k):
+    """At most `k` more steps of one member's solver (none once it has terminated), and
+    whether it has terminated."""
+    nlp = _build_nlp(ocp, tr, p, scaling, setup.solver.linear_solver)
+    st = driver.advance(setup.solver, nlp, st, k)
+    return st, setup.solver.terminate(nlp, st)
 
 
-def _init_slots(ocp, p, guess, tr, options, guess_batched):
+def _result_one(ocp, p, scaling, st, tr, setup):
+    nlp = _build_nlp(ocp, tr, p, scaling, setup.solver.linear_solver)
+    return _finish(ocp, p, tr, scaling, setup.solver.postprocess(nlp, st))
+
+
+def _init_slots(ocp, p, guess, tr, setup, guess_batched):
     return eqx.filter_vmap(
-        lambda pp, g: _init_one(ocp, pp, g, tr, options), in_axes=(0, 0 if guess_batched else None)
+        lambda pp, g: _init_one(ocp, pp, g, tr, setup), in_axes=(0, 0 if guess_batched else None)
     )(p, guess)
 
 
@@ -62,19 +62,17 @@ def _init_slots(ocp, p, guess, tr, options, guess_batched):
 
 
 @eqx.filter_jit
-def _start(ocp, p_batch, guess, tr, options, guess_batched, slots):
+def _start(ocp, p_batch, guess, tr, setup, guess_batched, slots):
     first = lambda tree: jax.tree_util.tree_map(lambda a: a[:slots], tree)
     p_s = first(p_batch)
     g_s = first(guess) if guess_batched else guess
-    scaling, st = _init_slots(ocp, p_s, g_s, tr, options, guess_batched)
+    scaling, st = _init_slots(ocp, p_s, g_s, tr, setup, guess_batched)
     return p_s, g_s, scaling, st
 
 
 @eqx.filter_jit
-def _run_slots(ocp, p, scaling, st, tr, options, k):
-    return eqx.filter_vmap(lambda pp, sc, s: _run_one(ocp, pp, sc, s, tr, options, k))(
-        p, scaling, st
-    )
+def _run_slots(ocp, p, scaling, st, tr, setup, k):
+    return eqx.filter_vmap(lambda pp, sc, s: _run_one(ocp, pp, sc, s, tr, setup, k))(p, scaling, st)
 
 
 def _where_rows(mask, new, old):
@@ -84,14 +82,14 @@ def _where_rows(mask, new, old):
 
 
 @eqx.filter_jit
-def _refill(ocp, p_batch, guess, tr, options, guess_batched, p_s, g_s, scaling, st, load, new):
+def _refill(ocp, p_batch, guess, tr, setup, guess_batched, p_s, g_s, scaling, st, load, new):
     """Slots where `load` take member `new` of the batch and start afresh; the others keep
     their state."""
     take = lambda tree: jax.tree_util.tree_map(lambda a: a[new], tree)
     p_s = _where_rows(load, take(p_batch), p_s)
     if guess_batched:
         g_s = _where_rows(load, take(guess), g_s)
-    fresh = _init_slots(ocp, p_s, g_s, tr, options, guess_batched)
+    fresh = _init_slots(ocp, p_s, g_s, tr, setup, guess_batched)
     scaling, st = _where_rows(load, fresh, (scaling, st))
     return p_s, g_s, scaling, st
 
@@ -106,10 +104,10 @@ def _collect(buf, scaling, st, done_now, member):
 
 
 @eqx.filter_jit
-def _finish_all(ocp, p, buf, tr):
+def _finish_all(ocp, p, buf, tr, setup):
     n = jax.tree_util.tree_leaves(p)[0].shape[0]
     scaling, st = jax.tree_util.tree_map(lambda a: a[:n], buf)
-    return eqx.filter_vmap(lambda pp, sc, s: _finish(ocp, pp, tr, sc, s))(p, scaling, st)
+    return eqx.filter_vmap(lambda pp, sc, s: _result_one(ocp, pp, sc, s, tr, setup))(p, scaling, st)
 
 
 def solve_stream(
@@ -123,7 +121,10 @@ def solve_stream(
     guess=None,
     guess_batched: bool = False,
     mesh=None,
-    options: SolverOptions | None = None,
+    solver=None,
+    dtype: str = "float64",
+    state_scale=None,
+    control_scale=None,
     progress: Callable[[int, int], None] | None = None,
 ) -> Solution:
     """Solve every member of `p_batch` (leading axis of every leaf) with at most `slots` in
@@ -140,21 +141,22 @@ def solve_stream(
             "solve_stream runs a host-side loop and cannot be traced (jit, grad, vmap); "
             "use solve_batch"
         )
-    ocp, p_batch, guess, tr, options = _batch_inputs(
-        ocp, p_batch, guess, guess_batched, num_segments, method, mesh, options
-    )
+    ocp, p_batch, guess, tr, setup = _batch_inputs(
+        ocp, p_batch, guess, guess_batched, num_segments, method, mesh, solver, dtype,
+        state_scale, control_scale,
+    )  # fmt: skip
     n = int(jax.tree_util.tree_leaves(p_batch)[0].shape[0])
     slots = min(slots, n)
     member = np.arange(slots)  # the member in each slot; -1: finished, nothing left to load
     pending = slots
-    p_s, g_s, scaling, st = _start(ocp, p_batch, guess, tr, options, guess_batched, slots)
+    p_s, g_s, scaling, st = _start(ocp, p_batch, guess, tr, setup, guess_batched, slots)
     buf = jax.tree_util.tree_map(
         lambda a: jnp.zeros((n + 1,) + a.shape[1:], a.dtype), (scaling, st)
     )
     finished = 0
     while True:
-        st = _run_slots(ocp, p_s, scaling, st, tr, options, chunk)
-        done = np.asarray(st.done) & (member >= 0)
+        st, terminated = _run_slots(ocp, p_s, scaling, st, tr, setup, chunk)
+        done = np.asarray(terminated) & (member >= 0)
         if done.any():
             buf = _collect(buf, scaling, st, done, np.maximum(member, 0))
             finished += int(done.sum())
@@ -166,11 +168,11 @@ def solve_stream(
                 mask = np.zeros(slots, bool)
                 mask[load] = True
                 p_s, g_s, scaling, st = _refill(
-                    ocp, p_batch, guess, tr, options, guess_batched, p_s, g_s, scaling, st,
+                    ocp, p_batch, guess, tr, setup, guess_batched, p_s, g_s, scaling, st,
                     mask, np.maximum(member, 0),
                 )  # fmt: skip
         if progress is not None:
             progress(finished, n)
         if np.all(member < 0):
             break
-    return _finish_all(ocp, p_batch, buf, tr)
+    return _finish_all(ocp, p_batch, buf, tr, setup)

@@ -6,24 +6,39 @@ Liang).  It uses the generic library (`kdto`) through its public API only.
   `target`, `rotations`);
 - the problem of the paper's eq. 31 (`problem`), its analysis (`analysis`), the planner
   (`plan`), the named scenarios (`scenarios`), figures (`plotting`);
+- what the planner hands the simulator (`record`: `PlanRecord` and its one JSON reader and
+  writer);
 - the MuJoCo MJX cross-check (`sim`, imported on first use: MJX is heavy to import);
-- the command line (`cli`, the `kdto` command).
+- the pipeline, scenario -> plans -> files (`pipeline`), and the command line on top of it
+  (`cli`, the `kdto` command).
 """
 
 import importlib as _importlib
 
-from kdto.detumble import analysis, models, plan, problem, robot, rotations, scenarios, target
+from kdto.detumble import (
+    analysis,
+    models,
+    plan,
+    problem,
+    record,
+    robot,
+    rotations,
+    scenarios,
+    target,
+)
 from kdto.detumble.robot import RobotModel
 from kdto.detumble.target import TargetParams
 
 
 def quiet_mjx_import():
-    """Import MJX with its two 'Failed to import warp' lines kept out of our output."""
+    """`mujoco.mjx`, imported with its two 'Failed to import warp' lines kept out of our output
+    (kdto's one MJX import: `kdto.detumble.sim.engine.load_mjx` and the CLI use it)."""
     import contextlib
     import io
 
     with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-        from mujoco import mjx  # noqa: F401
+        from mujoco import mjx
+    return mjx
 
 
 def __getattr__(name):

@@ -17,7 +17,7 @@ interpolant, `per_segment` samples per segment):
 - the base-disturbance metric $M_d = w_p|\delta p| + w_o|\delta o|$ (eq. 32) of both, $\delta o$
   the base's z-y-x Euler angles at the end, and the base's residual angular velocity (the total
   angular momentum cannot be removed: the grasped system keeps turning);
-- a continuous-time re-evaluation (`kdto._continuous.evaluate_continuous`): every objective term
+- a continuous-time re-evaluation (`kdto.evaluate_continuous`): every objective term
   by adaptive quadrature on the re-simulated target under the interpolated controls.
 
 Conventions: the planner treats $\Sigma_0$ as inertial; (a) and the MJX simulation do not.
@@ -30,8 +30,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from kdto._continuous import ContinuousEvaluation, evaluate_continuous
-from kdto._solution import Solution
+from kdto import ContinuousEvaluation, Solution, evaluate_continuous
 from kdto.detumble import problem as dt
 from kdto.detumble import robot as rb
 from kdto.detumble import rotations as rot

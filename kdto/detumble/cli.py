@@ -16,6 +16,10 @@ status 2, not after the solve.
 
 JAX runs in float64 and uses a persistent compilation cache (`$KDTO_CACHE_DIR`, default
 `~/.cache/kdto/jax`), so a second run pays far less compile time.
+
+This module parses the command line, checks the arguments and turns bad ones into one-line
+errors; the work is `kdto.detumble.pipeline`'s (planning, figures, JSON) and
+`kdto.detumble.sim`'s (the MJX execution).
 """
 
 from __future__ import annotations
@@ -25,8 +29,12 @@ import contextlib
 import logging
 import os
 import sys
-import time
 from pathlib import Path
+
+from kdto.detumble import pipeline, quiet_mjx_import
+
+# Re-exported, and called through this module's name so that tests can stand in for it.
+from kdto.detumble.pipeline import solve_scenario
 
 __all__ = ["main", "solve_scenario"]
 
@@ -43,240 +51,6 @@ def _setup_jax():
     setup()
 
 
-from kdto.detumble import quiet_mjx_import  # noqa: E402
-
-
-def _progress(prefix):
-    def cb(i, n, *_):
-        sys.stdout.write(f"\r{prefix}: {i}/{n}")
-        sys.stdout.flush()
-        if i == n:
-            sys.stdout.write("\n")
-
-    return cb
-
-
-def _case_dicts(pls, scenario, method):
-    from kdto.detumble import plan as P
-
-    return [P.plan_json(pl, scenario, method) for pl in pls]
-
-
-def solve_scenario(
-    name,
-    *,
-    segments=50,
-    method="hermite_simpson",
-    attitude="euler",
-    out="results",
-    figures=True,
-    chunk=64,
-    quiet=False,
-    compact=False,
-):
-    """Plan a named scenario and write DIR/NAME.json and figures; returns (result dict, paths).
-
-    `compact`: write the compact form (`kdto.detumble.plan.plan_json(..., dense=False)`: the nodes, no
-    dense samples); the figures and the returned dict still come from the dense result."""
-    import jax
-
-    from kdto import _io
-    from kdto._serialize import provenance
-    from kdto._watchdog import beat
-    from kdto.batching import store as _resume
-    from kdto.detumble import plan as P
-    from kdto.detumble import scenarios as S
-
-    beat(f"planning {name}")
-    out = _io.check_output_dir(out)
-    sc = S.get(name, attitude=attitude)
-    say = (lambda *a: None) if quiet else log.info
-    say(
-        f"kdto: planning {name} ({sc.description}); {sc.size} case(s), {segments} {method} segments, {attitude} attitude"
-    )
-    t0 = time.perf_counter()
-    if not sc.batched:
-        pl = P.plan(sc.params, sc.config, label=sc.labels[0], num_segments=segments, method=method)
-        beat(f"exporting {name}")
-        say("  exporting the plan (dense samples, predictions)")
-        t1 = time.perf_counter()
-        result = P.plan_json(pl, name, method)
-        say(f"  exported in {time.perf_counter() - t1:.1f} s")
-        cases = [result]
-        pls = [pl]
-    else:
-        pls = []
-
-        def work(a, b):
-            sub = jax.tree_util.tree_map(lambda x: x[a:b], sc.params)
-            got = P.plan_batch(
-                sub, sc.config, labels=sc.labels[a:b], num_segments=segments, method=method
-            )
-            pls.extend(got)
-            return _case_dicts(got, name, method)
-
-        meta = {
-            "scenario": name,
-            "segments": segments,
-            "method": method,
-            "attitude": attitude,
-            "n": sc.size,
-        }
-        cases, counts = _resume.run_chunked(
-            work, sc.size, chunk, out / ".partial" / f"{name}-{method}-{segments}-{attitude}", meta,
-            progress=None if quiet or sc.size <= chunk else _progress(f"  chunks of {chunk}"),
-        )  # fmt: skip
-        result = {
-            "schema_version": P.PLAN_SCHEMA_VERSION,
-            "provenance": provenance(),
-            "scenario": name,
-            "description": sc.description,
-            "cases": cases,
-            "chunks": counts,
-        }
-        if sc.extra.get("replay_nominal") and pls:
-            result["replay_nominal"] = _replays(pls, sc)
-    elapsed = time.perf_counter() - t0
-    result["wall_time_s"] = elapsed
-    target = out / f"{name}.json"
-    beat(f"writing {target}")
-    say(f"  writing {target}" + (" (compact: nodes only)" if compact else ""))
-    t1 = time.perf_counter()
-    path = _io.write_json(target, _compact_result(result) if compact else result)
-    say(f"  {path.stat().st_size / 1e6:.2f} MB in {time.perf_counter() - t1:.1f} s")
-    paths = [path]
-    if figures:
-        beat("drawing the figures")
-        say("  drawing the figures")
-        try:
-            paths += _figures(name, result, out)
-        except Exception as e:  # a figure must never lose the JSON
-            log.warning("kdto: figures for %s failed: %s", name, e)
-    for c in cases:
-        say(
-            f"  {c.get('label', name)}: {c['status']}, T* = {c['T_s']:.4f} s, J*(grid) = {c['cost_grid']:.6f}, "
-            f"J*(continuous) = {c['cost_continuous']:.6f}, M_d = {c['M_d']:.4f}"
-        )
-    say(f"kdto: {name} done in {elapsed:.1f} s")
-    return result, paths
-
-
-def _compact_result(result: dict) -> dict:
-    """A `solve_scenario` result in the compact form (`kdto.detumble.plan.compact`, per case)."""
-    from kdto.detumble import plan as P
-
-    if "cases" not in result:
-        return P.compact(result)
-    out = dict(result, cases=[P.compact(c) for c in result["cases"]], compact=True)
-    if "replay_nominal" in out:
-        series = ("t_s", "disturbance_wrench")
-        out["replay_nominal"] = [
-            {k: v for k, v in r.items() if k not in series} for r in out["replay_nominal"]
-        ]
-    return out
-
-
-def _replays(pls, sc):
-    from kdto import _io
-    from kdto.detumble import plan as P
-
-    out = []
-    nominal = pls[0]
-    for i in range(sc.size):
-        robot = sc.case(i).robot
-        r = P.replay(nominal, robot)
-        F = r["disturbance_wrench"]
-        import numpy as np
-
-        t = np.asarray(r["t_s"])
-        Fn = np.asarray(F)
-        out.append(
-            {
-                "label": sc.labels[i],
-                "t_s": t,
-                "disturbance_wrench": Fn,
-                "int_force_sq": float(np.trapezoid(np.sum(Fn[:, :3] ** 2, 1), t)),
-                "int_torque_sq": float(np.trapezoid(np.sum(Fn[:, 3:] ** 2, 1), t)),
-                "max_force_N": float(np.max(np.linalg.norm(Fn[:, :3], axis=1))),
-            }
-        )
-    return _io.to_jsonable(out)
-
-
-def _figures(name, result, out):
-    from kdto import _io
-    from kdto.detumble import plotting
-
-    paths = []
-    f = out / "figures"
-    if name in ("paper-4.1", "paper-4.1-min-force"):
-        paths.append(plotting.fig5_target(result, f / f"{name}_fig5_target.png"))
-        both = [result]
-        other = out / ("paper-4.1-min-force.json" if name == "paper-4.1" else "paper-4.1.json")
-        if other.exists():
-            od = _io.read_json(other)
-            both = [od, result] if name == "paper-4.1" else [result, od]
-            both = sorted(both, key=lambda d: d["scenario"] != "paper-4.1-min-force")
-        paths.append(plotting.fig6_base_disturbance(both, f / "fig6_base_disturbance.png"))
-        paths.append(plotting.fig7_trajectory_metric(both, f / "fig7_trajectory_metric.png"))
-    elif name == "paper-table4":
-        paths.append(plotting.fig8_trajectories(result["cases"], f / "fig8_trajectories.png"))
-        if "replay_nominal" in result:
-            paths.append(
-                plotting.fig9_replay_force(result["replay_nominal"], f / "fig9_replay_force.png")
-            )
-    elif name == "paper-fig10":
-        paths.append(plotting.fig10_velocity_sweep(result["cases"], f / "fig10_velocity_sweep.png"))
-    elif name == "paper-4.2":
-        c0, c1 = result["cases"]
-        paths.append(plotting.fig11_13_results(c0, f / "fig11_results_w3_0.png", "11"))
-        paths.append(plotting.fig12_16_joints(c0, f / "fig12_joints_w3_0.png", "12"))
-        paths.append(plotting.fig11_13_results(c1, f / "fig13_results_w3_1.png", "13"))
-        paths.append(plotting.fig14_target_velocity(c1, f / "fig14_target_velocity_w3_1.png"))
-        paths.append(plotting.fig15_base_velocity([c1], f / "fig15_base_velocity_w3_1.png"))
-        paths.append(plotting.fig12_16_joints(c1, f / "fig16_joints_w3_1.png", "16"))
-    elif name.startswith("random-"):
-        paths.append(plotting.batch_histograms(result["cases"], f / f"{name}_histograms.png"))
-    return paths
-
-
-def _table(rows):
-    head = [
-        "scenario",
-        "status",
-        "T* [s]",
-        "J* grid",
-        "J* cont.",
-        "int|tau_dis|",
-        "int|tau_dis|^2",
-        "M_d pred.",
-        "att. dist. [rad]",
-    ]
-    lines = [" | ".join(head), " | ".join("---" for _ in head)]
-    for r in rows:
-        lines.append(" | ".join(str(x) for x in r))
-    return "\n".join(lines)
-
-
-def _summary_row(d):
-    import numpy as np
-
-    t = np.asarray(d["disturbance_wrench"]["t_s"])
-    tau = np.asarray(d["disturbance_wrench"]["torque_N_m"])
-    att = d["base_momentum_prediction"]["attitude_disturbance_rad"]
-    return [
-        d["scenario"],
-        d["status"],
-        f"{d['T_s']:.3f}",
-        f"{d['cost_grid']:.4f}",
-        f"{d['cost_continuous']:.4f}",
-        f"{np.trapezoid(np.linalg.norm(tau, axis=1), t):.3f}",
-        f"{np.trapezoid(np.sum(tau**2, axis=1), t):.3f}",
-        f"{d['M_d']:.3f}",
-        "[" + ", ".join(f"{a:.3f}" for a in att) + "]",
-    ]
-
-
 def _check_scenario(name: str) -> None:
     from kdto.detumble import scenarios as S
 
@@ -289,7 +63,7 @@ def _check_scenario(name: str) -> None:
 def _prepare_out(out, *files) -> Path:
     """`--out` usable (see the module docstring) and every result name in it writable; stale
     temp files of killed runs removed."""
-    from kdto import _io
+    from kdto import io as _io
 
     try:
         out = _io.check_output_dir(out)
@@ -321,7 +95,7 @@ def cmd_solve(args):
 
 
 def cmd_simulate(args):
-    from kdto import _io
+    from kdto import io as _io
 
     if not (Path(args.out) / f"{args.scenario}.json").exists():
         _check_scenario(args.scenario)  # it will be planned first
@@ -349,21 +123,12 @@ def cmd_scenarios(args):
 
 
 def cmd_demo(args):
-    out = _prepare_out(args.out, "paper-4.1.json", "paper-4.1-min-force.json")
+    out = _prepare_out(args.out, *(f"{n}.json" for n in pipeline.DEMO_SCENARIOS))
     _setup_jax()
-    rows = []
-    written = []
-    for name in ("paper-4.1", "paper-4.1-min-force"):
-        res, paths = solve_scenario(name, segments=args.segments, out=out)
-        rows.append(_summary_row(res))
-        written += paths
-    # Redraw the comparison figures now that both plans exist.
-    from kdto import _io
-
-    written += _figures("paper-4.1", _io.read_json(out / "paper-4.1.json"), out)
+    rows, written = pipeline.demo(out, segments=args.segments)
     print()
     print("Section 4.1: minimum base disturbance (paper-4.1) vs minimum arm force (ref. [21])")
-    print(_table(rows))
+    print(pipeline.demo_table(rows))
     print(
         "  J* grid / cont.: the paper's objective (eq. 31, regularization excluded) on the grid and"
     )
@@ -375,7 +140,7 @@ def cmd_demo(args):
             quiet_mjx_import()
             from kdto.detumble import sim as sim
 
-            for name in ("paper-4.1", "paper-4.1-min-force"):
+            for name in pipeline.DEMO_SCENARIOS:
                 written += sim.simulate_scenario(name, out=out, segments=args.segments)
         except ImportError as e:
             log.warning("kdto: simulation skipped (%s)", e)
@@ -510,7 +275,7 @@ def main(argv=None) -> int:
     if args.quiet and args.verbose:
         ap.error("--quiet and --verbose exclude each other")
     _setup_logging(args)
-    from kdto._watchdog import Watchdog
+    from kdto import Watchdog
 
     dog = Watchdog(args.watchdog) if args.watchdog > 0 else contextlib.nullcontext()
     try:

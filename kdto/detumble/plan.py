@@ -23,6 +23,10 @@ close to feasibility (defects below 1e-3) is first restarted once from its own i
 same mesh (a fresh barrier sequence; on the fastest `paper-fig10` case this converged, to a
 shorter T*, where the first run wandered).  `plan_batch` solves a batch in one `vmap` and
 recovers failing members one by one.
+
+`record` hands a plan to the simulator (`kdto.detumble.record.PlanRecord`); `plan_json` is the
+plan as plain data for disk: the record's keys (`kdto.detumble.record.to_json`, read back by
+`kdto.detumble.record.load_plan`) and the planner's report.
 """
 
 from __future__ import annotations
@@ -37,12 +41,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from kdto._solution import RESULTS, Solution, SolverOptions
-from kdto._solve import solve, solve_batch
-from kdto._watchdog import beat
+from kdto import RESULTS, InteriorPoint, Solution, beat, solve, solve_batch
 from kdto.detumble import analysis as an
 from kdto.detumble import problem as dt
-from kdto.detumble import robot as rb
+from kdto.detumble import record as _record
+from kdto.detumble.record import PLAN_SCHEMA_VERSION, PlanRecord
+from kdto.detumble.validation import validate_params
 
 __all__ = [
     "Checks",
@@ -50,9 +54,10 @@ __all__ = [
     "plan",
     "plan_batch",
     "plan_json",
+    "record",
     "compact",
     "make_checks",
-    "DEFAULT_OPTIONS",
+    "DEFAULT_SOLVER",
     "replay",
     "validate_params",
     "PLAN_SCHEMA_VERSION",
@@ -60,14 +65,9 @@ __all__ = [
 
 log = logging.getLogger(__name__)  # "kdto.detumble.plan": the CLI shows the "kdto" logger's INFO
 
-# The version of `plan_json`'s layout: `kdto.detumble.sim.load_plan` refuses a newer one.  1: the
-# first with `schema_version` and `provenance` (files without the key are read as version 0,
-# the same layout).
-PLAN_SCHEMA_VERSION = 1
-
 # The primal-dual interior point: it converges on detumbling problems where the augmented
 # Lagrangian stalls (benchmarks/RESULTS.md, "Solver").
-DEFAULT_OPTIONS = SolverOptions(inner="ipm")
+DEFAULT_SOLVER = InteriorPoint()
 
 
 @dataclass
@@ -125,12 +125,24 @@ def _costs(A: an.PlanAnalysis, sol: Solution, p: dt.DetumbleParams):
     return tg, tc, sum(tg[k] for k in paper), sum(tc[k] for k in paper)
 
 
-def make_checks(p, sol, A, gap_tol=0.01, resim_tol=1e-3, closure_tol=1e-6) -> Checks:
+def make_checks(
+    p, sol, A, gap_tol=0.01, resim_tol=1e-3, closure_tol=1e-6, *, config=None
+) -> Checks:
+    """The checks of the module docstring for one solved case; `config`: the
+    `DetumbleConfig` it was solved with (default: `DetumbleConfig()`, the paper's Euler state
+    without joints; a state of another width raises a `ValueError`)."""
+    config = config or dt.DetumbleConfig()
+    if sol.x.shape[-1] != config.num_states:
+        raise ValueError(
+            f"make_checks: the solution has {sol.x.shape[-1]} states, {config} has "
+            f"{config.num_states}; pass the config it was solved with"
+        )
     _, _, cg, cc = _costs(A, sol, p)
     gap = abs(cg - cc) / max(abs(cc), 1e-12)
     lb = float(A.lower_bound)
-    # The re-simulated target against s_fin, in the OCP's own state form (target part only).
-    nt = 12 if sol.x.shape[-1] in (12, 26) else 13
+    # The re-simulated target against s_fin, in the OCP's own state form: the target's part of
+    # the state, which comes first (the joint angles, when collocated, follow it).
+    nt = config.num_target_states
     resim = np.asarray(A.continuous.x_final)[:nt]
     xT = np.asarray(sol.x[-1])[:nt]
     resim_err = float(np.max(np.abs(resim - xT))) if bool(A.continuous.success) else math.inf
@@ -155,79 +167,6 @@ def make_checks(p, sol, A, gap_tol=0.01, resim_tol=1e-3, closure_tol=1e-6) -> Ch
     )
 
 
-_closure_vmap = jax.jit(jax.vmap(rb.closure_residual))
-_reach_vmap = jax.jit(jax.vmap(dt.reach_ratios))
-_WEIGHTS = ("w1", "w2", "w3", "wf", "wt", "w_force", "rho")
-_SHAPES = {
-    **{k: () for k in (*_WEIGHTS, "beta_margin", "T_min", "T_max", "reach_fraction")},
-    "manip_scale": (),
-    **{k: (12,) for k in ("s_ini", "s_fin")},
-    **{k: (3,) for k in ("pos_lo", "pos_hi", "angle_max", "f_max", "tau_max")},
-}
-
-
-def validate_params(params: dt.DetumbleParams, batched: bool = False) -> None:
-    """Check detumbling parameters again as `plan` / `plan_batch` receive them: the checks of
-    `kdto.detumble.problem.make_params` (shapes, finite values, weights >= 0 and w1 > 0, positive
-    limits and masses, boxes, 0 < T_min <= T_max, reach_fraction in (0, 1], manip_scale > 0,
-    s_ini / s_fin inside the boxes and the arms' reach) and that `q_ini` closes the chain on
-    `s_ini`, so parameters edited after `make_params` (`eqx.tree_at`) fail here, in seconds,
-    not after a compile.  A `ValueError` names the field (and the batch member).  With
-    `batched`, every leaf has a leading batch axis.  Skipped for traced values."""
-    if not isinstance(params, dt.DetumbleParams):
-        raise TypeError(
-            f"expected kdto.detumble.problem.DetumbleParams; got {type(params).__name__}"
-        )
-    if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(params)):
-        return
-    if not batched:  # one code path: a batch of one
-        params = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], params)
-    B = np.shape(params.w1)[:1]
-
-    def fail(mask, msg):
-        bad = np.flatnonzero(np.asarray(mask).reshape(len(mask), -1).any(-1))
-        if bad.size:
-            where = f" (batch member {bad[0]})" if batched else ""
-            raise ValueError(f"{msg}{where}; were the parameters edited after make_params?")
-
-    shapes = {**_SHAPES, "q_ini": (params.robot.num_joints,)}
-    v = {}
-    for k, shape in shapes.items():
-        a = np.asarray(getattr(params, k), dtype=np.float64)
-        if a.shape != B + shape:
-            got = a.shape if batched else a.shape[1:]
-            raise ValueError(f"detumble parameter '{k}' must have shape {shape}; got {got}")
-        fail(~np.isfinite(a), f"detumble parameter '{k}' must be finite")
-        v[k] = a
-    for k in _WEIGHTS:
-        fail(v[k] < 0, f"detumble weight '{k}' must be >= 0; got {v[k].min()}")
-    fail(v["w1"] <= 0, "detumble weight 'w1' must be > 0 (otherwise the time is unbounded)")
-    for k in ("f_max", "tau_max", "angle_max"):
-        fail(v[k] <= 0, f"detumble parameter '{k}' must be positive")
-    beta = v["beta_margin"]
-    fail((beta < 0) | (beta >= math.pi / 2), "detumble parameter 'beta_margin' must be in [0, pi/2)")  # fmt: skip
-    lo, hi, eta = v["pos_lo"], v["pos_hi"], v["reach_fraction"]
-    fail(lo > hi, "detumble bounds: pos_lo > pos_hi")
-    fail((eta <= 0) | (eta > 1), "detumble parameter 'reach_fraction' must be in (0, 1]")
-    fail(~((v["T_min"] > 0) & (v["T_min"] <= v["T_max"])), "detumble bounds: need 0 < T_min <= T_max")  # fmt: skip
-    fail(~(v["manip_scale"] > 0), "detumble parameter 'manip_scale' must be > 0")
-    for what, m in (("target", params.robot.target.mass), ("base", params.robot.base_mass)):
-        fail(~(np.asarray(m, dtype=np.float64) > 0), f"{what} mass must be positive")
-    inf = np.full_like(beta, np.inf)
-    bmax = np.minimum(v["angle_max"], np.stack([inf, math.pi / 2 - beta, inf], axis=-1))
-    dtype = params.robot.base_mass.dtype
-    for name in ("s_ini", "s_fin"):
-        s = v[name]
-        fail((s[:, :3] < lo) | (s[:, :3] > hi), f"detumble '{name}' position lies outside [pos_lo, pos_hi]")  # fmt: skip
-        fail(np.abs(s[:, 3:6]) > bmax, f"detumble '{name}' Euler angles exceed their bounds")
-        ratio = np.asarray(_reach_vmap(params.robot, jnp.asarray(s, dtype)))
-        fail(ratio > eta[:, None] + 1e-9, f"detumble '{name}' pose is beyond the arms' reach (|W - S| / (L1 + L2) up to {ratio.max():.4f} > reach_fraction)")  # fmt: skip
-    res = _closure_vmap(params.robot, jnp.asarray(v["q_ini"], dtype), jnp.asarray(v["s_ini"], dtype))  # fmt: skip
-    res = np.max(np.abs(np.asarray(res)), axis=(1, 2))
-    tol = max(1e-7, 1000 * float(jnp.finfo(dtype).eps))
-    fail(res > tol, f"detumble 'q_ini' does not close the arms on 's_ini' (closure residual {res.max():.2e} > {tol:.0e})")  # fmt: skip
-
-
 def _restartable(sol) -> bool:
     return int(sol.status) == RESULTS.max_iterations and float(sol.max_defect) < 1e-3
 
@@ -236,9 +175,9 @@ def _entry(n, status, sol, elapsed) -> dict:
     return {"segments": n, "status": status, "T_s": float(sol.T), "solve_time_s": elapsed}
 
 
-def _solve_one(ocp, p, n, method, options, guess):
+def _solve_one(ocp, p, n, method, solver, guess):
     t0 = time.perf_counter()
-    sol = solve(ocp, p, num_segments=n, method=method, guess=guess, options=options)
+    sol = solve(ocp, p, num_segments=n, method=method, guess=guess, solver=solver)
     jax.block_until_ready(sol)
     return sol, time.perf_counter() - t0
 
@@ -256,7 +195,7 @@ def _outcome(sol) -> str:
         return what
 
 
-def _solve_logged(ocp, p, n, method, options, guess, why, compiled):
+def _solve_logged(ocp, p, n, method, solver, guess, why, compiled):
     """`_solve_one` with its phase told to the log and the watchdog; `compiled`: the set of
     segment counts solved before in this `plan` call (a new one compiles first)."""
     note = "" if n in compiled else " (a new mesh compiles the solver first, ~1 min)"
@@ -264,7 +203,7 @@ def _solve_logged(ocp, p, n, method, options, guess, why, compiled):
     phase = f"solving on {n} segments{why}"
     beat(phase)
     log.info("  %s%s", phase, note)
-    sol, elapsed = _solve_one(ocp, p, n, method, options, guess)
+    sol, elapsed = _solve_one(ocp, p, n, method, solver, guess)
     log.info("  solved on %d segments: %s, %.1f s", n, _outcome(sol), elapsed)
     return sol, elapsed
 
@@ -276,7 +215,7 @@ def plan(
     label: str = "",
     num_segments: int = 50,
     method: str = "hermite_simpson",
-    options: SolverOptions | None = None,
+    solver: InteriorPoint | None = None,
     refine: bool = True,
     max_refinements: int = 2,
     guess=None,
@@ -291,7 +230,7 @@ def plan(
     compilation, is reported as the solve time."""
     validate_params(params)
     config = config or dt.DetumbleConfig()
-    options = options or DEFAULT_OPTIONS
+    solver = solver or DEFAULT_SOLVER
     ocp = dt.detumble_ocp(config)
     guess = guess if guess is not None else dt.default_guess(params)
     history = []
@@ -303,11 +242,11 @@ def plan(
     why = ""
     t_start = time.perf_counter()
     for round_ in range(max_refinements + 1):
-        sol, elapsed = _solve_logged(ocp, params, n, method, options, guess, why, compiled)
+        sol, elapsed = _solve_logged(ocp, params, n, method, solver, guess, why, compiled)
         if round_ == 0 and measure_compile:
             # A second call of the same compiled solve: its time is the solve alone.
             sol2, elapsed2 = _solve_logged(
-                ocp, params, n, method, options, guess, " again (timing without compilation)",
+                ocp, params, n, method, solver, guess, " again (timing without compilation)",
                 compiled,
             )  # fmt: skip
             compile_time = max(elapsed - elapsed2, 0.0)
@@ -319,7 +258,7 @@ def plan(
             # iterate (a fresh barrier sequence) before refining the mesh.
             history.append(_entry(n, "max_iterations (restarted)", sol, elapsed))
             sol, elapsed = _solve_logged(
-                ocp, params, n, method, options, sol, ", restarted from its own iterate", compiled
+                ocp, params, n, method, solver, sol, ", restarted from its own iterate", compiled
             )
             t_total += elapsed
         if refine and warm_refined and int(sol.status) != RESULTS.converged:
@@ -329,7 +268,7 @@ def plan(
             # from the default guess before refining further.
             history.append(_entry(n, f"warm start: {RESULTS.describe(sol.status)}", sol, elapsed))
             sol, elapsed = _solve_logged(
-                ocp, params, n, method, options, dt.default_guess(params),
+                ocp, params, n, method, solver, dt.default_guess(params),
                 ", again from the default guess", compiled,
             )  # fmt: skip
             t_total += elapsed
@@ -337,7 +276,7 @@ def plan(
         log.info("  checking in continuous time")
         t0 = time.perf_counter()
         A = an.analyze_jit(config, ocp, params, sol, per_segment)
-        checks = make_checks(params, sol, A)
+        checks = make_checks(params, sol, A, config=config)
         log.info(
             "  checked in %.1f s: %s", time.perf_counter() - t0,
             "ok" if checks.ok else "failed " + ", ".join(checks.failed),
@@ -361,7 +300,7 @@ def plan(
             # fastest paper-fig10 case stopped at the iteration limit on 100 segments and
             # converged there from a 50-segment solution).
             coarse, el = _solve_logged(
-                ocp, params, n // 2, method, options, dt.default_guess(params),
+                ocp, params, n // 2, method, solver, dt.default_guess(params),
                 " (a coarse start for the finer mesh)", compiled,
             )  # fmt: skip
             t_total += el
@@ -393,7 +332,7 @@ def plan_batch(
     labels: list[str] | None = None,
     num_segments: int = 50,
     method: str = "hermite_simpson",
-    options: SolverOptions | None = None,
+    solver: InteriorPoint | None = None,
     refine: bool = True,
     max_refinements: int = 2,
     per_segment: int = 20,
@@ -404,7 +343,7 @@ def plan_batch(
     are checked first (`validate_params(params, batched=True)`)."""
     validate_params(params, batched=True)
     config = config or dt.DetumbleConfig()
-    options = options or DEFAULT_OPTIONS
+    solver = solver or DEFAULT_SOLVER
     ocp = dt.detumble_ocp(config)
     b = jax.tree_util.tree_leaves(params)[0].shape[0]
     labels = labels or [f"#{i}" for i in range(b)]
@@ -420,7 +359,7 @@ def plan_batch(
         method=method,
         guess=guess,
         guess_batched=True,
-        options=options,
+        solver=solver,
     )
     jax.block_until_ready(sols)
     t_batch = time.perf_counter() - t0
@@ -440,7 +379,7 @@ def plan_batch(
         p_i = jax.tree_util.tree_map(take, params)
         s_i = jax.tree_util.tree_map(take, sols)
         A_i = jax.tree_util.tree_map(take, analyses)
-        checks = make_checks(p_i, s_i, A_i)
+        checks = make_checks(p_i, s_i, A_i, config=config)
         hist = [
             {
                 "segments": num_segments,
@@ -457,7 +396,7 @@ def plan_batch(
         if not checks.ok and refine:
             log.info("  re-planning %s alone (failed %s)", labels[i], ", ".join(checks.failed))
             again = plan(
-                p_i, config, label=labels[i], num_segments=2 * num_segments, method=method, options=options,
+                p_i, config, label=labels[i], num_segments=2 * num_segments, method=method, solver=solver,
                 refine=True, max_refinements=max_refinements - 1, guess=s_i if checks.converged else None,
                 per_segment=per_segment, measure_compile=False,
             )  # fmt: skip
@@ -486,9 +425,35 @@ def replay(plan_: Plan, robot) -> dict:
     return {"t_s": A.t, "total_wrench": F_t, "disturbance_wrench": Fdis}
 
 
-# -- JSON ---------------------------------------------------------------------------------------
+# -- the record and JSON -------------------------------------------------------------------------
 
 
+def _prediction(B: an.BaseResponse) -> _record.BasePrediction:
+    tw = np.asarray(B.twist)
+    return _record.BasePrediction(np.asarray(B.position), np.asarray(B.euler), tw[:, :3], tw[:, 3:])
+
+
+def record(pl: Plan, scenario: str | None = None) -> PlanRecord:
+    """What the simulator needs of a plan (`kdto.detumble.record.PlanRecord`): the dense
+    samples of the analysis, the initial state, the mass properties of `pl.params.robot`
+    (the diagonals of the inertias) and the base predictions; `scenario` names it."""
+    A, p = pl.analysis, pl.params
+    diag = lambda I: np.diag(np.asarray(I, dtype=float)).copy()
+    return PlanRecord(
+        t=np.asarray(A.t), q=np.asarray(A.q), qdot=np.asarray(A.qdot),
+        qddot=np.asarray(A.qddot), states=np.asarray(A.states),
+        controls=np.asarray(A.controls), T=np.asarray(pl.solution.T),
+        s_ini=np.asarray(p.s_ini), base_mass=np.asarray(p.robot.base_mass),
+        base_inertia=diag(p.robot.base_inertia), target_mass=np.asarray(p.robot.target.mass),
+        target_inertia=diag(p.robot.target.inertia),
+        disturbance_wrench=np.asarray(A.disturbance),
+        base_prediction=_prediction(A.base_momentum), rigid_prediction=_prediction(A.base_rigid),
+        scenario=scenario, label=pl.label,
+    )  # fmt: skip
+
+
+# The base predictions' series (written by `kdto.detumble.record.to_json`) and the one the
+# planner adds; the compact form drops them.
 _BASE_SERIES = (
     "t_s",
     "position_m",
@@ -499,16 +464,10 @@ _BASE_SERIES = (
 )
 
 
-def _base_json(B: an.BaseResponse, wp=1.0, wo=1.0):
+def _base_report(B: an.BaseResponse, wp=1.0, wo=1.0):
+    """What `plan_json` adds to a base prediction's record keys."""
     return {
-        "t_s": None,
-        "position_m": B.position,
-        "euler_rad": B.euler,
         "rotation_angle_rad": B.angle,
-        "linear_velocity_m_s": B.twist[:, :3],
-        "angular_velocity_rad_s": B.twist[:, 3:],
-        "position_disturbance_m": B.position[-1],
-        "attitude_disturbance_rad": B.euler[-1],
         "M_d": float(an.disturbance_metric(B.position[-1], B.euler[-1], wp, wo)),
         "residual_angular_velocity_rad_s": B.twist[-1, 3:],
     }
@@ -548,14 +507,25 @@ def compact(case: dict) -> dict:
     return out
 
 
+def _merge(a: dict, b: dict) -> dict:
+    """`a` with `b`'s keys added, objects merged key by key (the record's and the report's
+    parts of `problem` and of the base predictions)."""
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = _merge(out[k], v) if isinstance(out.get(k), dict) and isinstance(v, dict) else v
+    return out
+
+
 def plan_json(pl: Plan, scenario: str, method: str | None = None, *, dense: bool = True) -> dict:
-    """The result of one case as plain data.  Stable keys (other tools read them): `scenario`,
-    `status`, `converged`, `T_s`, `cost_grid`, `cost_continuous`, `terms`, `nodes`, `dense`,
-    `joints`, `closure_residual_m`, `manipulability`; `reach` holds the arms' wrist-centre
-    distance over their reach, |W - S| / (L1 + L2), against the constraint's `fraction`.
-    `schema_version` (`PLAN_SCHEMA_VERSION`) and `provenance` (`kdto._serialize.provenance`:
-    versions, device, UTC time, command) say what wrote it; `compact` whether it is the compact
-    form.
+    """The result of one case as plain data: the record's keys (`record`, written by
+    `kdto.detumble.record.to_json`; the simulator reads them back with
+    `kdto.detumble.record.load_plan`) and the planner's report.  Stable keys (other tools read
+    them): `scenario`, `status`, `converged`, `T_s`, `cost_grid`, `cost_continuous`, `terms`,
+    `nodes`, `dense`, `joints`, `closure_residual_m`, `manipulability`; `reach` holds the arms'
+    wrist-centre distance over their reach, |W - S| / (L1 + L2), against the constraint's
+    `fraction`.  `schema_version` (`PLAN_SCHEMA_VERSION`) and `provenance`
+    (`kdto.provenance`: versions, device, UTC time, command) say what wrote it;
+    `compact` whether it is the compact form.
 
     `dense=False`: the compact form, the nodes only (`nodes`, every scalar and check), without
     the series sampled along the interpolant (`dense`, `joints`, `end_effectors`,
@@ -567,22 +537,15 @@ def plan_json(pl: Plan, scenario: str, method: str | None = None, *, dense: bool
     t_n, x_n, u_n = sol.nodes
     cfg = pl.config
     x_euler = dt.euler_states(cfg, x_n)
-    bm = _base_json(A.base_momentum)
-    br = _base_json(A.base_rigid)
-    bm["t_s"] = A.t
-    br["t_s"] = A.t
-    from kdto._serialize import provenance
+    bm = _base_report(A.base_momentum)
+    from kdto import provenance
 
-    out = {
-        "schema_version": PLAN_SCHEMA_VERSION,
+    report = {
         "provenance": provenance(),
         "compact": False,
-        "scenario": scenario,
-        "label": pl.label,
         "status": "ok" if c.ok else "check_failed: " + ",".join(c.failed),
         "solver_status": c.status,
         "converged": c.converged,
-        "T_s": float(sol.T),
         "cost_grid": c.cost_grid,
         "cost_continuous": c.cost_continuous,
         "cost_grid_with_regularization": float(sol.cost),
@@ -603,13 +566,10 @@ def plan_json(pl: Plan, scenario: str, method: str | None = None, *, dense: bool
             "joints_collocated": cfg.joints,
             "method": method or sol.method,
             "segments": sol.num_segments,
-            "s_ini": p.s_ini,
             "s_fin": p.s_fin,
             "weights": {
                 k: float(getattr(p, k)) for k in ("w1", "w2", "w3", "wf", "wt", "w_force", "rho")
             },
-            "target_mass_kg": float(p.robot.target.mass),
-            "base_mass_kg": float(p.robot.base_mass),
             "angular_momentum_change_N_m_s": A.angular_momentum_change,
         },
         "solver": {
@@ -623,22 +583,16 @@ def plan_json(pl: Plan, scenario: str, method: str | None = None, *, dense: bool
             "history": pl.history,
         },
         "nodes": {"t_s": t_n, "states": x_euler, "controls": u_n},
-        "dense": {"t_s": A.t, "states": A.states, "controls": A.controls},
         "end_effectors": {"position_m": A.ee_position, "twist": A.ee_twist},
-        "joints": {"t_s": A.t, "q_rad": A.q, "qdot_rad_s": A.qdot, "qddot_rad_s2": A.qddot},
         "closure_residual_m": float(np.max(np.asarray(A.closure_position))),
         "closure_residual_rad": float(np.max(np.asarray(A.closure_orientation))),
         "manipulability": A.manipulability,
         "reach": _reach_json(p, x_euler, A.states),
-        "disturbance_wrench": {
-            "t_s": A.t,
-            "force_N": A.disturbance[:, :3],
-            "torque_N_m": A.disturbance[:, 3:],
-        },
         "base_momentum_prediction": bm,
-        "base_rigid_prediction": br,
+        "base_rigid_prediction": _base_report(A.base_rigid),
         "M_d": bm["M_d"],
         "min_cos_beta": c.min_cos_beta,
         "min_manipulability": float(np.min(np.asarray(A.manipulability))),
     }
+    out = _merge(_record.to_json(record(pl, scenario)), report)
     return out if dense else compact(out)

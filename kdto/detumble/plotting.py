@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from kdto._io import atomic_write
+from kdto.io import atomic_write
 
 __all__ = [
     "fig5_target",
@@ -41,7 +41,7 @@ def _a(x):
 
 
 def _save(fig, path, dpi=110):
-    """Write `fig` to `path` through kdto's one atomic writer (`kdto._io.atomic_write`: a unique
+    """Write `fig` to `path` through kdto's one atomic writer (`kdto.io.atomic_write`: a unique
     temp file, never a symlink followed) in the format of `path`'s suffix; closes `fig`."""
     path = Path(path)
     fmt = path.suffix.lstrip(".").lower() or "png"

@@ -60,7 +60,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from kdto._solve import Guess
+from kdto import Guess
 from kdto.detumble import robot as rb
 from kdto.detumble import rotations as rot
 from kdto.detumble import target as tgt

@@ -10,11 +10,17 @@ Conventions (the paper's Section 3.2):
 
 Every function is pure, works on the last axes of its inputs and is safe under `jit`, `vmap`
 and `grad`.
+
+The NumPy section at the end (`np_quat_to_matrix`, `np_matrix_to_euler_zyx`, `np_quat_angle`,
+`np_rotate`, `np_rotate_inverse`) holds the same conventions for host-side post-processing of
+recorded data (the MuJoCo cross-check, the MJCF loader), where a JAX round trip per array is
+not wanted.  `__all__` lists the JAX functions only.
 """
 
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 __all__ = [
@@ -265,3 +271,48 @@ def rotation_vector_to_matrix(v: Float[Array, "3"]) -> Float[Array, "3 3"]:
     )
     k = skew(v)
     return jnp.eye(3, dtype=v.dtype) + a * k + b * (k @ k)
+
+
+# -- NumPy versions (host-side post-processing; not in `__all__`) --------------------------------
+
+
+def np_quat_to_matrix(q) -> np.ndarray:
+    """`quat_to_matrix` in NumPy: rotation matrices (..., 3, 3) of quaternions (..., 4)
+    (w, x, y, z), each normalised first."""
+    q = np.asarray(q, dtype=float)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
+
+
+def np_matrix_to_euler_zyx(R) -> np.ndarray:
+    """`matrix_to_euler_zyx` in NumPy: z-y-x Euler angles (..., 3), beta in [-pi/2, pi/2]."""
+    R = np.asarray(R, dtype=float)
+    a = np.arctan2(R[..., 1, 0], R[..., 0, 0])
+    b = np.arcsin(np.clip(-R[..., 2, 0], -1.0, 1.0))
+    g = np.arctan2(R[..., 2, 1], R[..., 2, 2])
+    return np.stack([a, b, g], -1)
+
+
+def np_quat_angle(q) -> np.ndarray:
+    """The rotation angle in [0, pi] of quaternions (..., 4) (w, x, y, z), not necessarily
+    normalised: 2 atan2(|v|, |w|)."""
+    q = np.asarray(q, dtype=float)
+    return 2 * np.arctan2(np.linalg.norm(q[..., 1:], axis=-1), np.abs(q[..., 0]))
+
+
+def np_rotate(R, v) -> np.ndarray:
+    """R v over the leading axes of both (rotation matrices (..., 3, 3), vectors (..., 3))."""
+    return np.einsum("...ij,...j->...i", R, v)
+
+
+def np_rotate_inverse(R, v) -> np.ndarray:
+    """R^T v over the leading axes of both."""
+    return np.einsum("...ji,...j->...i", R, v)

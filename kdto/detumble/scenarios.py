@@ -48,6 +48,7 @@ import numpy as np
 from kdto.detumble import problem as dt
 from kdto.detumble import robot as rb
 from kdto.detumble.robot import RobotModel
+from kdto.detumble.validation import validate_params
 
 __all__ = [
     "Scenario",
@@ -116,9 +117,8 @@ def _params_of_states(model: RobotModel, states, **kw) -> dt.DetumbleParams:
     """`make_params` for many initial states, vectorized: the chain-closing joint angles of all
     of them from vmapped inverse kinematics in blocks of `_BLOCK` (one call per member took
     minutes at N = 1024), one `make_params` for the shared fields, and the batch checked at
-    once (`kdto.detumble.plan.validate_params`).  A member whose chain the batch IK does not close goes
+    once (`kdto.detumble.validation.validate_params`).  A member whose chain the batch IK does not close goes
     through `make_params` on its own (which retries and names the failure)."""
-    from kdto.detumble import plan as _plan
 
     S = np.asarray(np.stack(states), dtype=np.float64)
     n = len(S)
@@ -150,7 +150,7 @@ def _params_of_states(model: RobotModel, states, **kw) -> dt.DetumbleParams:
     p = eqx.tree_at(lambda r: (r.s_ini, r.q_ini), p, new)
     if manip is not None:
         p = eqx.tree_at(lambda r: r.manip_scale, p, jnp.asarray(manip, dtype))
-    _plan.validate_params(p, batched=True)
+    validate_params(p, batched=True)
     return p
 
 

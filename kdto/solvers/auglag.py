@@ -1,4 +1,5 @@
-r"""Augmented Lagrangian (PHR) with an L-BFGS inner solver, all inside `lax.while_loop`.
+r"""Augmented Lagrangian (PHR), with an L-BFGS (`kdto.solvers.lbfgs`) or barrier-Newton
+(`kdto.solvers.newton`) inner solver, all inside `lax.while_loop`.
 
 For the NLP
 
@@ -24,174 +25,48 @@ element until all are done, and finished elements are frozen (the batching rule 
 
 from __future__ import annotations
 
-import logging
-from collections.abc import Callable
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import optax
-import optax.tree_utils as otu
 from jaxtyping import Array, Bool, Float, Int
 
-from kdto._solution import RESULTS, SolverOptions
+from kdto._solution import RESULTS
+from kdto.solvers.base import (
+    AbstractNLP,
+    AbstractSolver,
+    KKTMultipliers,
+    SolverResult,
+    Violation,
+    bound_gaps,
+    check_count,
+    check_positive,
+    clip,
+    log_iteration,
+    phr_inequality,
+    violation,
+)
+from kdto.solvers.lbfgs import LBFGS
+from kdto.solvers.newton import BarrierNewton
 
-#: Where `SolverOptions(verbose=True)` writes its per-iteration lines (INFO) and `kdto.solve`
-#: its compile times.
-logger = logging.getLogger("kdto")
-
-
-def _log_line(fmt: str, done, *values) -> None:
-    """The host side of a verbose iteration line (`jax.debug.callback`); a batch member that
-    is already done (still stepped, and discarded, by a vmapped `while_loop`) prints nothing."""
-    if not bool(done):
-        logger.info(fmt, *(v.item() for v in values))
-
-
-def log_iteration(fmt: str, done, *values) -> None:
-    """One verbose line from inside the compiled solver (`SolverOptions(verbose=True)`)."""
-    jax.debug.callback(lambda d, *v: _log_line(fmt, d, *v), done, *values)
-
-
-class NLP(eqx.Module):
-    """A flat NLP: `evaluate(z) -> (f, c, g)` and box bounds (±inf allowed)."""
-
-    evaluate: Callable = eqx.field(static=True)
-    lower: Float[Array, " nz"]
-    upper: Float[Array, " nz"]
+_bound_gaps = bound_gaps
 
 
-def _clip(z, lo, hi):
-    # `where` rather than `clip`: at z == bound the gradient passes through unhalved.
-    return jnp.where(z > hi, hi, jnp.where(z < lo, lo, z))
-
-
-def _bound_gaps(nlp: NLP, z):
-    """(l - z, z - u) with zeros where the bound is infinite (those terms never activate)."""
-    flo, fhi = jnp.isfinite(nlp.lower), jnp.isfinite(nlp.upper)
-    lo = jnp.where(flo, jnp.where(flo, nlp.lower, 0.0) - z, -jnp.inf)
-    hi = jnp.where(fhi, z - jnp.where(fhi, nlp.upper, 0.0), -jnp.inf)
-    return lo, hi
-
-
-def _phr_inequality(nu, gap, mu):
-    return jnp.sum(jnp.square(jnp.maximum(0.0, nu + mu * gap)) - jnp.square(nu)) / (2 * mu)
-
-
-class Multipliers(eqx.Module):
-    lam: Float[Array, " ne"]
-    nu: Float[Array, " ni"]
-    nu_lo: Float[Array, " nz"]
-    nu_hi: Float[Array, " nz"]
-
-
-def merit(nlp: NLP, z, mult: Multipliers, mu, bound_terms: bool = True):
+def merit(nlp: AbstractNLP, z, mult: KKTMultipliers, mu, bound_terms: bool = True):
     """The PHR augmented Lagrangian $\\Phi$ (without the bound terms when the inner solver keeps
     the iterates in the box itself)."""
-    f, c, g = nlp.evaluate(_clip(z, nlp.lower, nlp.upper))
-    out = f + jnp.dot(mult.lam, c) + 0.5 * mu * jnp.dot(c, c) + _phr_inequality(mult.nu, g, mu)
+    f, c, g = nlp.evaluate(clip(z, nlp.lower, nlp.upper))
+    out = f + jnp.dot(mult.lam, c) + 0.5 * mu * jnp.dot(c, c) + phr_inequality(mult.nu, g, mu)
     if bound_terms:
-        lo, hi = _bound_gaps(nlp, z)
-        out = out + _phr_inequality(mult.nu_lo, lo, mu) + _phr_inequality(mult.nu_hi, hi, mu)
+        lo, hi = bound_gaps(nlp, z)
+        out = out + phr_inequality(mult.nu_lo, lo, mu) + phr_inequality(mult.nu_hi, hi, mu)
     return out
-
-
-class Violation(eqx.Module):
-    equality: Float[Array, ""]
-    inequality: Float[Array, ""]
-    bounds: Float[Array, ""]
-
-    @property
-    def total(self):
-        return jnp.maximum(jnp.maximum(self.equality, self.inequality), self.bounds)
-
-
-def _maxabs(a):
-    return jnp.max(jnp.abs(a), initial=0.0)
-
-
-def violation(nlp: NLP, z) -> tuple[Violation, tuple]:
-    f, c, g = nlp.evaluate(_clip(z, nlp.lower, nlp.upper))
-    lo, hi = _bound_gaps(nlp, z)
-    v = Violation(
-        equality=_maxabs(c),
-        inequality=jnp.max(jnp.maximum(g, 0.0), initial=0.0),
-        bounds=jnp.maximum(
-            jnp.max(jnp.maximum(lo, 0.0), initial=0.0), jnp.max(jnp.maximum(hi, 0.0), initial=0.0)
-        ),
-    )
-    return v, (f, c, g)
-
-
-# -- inner solver ---------------------------------------------------------------------------
-
-
-class InnerResult(eqx.Module):
-    z: Float[Array, " nz"]
-    value: Float[Array, ""]
-    grad_norm: Float[Array, ""]
-    iterations: Int[Array, ""]
-    finite: Bool[Array, ""]
-    grad: Float[Array, " nz"] | None = None
-    nu: tuple | None = None
-
-
-class _LBFGSCarry(eqx.Module):
-    z: Array
-    opt_state: optax.OptState
-    value: Array
-    grad: Array
-    it: Array
-    stop: Array
-
-
-def lbfgs_minimize(fun, z0, tol, options: SolverOptions) -> InnerResult:
-    """Minimize `fun` from `z0` with optax's L-BFGS and zoom line search until
-    `max|grad| <= tol`, the iteration limit, or a step that fails to decrease `fun`."""
-    opt = optax.lbfgs(
-        memory_size=options.memory,
-        linesearch=optax.scale_by_zoom_linesearch(
-            max_linesearch_steps=options.max_linesearch, initial_guess_strategy="one"
-        ),
-    )
-    v0, g0 = jax.value_and_grad(fun)(z0)
-
-    def cond(c: _LBFGSCarry):
-        return (c.it < options.max_inner) & (_maxabs(c.grad) > tol) & ~c.stop
-
-    def body(c: _LBFGSCarry):
-        updates, st = opt.update(c.grad, c.opt_state, c.z, value=c.value, grad=c.grad, value_fn=fun)
-        z1 = c.z + updates
-        v1 = otu.tree_get(st, "value")
-        g1 = otu.tree_get(st, "grad")
-        ok = jnp.isfinite(v1) & jnp.all(jnp.isfinite(g1)) & (v1 <= c.value)
-        # A step that does not decrease the merit ends this inner solve (the line search found
-        # nothing better): keep the last good point.
-        z1 = jnp.where(ok, z1, c.z)
-        v1 = jnp.where(ok, v1, c.value)
-        g1 = jnp.where(ok, g1, c.grad)
-        return _LBFGSCarry(z1, st, v1, g1, c.it + 1, ~ok)
-
-    init = _LBFGSCarry(z0, opt.init(z0), v0, g0, jnp.zeros((), jnp.int32), ~jnp.isfinite(v0))
-    out = jax.lax.while_loop(cond, body, init)
-    return InnerResult(
-        z=out.z,
-        value=out.value,
-        grad_norm=_maxabs(out.grad),
-        iterations=out.it,
-        finite=jnp.isfinite(out.value) & jnp.all(jnp.isfinite(out.grad)),
-        grad=out.grad,
-    )
-
-
-# -- outer loop -----------------------------------------------------------------------------
 
 
 class ALState(eqx.Module):
     """The augmented-Lagrangian loop state (grouped, typed fields)."""
 
     z: Float[Array, " nz"]
-    mult: Multipliers
+    mult: KKTMultipliers
     mu: Float[Array, ""]
     omega: Float[Array, ""]
     viol: Violation
@@ -206,20 +81,86 @@ class ALState(eqx.Module):
     barrier: Float[Array, ""]
 
 
-class AugmentedLagrangian(eqx.Module):
-    """PHR augmented Lagrangian with `init / step / terminate`."""
+class AugmentedLagrangian(AbstractSolver):
+    """PHR augmented Lagrangian (module docstring), the design card's solver.
 
-    options: SolverOptions
+    - `inner`: the subproblem solver, `LBFGS()` (default) or `BarrierNewton()` (each with its
+      own options);
+    - `constraint_tol`, `optimality_tol`: scaled constraint violation and max-norm of the
+      scaled Lagrangian gradient at convergence (`None`: the dtype's default);
+    - `max_steps`: outer iterations;
+    - `penalty_init`, `penalty_growth`, `penalty_max`: the penalty $\\mu$ schedule in scaled
+      units (`None`: the inner solver's defaults: 10 / 1e8 for L-BFGS, 1e5 / 1e6 for Newton);
+    - `inner_tol_init`: the first subproblem tolerance; it falls tenfold per outer iteration
+      down to `optimality_tol`;
+    - `time_continuation`: for a free final time, hold T at its guess for up to this many outer
+      iterations, until the scaled violation is below `time_release_violation` (0 disables);
+    - `verbose`: one line per outer iteration at INFO on the "kdto" logger.
+    """
 
-    def init(self, nlp: NLP, z0) -> ALState:
-        o = self.options
+    inner: LBFGS | BarrierNewton = eqx.field(static=True, default=LBFGS())
+    constraint_tol: float | None = eqx.field(static=True, default=None)
+    optimality_tol: float | None = eqx.field(static=True, default=None)
+    max_steps: int = eqx.field(static=True, default=40)
+    penalty_init: float | None = eqx.field(static=True, default=None)
+    penalty_growth: float = eqx.field(static=True, default=10.0)
+    penalty_max: float | None = eqx.field(static=True, default=None)
+    inner_tol_init: float = eqx.field(static=True, default=1e-2)
+    time_continuation: int = eqx.field(static=True, default=3)
+    time_release_violation: float = eqx.field(static=True, default=1e-3)
+    verbose: bool = eqx.field(static=True, default=False)
+
+    def __check_init__(self):
+        self._check_common()
+        if not isinstance(self.inner, LBFGS | BarrierNewton):
+            raise ValueError(
+                "AugmentedLagrangian.inner must be kdto.LBFGS() or kdto.BarrierNewton(); got "
+                f"{self.inner!r}"
+            )
+        check_positive(self, "max_steps", integer=True)
+        check_positive(self, "inner_tol_init", "penalty_growth")
+        if self.penalty_growth <= 1:
+            raise ValueError("AugmentedLagrangian.penalty_growth must be > 1")
+        if not self.initial_penalty > 0:
+            raise ValueError(
+                f"AugmentedLagrangian.penalty_init must be positive; got {self.penalty_init!r}"
+            )
+        if not self.max_penalty >= self.initial_penalty:
+            raise ValueError(
+                f"AugmentedLagrangian.penalty_max ({self.max_penalty:g}) must be >= the initial "
+                f"penalty ({self.initial_penalty:g})"
+            )
+        check_count(self, "time_continuation")
+        check_positive(self, "time_release_violation")
+
+    @property
+    def initial_penalty(self) -> float:
+        if self.penalty_init is not None:
+            return float(self.penalty_init)
+        return self.inner.penalty_defaults[0]
+
+    @property
+    def max_penalty(self) -> float:
+        if self.penalty_max is not None:
+            return float(self.penalty_max)
+        return self.inner.penalty_defaults[1]
+
+    @property
+    def linear_solver(self):
+        if isinstance(self.inner, BarrierNewton):
+            return self.inner.linear_solver
+        return super().linear_solver
+
+    @property
+    def _barrier_min(self):
+        return self.inner.barrier_min if self.inner.uses_barrier else 0.0
+
+    def init(self, nlp: AbstractNLP, z0) -> ALState:
         dtype = z0.dtype
-        if o.inner == "newton":
-            from kdto.solvers.newton import interior_point
-
-            z0 = interior_point(z0, nlp.lower, nlp.upper)
+        _, otol = self.tolerances(dtype)
+        z0 = self.inner.prepare(nlp, z0)
         viol, (f, c, g) = violation(nlp, z0)
-        mult = Multipliers(
+        mult = KKTMultipliers(
             lam=jnp.zeros_like(c),
             nu=jnp.zeros_like(g),
             nu_lo=jnp.zeros_like(z0),
@@ -229,8 +170,8 @@ class AugmentedLagrangian(eqx.Module):
         return ALState(
             z=z0,
             mult=mult,
-            mu=jnp.asarray(o.initial_penalty, dtype),
-            omega=jnp.asarray(max(o.inner_tol_init, o.optimality_tol), dtype),
+            mu=jnp.asarray(self.initial_penalty, dtype),
+            omega=jnp.asarray(max(self.inner_tol_init, otol), dtype),
             viol=viol,
             best_viol=viol.total,
             stall=jnp.zeros((), jnp.int32),
@@ -239,28 +180,21 @@ class AugmentedLagrangian(eqx.Module):
             kkt=jnp.asarray(jnp.inf, dtype),
             status=jnp.where(finite, RESULTS.max_iterations, RESULTS.diverged).astype(jnp.int32),
             done=~finite,
-            frozen=jnp.asarray(o.time_continuation > 0 and getattr(nlp, "free_time", False)),
-            barrier=jnp.asarray(o.barrier_init if o.inner == "newton" else 0.0, dtype),
+            frozen=jnp.asarray(self.time_continuation > 0 and nlp.free_time),
+            barrier=jnp.asarray(self.inner.barrier_init if self.inner.uses_barrier else 0.0, dtype),
         )
 
-    def step(self, nlp: NLP, st: ALState) -> ALState:
-        o = self.options
+    def step(self, nlp: AbstractNLP, st: ALState) -> ALState:
+        ctol, otol = self.tolerances(st.z.dtype)
+        penalty_max = self.max_penalty
         mu = st.mu
         # Time continuation: while `frozen`, the variables of `nlp.continuation_mask()` (the
         # final time) stay at their current values, so the first subproblems, whose penalty is
         # still weak, cannot trade feasibility for a shorter time.
-        keep = nlp.continuation_mask() & st.frozen if hasattr(nlp, "continuation_mask") else False
-        newton = o.inner == "newton"
+        keep = nlp.continuation_mask() & st.frozen
+        newton = self.inner.uses_barrier
         fun = lambda z: merit(nlp, jnp.where(keep, st.z, z), st.mult, mu, bound_terms=not newton)
-        if newton:
-            from kdto.solvers.newton import barrier_newton
-
-            res = barrier_newton(
-                nlp, fun, st.z, st.omega, st.mult, mu, st.barrier, o.max_newton, keep,
-                nu0=(st.mult.nu_lo, st.mult.nu_hi),
-            )  # fmt: skip
-        else:
-            res = lbfgs_minimize(fun, st.z, st.omega, o)
+        res = self.inner.minimize(nlp, fun, st.z, st.omega, st.mult, mu, st.barrier, keep)
         z = res.z
         viol, (f, c, g) = violation(nlp, z)
         lo, hi = _bound_gaps(nlp, z)
@@ -269,7 +203,7 @@ class AugmentedLagrangian(eqx.Module):
         else:
             nu_lo = jnp.maximum(0.0, st.mult.nu_lo + mu * lo)
             nu_hi = jnp.maximum(0.0, st.mult.nu_hi + mu * hi)
-        mult = Multipliers(
+        mult = KKTMultipliers(
             lam=st.mult.lam + mu * c,
             nu=jnp.maximum(0.0, st.mult.nu + mu * g),
             nu_lo=nu_lo,
@@ -277,30 +211,30 @@ class AugmentedLagrangian(eqx.Module):
         )
         v = viol.total
         finite = res.finite & jnp.isfinite(v)
-        feasible = v <= o.constraint_tol
+        feasible = v <= ctol
         inner_done = res.grad_norm <= st.omega
-        stationary = res.grad_norm <= o.optimality_tol
-        barrier_small = st.barrier <= o.barrier_min if newton else True
+        stationary = res.grad_norm <= otol
+        barrier_small = st.barrier <= self.inner.barrier_min if newton else True
         converged = feasible & stationary & finite & barrier_small
         # Raise the penalty when a solved subproblem did not halve the violation (ALGENCAN's rule,
         # Birgin & Martinez 2014, tau = 1/2), or when one cut off at its iteration limit left the
         # violation almost unchanged.
         grow = ((inner_done & (v > 0.5 * st.viol.total)) | (v > 0.9 * st.viol.total)) & ~feasible
-        mu_new = jnp.where(grow, jnp.minimum(mu * o.penalty_growth, o.max_penalty), mu)
+        mu_new = jnp.where(grow, jnp.minimum(mu * self.penalty_growth, penalty_max), mu)
         improved = v < 0.9 * st.best_viol
         stall = jnp.where(improved, 0, st.stall + 1)
         # At the largest penalty, eight outer iterations without a 10 % fall of the violation mean
         # no feasible point is within reach (a local infeasibility certificate, not a proof).
-        infeasible = (mu >= o.max_penalty) & (stall >= 8) & ~feasible
-        omega = jnp.where(inner_done, jnp.maximum(st.omega * 0.1, o.optimality_tol), st.omega)
+        infeasible = (mu >= penalty_max) & (stall >= 8) & ~feasible
+        omega = jnp.where(inner_done, jnp.maximum(st.omega * 0.1, otol), st.omega)
         # Superlinear barrier decrease after each solved subproblem (IPOPT's rule).
         barrier = jnp.where(
             inner_done,
-            jnp.maximum(o.barrier_min, jnp.minimum(0.2 * st.barrier, st.barrier**1.5)),
+            jnp.maximum(self._barrier_min, jnp.minimum(0.2 * st.barrier, st.barrier**1.5)),
             st.barrier,
         )
         outer = st.outer + 1
-        frozen = st.frozen & (outer < o.time_continuation) & (v > o.time_release_violation)
+        frozen = st.frozen & (outer < self.time_continuation) & (v > self.time_release_violation)
         converged = converged & ~st.frozen
         infeasible = infeasible & ~st.frozen
         status = jnp.select(
@@ -308,8 +242,8 @@ class AugmentedLagrangian(eqx.Module):
             [RESULTS.diverged, RESULTS.converged, RESULTS.infeasible],
             RESULTS.max_iterations,
         ).astype(jnp.int32)
-        done = ~finite | converged | infeasible | (outer >= o.max_outer)
-        if o.verbose:
+        done = ~finite | converged | infeasible | (outer >= self.max_steps)
+        if self.verbose:
             log_iteration(
                 "kdto al %4d  f %+.8e  viol %.2e  opt %.2e  penalty %.1e  barrier %.1e  "
                 "inner %d", st.done, outer, f, v, res.grad_norm, mu, st.barrier, res.iterations,
@@ -339,11 +273,18 @@ class AugmentedLagrangian(eqx.Module):
             ),
         )
 
-    def terminate(self, nlp: NLP, st: ALState) -> Bool[Array, ""]:
+    def terminate(self, nlp: AbstractNLP, st: ALState) -> Bool[Array, ""]:
         return st.done
 
-    def run(self, nlp: NLP, z0) -> ALState:
-        st = self.init(nlp, z0)
-        return jax.lax.while_loop(
-            lambda s: ~self.terminate(nlp, s), lambda s: self.step(nlp, s), st
+    def postprocess(self, nlp: AbstractNLP, st: ALState) -> SolverResult:
+        return SolverResult(
+            z=st.z,
+            multipliers=st.mult,
+            status=st.status,
+            violation=st.viol,
+            steps=st.outer,
+            inner_steps=st.inner,
+            kkt=st.kkt,
+            penalty=st.mu,
+            barrier=st.barrier,
         )

@@ -1,4 +1,4 @@
-r"""Primal-dual interior point on the collocation NLP (`SolverOptions(inner="ipm")`).
+r"""Primal-dual interior point on the collocation NLP (`kdto.InteriorPoint`, the default solver).
 
 For the NLP $\min f(z)$ s.t. $c(z) = 0$, $g(z) \le 0$, $l \le z \le u$, each iteration takes
 one Newton step on the barrier KKT conditions (Wächter & Biegler 2006, the IPOPT paper,
@@ -55,19 +55,31 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from kdto._solution import RESULTS, SolverOptions
-from kdto.solvers.auglag import NLP, Multipliers, Violation, _maxabs, log_iteration, violation
-from kdto.solvers.newton import (
+from kdto._solution import RESULTS
+from kdto.solvers.barrier import (
     _TAU,
-    _barrier_masks,
-    _max_step,
-    _safeguard,
-    _slacks,
+    barrier_masks,
     barrier_terms,
     interior_point,
+    max_step,
     multiplier_step,
     regularized_step,
+    safeguard,
+    slacks,
 )
+from kdto.solvers.base import (
+    AbstractNLP,
+    AbstractSolver,
+    KKTMultipliers,
+    SolverResult,
+    Violation,
+    check_count,
+    check_positive,
+    log_iteration,
+    violation,
+)
+from kdto.solvers.base import maxabs as _maxabs
+from kdto.solvers.linear import AbstractLinearSolver, BlockCholesky
 
 _KAPPA_EPS = 10.0
 _SLACK_PUSH = 1e-2
@@ -83,14 +95,13 @@ _ETA_PHI = 1e-8
 
 
 class IPState(eqx.Module):
-    """The interior-point iterate and its bookkeeping (field names shared with `ALState` where
-    they mean the same thing: `mu` is the condensing penalty $\\rho$)."""
+    """The interior-point iterate and its bookkeeping (`rho`: the condensing weight)."""
 
     z: Float[Array, " nz"]
-    mult: Multipliers
+    mult: KKTMultipliers
     slack: Float[Array, " ng"]
     nu_s: Float[Array, " ng"]
-    mu: Float[Array, ""]
+    rho: Float[Array, ""]
     barrier: Float[Array, ""]
     delta: Float[Array, ""]
     step_size: Float[Array, ""]
@@ -112,36 +123,76 @@ class IPState(eqx.Module):
     frozen: Bool[Array, ""]
 
 
-class InteriorPoint(eqx.Module):
-    """Primal-dual interior point with `init / step / terminate` (see the module docstring)."""
+class InteriorPoint(AbstractSolver):
+    """Primal-dual interior point (module docstring): the default solver of `kdto.solve`.
 
-    options: SolverOptions
+    - `constraint_tol`, `optimality_tol`: scaled constraint violation, and scaled dual residual
+      and complementarity, at convergence (IPOPT eq. 5-6; `None`: the dtype's default, 1e-7 /
+      1e-6 in float64, 1e-5 / 1e-4 in float32);
+    - `max_steps`: Newton steps at most;
+    - `barrier_init`, `barrier_min`: the barrier weight's start and floor;
+    - `dual_penalty`: $\\rho$, the inverse of the dual regularization that lets the multiplier
+      block be eliminated (`docs/decisions/interior-point.md`);
+    - `stall_limit`: iterations without a 10 % fall of a violation above 1e-3 that declare the
+      problem infeasible;
+    - `time_hold`, `time_release_violation`: for a free final time, hold T at its guess for up
+      to `time_hold` steps, until the scaled violation is below `time_release_violation`;
+    - `max_linesearch`: backtracking steps of the filter line search;
+    - `linear_solver`: `BlockCholesky()` (default) or `CyclicReduction()`;
+    - `verbose`: one line per iteration at INFO on the "kdto" logger (iteration, scaled
+      objective, violation, optimality error, barrier weight, step length: negative for a
+      second-order correction, 0 for a rejected step).
+    """
 
-    def _masks(self, nlp: NLP, z):
+    constraint_tol: float | None = eqx.field(static=True, default=None)
+    optimality_tol: float | None = eqx.field(static=True, default=None)
+    max_steps: int = eqx.field(static=True, default=500)
+    barrier_init: float = eqx.field(static=True, default=0.1)
+    barrier_min: float = eqx.field(static=True, default=1e-9)
+    dual_penalty: float = eqx.field(static=True, default=1e6)
+    stall_limit: int = eqx.field(static=True, default=200)
+    time_hold: int = eqx.field(static=True, default=50)
+    time_release_violation: float = eqx.field(static=True, default=1e-3)
+    max_linesearch: int = eqx.field(static=True, default=25)
+    linear_solver: AbstractLinearSolver = eqx.field(static=True, default=BlockCholesky())
+    verbose: bool = eqx.field(static=True, default=False)
+
+    def __check_init__(self):
+        self._check_common()
+        check_positive(self, "max_steps", "stall_limit", "max_linesearch", integer=True)
+        check_positive(
+            self, "barrier_init", "barrier_min", "dual_penalty", "time_release_violation"
+        )
+        check_count(self, "time_hold")
+        if not isinstance(self.linear_solver, AbstractLinearSolver):
+            raise ValueError(
+                "InteriorPoint.linear_solver must be a kdto linear solver (BlockCholesky() or "
+                f"CyclicReduction()); got {self.linear_solver!r}"
+            )
+
+    def _masks(self, nlp: AbstractNLP, z):
         hold = jnp.zeros(z.shape, bool)
-        if hasattr(nlp, "fixed_mask"):
-            # Eliminated boundary components: their entries of z are never read.
-            fm = jnp.asarray(nlp.fixed_mask()).ravel()
-            hold = hold.at[: fm.size].set(fm)
-        return _barrier_masks(nlp.lower, nlp.upper, hold)
+        # Eliminated boundary components: their entries of z are never read.
+        fm = jnp.asarray(nlp.fixed_mask()).ravel()
+        hold = hold.at[: fm.size].set(fm)
+        return barrier_masks(nlp.lower, nlp.upper, hold)
 
-    def init(self, nlp: NLP, z0) -> IPState:
-        o = self.options
+    def init(self, nlp: AbstractNLP, z0) -> IPState:
         dtype = z0.dtype
         flo, fhi, hold = self._masks(nlp, z0)
         z0 = jnp.where(hold, z0, interior_point(z0, nlp.lower, nlp.upper))
         viol, (f, c, g) = violation(nlp, z0)
-        beta = jnp.asarray(o.barrier_init, dtype)
-        slo, shi = _slacks(z0, nlp.lower, nlp.upper, flo, fhi)
+        beta = jnp.asarray(self.barrier_init, dtype)
+        slo, shi = slacks(z0, nlp.lower, nlp.upper, flo, fhi)
         # Slacks start at the constraint values, pushed inside (IPOPT's bound push).
         s0 = jnp.maximum(-g, _SLACK_PUSH * jnp.maximum(1.0, jnp.abs(g)))
-        mult = Multipliers(
+        mult = KKTMultipliers(
             lam=jnp.zeros_like(c),
             nu=beta / s0,
             nu_lo=jnp.where(flo, beta / slo, 0.0),
             nu_hi=jnp.where(fhi, beta / shi, 0.0),
         )
-        rho = jnp.asarray(o.ipm_dual_penalty, dtype)
+        rho = jnp.asarray(self.dual_penalty, dtype)
         mult = eqx.tree_at(
             lambda m: m.lam, mult, self._least_squares_multipliers(nlp, z0, mult, rho, hold)
         )
@@ -153,7 +204,7 @@ class InteriorPoint(eqx.Module):
             mult=mult,
             slack=s0,
             nu_s=beta / s0,
-            mu=rho,
+            rho=rho,
             barrier=beta,
             delta=jnp.zeros((), dtype),
             step_size=jnp.zeros((), dtype),
@@ -172,7 +223,7 @@ class InteriorPoint(eqx.Module):
             kkt=jnp.asarray(jnp.inf, dtype),
             status=jnp.where(finite, RESULTS.max_iterations, RESULTS.diverged).astype(jnp.int32),
             done=~finite,
-            frozen=jnp.asarray(o.time_continuation > 0 and getattr(nlp, "free_time", False)),
+            frozen=jnp.asarray(self.time_hold > 0 and nlp.free_time),
         )
 
     def _least_squares_multipliers(self, nlp, z, mult, rho, hold):
@@ -193,7 +244,7 @@ class InteriorPoint(eqx.Module):
         """Scaled dual residual and complementarity of the barrier problem (IPOPT eq. 5);
         `grad_lag` includes the path term $G^T y$."""
         lam, nu_lo, nu_hi = mult.lam, mult.nu_lo, mult.nu_hi
-        slo, shi = _slacks(z, nlp.lower, nlp.upper, flo, fhi)
+        slo, shi = slacks(z, nlp.lower, nlp.upper, flo, fhi)
         rd = jnp.maximum(
             _maxabs(jnp.where(hold, 0.0, grad_lag - nu_lo + nu_hi)), _maxabs(mult.nu - st.nu_s)
         )
@@ -212,18 +263,15 @@ class InteriorPoint(eqx.Module):
         )
         return rd / s_d, comp / s_d
 
-    def step(self, nlp: NLP, st: IPState) -> IPState:
-        o = self.options
+    def step(self, nlp: AbstractNLP, st: IPState) -> IPState:
+        ctol, otol = self.tolerances(st.z.dtype)
         lo, hi = nlp.lower, nlp.upper
-        z, lam, rho = st.z, st.mult.lam, st.mu
+        z, lam, rho = st.z, st.mult.lam, st.rho
         y, s = st.mult.nu, st.slack
         flo, fhi, hold = self._masks(nlp, z)
         # Time continuation: while `frozen`, the final time stays at its guess, so the first
         # steps (taken with rough multipliers) cannot buy a shorter time with infeasibility.
-        if hasattr(nlp, "continuation_mask"):
-            held = hold | (nlp.continuation_mask() & st.frozen)
-        else:
-            held = hold
+        held = hold | (nlp.continuation_mask() & st.frozen)
         (f, c, g), vjp = jax.vjp(nlp.evaluate, z)
         rg = g + s
         (grad_lag,) = vjp((jnp.ones_like(f), lam, y))
@@ -233,12 +281,12 @@ class InteriorPoint(eqx.Module):
         # (barrier decrease).
         e_d, e_c = self._errors(nlp, z, st.mult, st, grad_lag, 0.0, flo, fhi, hold)
         e_p = jnp.maximum(st.viol.total, _maxabs(rg))
-        feasible = e_p <= o.constraint_tol
-        converged = feasible & (e_d <= o.optimality_tol) & (e_c <= o.optimality_tol) & ~st.frozen
+        feasible = e_p <= ctol
+        converged = feasible & (e_d <= otol) & (e_c <= otol) & ~st.frozen
         e_bd, e_bc = self._errors(nlp, z, st.mult, st, grad_lag, st.barrier, flo, fhi, hold)
         e_b = jnp.maximum(jnp.maximum(e_bd, e_bc), jnp.maximum(st.viol.equality, _maxabs(rg)))
         # IPOPT's mu_min: below the tolerance, so complementarity can meet it.
-        beta_min = min(o.barrier_min, o.optimality_tol / (_KAPPA_EPS + 1))
+        beta_min = min(self.barrier_min, otol / (_KAPPA_EPS + 1))
         beta = jnp.where(
             e_b <= _KAPPA_EPS * st.barrier,
             jnp.maximum(beta_min, jnp.minimum(0.2 * st.barrier, st.barrier**1.5)),
@@ -246,11 +294,11 @@ class InteriorPoint(eqx.Module):
         )
 
         # The condensed Newton step (module docstring).
-        slo, shi = _slacks(z, lo, hi, flo, fhi)
-        nu_lo = _safeguard(st.mult.nu_lo, slo, flo, beta)
-        nu_hi = _safeguard(st.mult.nu_hi, shi, fhi, beta)
+        slo, shi = slacks(z, lo, hi, flo, fhi)
+        nu_lo = safeguard(st.mult.nu_lo, slo, flo, beta)
+        nu_hi = safeguard(st.mult.nu_hi, shi, fhi, beta)
         ones_s = jnp.ones(s.shape, bool)
-        nu_s = _safeguard(st.nu_s, s, ones_s, beta)
+        nu_s = safeguard(st.nu_s, s, ones_s, beta)
         sig_s = nu_s / s
         _, bgrad, _ = barrier_terms(z, lo, hi, beta, flo, fhi)
         bgrad = jnp.where(held, 0.0, bgrad)
@@ -308,7 +356,7 @@ class InteriorPoint(eqx.Module):
             ok = jnp.isfinite(ph) & ~blocked & jnp.where(switching, armijo, progress)
             return ok, switching, ct, rgt, th
 
-        amax = jnp.minimum(_max_step(z, dz, lo, hi, flo, fhi), slack_step(ds))
+        amax = jnp.minimum(max_step(z, dz, lo, hi, flo, fhi), slack_step(ds))
         ok_full, sw_full, c_full, rg_full, th_full = acceptable(z + amax * dz, s + amax * ds, amax)
         # Second-order correction (IPOPT Sec. 2.4) when the full step is rejected for its
         # infeasibility: same matrix, constraint right-hand sides amax c(z) + c(z + amax dz)
@@ -317,7 +365,7 @@ class InteriorPoint(eqx.Module):
         rg_soc = amax * rg + rg_full
         d_soc = resolve(kkt_rhs(c_soc, rg_soc))
         dlam_soc, ds_soc, dy_soc = duals(d_soc, c_soc, rg_soc)
-        a_soc = jnp.minimum(_max_step(z, d_soc, lo, hi, flo, fhi), slack_step(ds_soc))
+        a_soc = jnp.minimum(max_step(z, d_soc, lo, hi, flo, fhi), slack_step(ds_soc))
         ok_soc, sw_soc, _, _, _ = acceptable(z + a_soc * d_soc, s + a_soc * ds_soc, amax)
         use_soc = ~ok_full & (th_full >= theta0) & ok_soc & jnp.all(jnp.isfinite(d_soc))
 
@@ -328,7 +376,7 @@ class InteriorPoint(eqx.Module):
             return alpha, k + 1, ok, sw
 
         alpha, _, ok_ls, switched = jax.lax.while_loop(
-            lambda t: ~t[2] & (t[1] < o.max_linesearch),
+            lambda t: ~t[2] & (t[1] < self.max_linesearch),
             ls_body,
             (amax, jnp.zeros((), jnp.int32), ok_full | use_soc, sw_full),
         )
@@ -353,10 +401,10 @@ class InteriorPoint(eqx.Module):
         dnu_lo, dnu_hi, a_nu = multiplier_step(slo, shi, d_used, nu_lo, nu_hi, beta, flo, fhi)
         dnu_s, _, a_s = multiplier_step(s, s, ds_used, nu_s, nu_s, beta, ones_s, ~ones_s)
         a_nu = jnp.minimum(a_nu, a_s)
-        slo1, shi1 = _slacks(z1, lo, hi, flo, fhi)
-        nu_lo1 = _safeguard(jnp.where(ok, nu_lo + a_nu * dnu_lo, nu_lo), slo1, flo, beta)
-        nu_hi1 = _safeguard(jnp.where(ok, nu_hi + a_nu * dnu_hi, nu_hi), shi1, fhi, beta)
-        nu_s1 = _safeguard(jnp.where(ok, nu_s + a_nu * dnu_s, nu_s), s1, ones_s, beta)
+        slo1, shi1 = slacks(z1, lo, hi, flo, fhi)
+        nu_lo1 = safeguard(jnp.where(ok, nu_lo + a_nu * dnu_lo, nu_lo), slo1, flo, beta)
+        nu_hi1 = safeguard(jnp.where(ok, nu_hi + a_nu * dnu_hi, nu_hi), shi1, fhi, beta)
+        nu_s1 = safeguard(jnp.where(ok, nu_s + a_nu * dnu_s, nu_s), s1, ones_s, beta)
 
         viol, (f1, c1, g1) = violation(nlp, z1)
         v = jnp.maximum(viol.total, _maxabs(g1 + s1))
@@ -365,30 +413,30 @@ class InteriorPoint(eqx.Module):
             & jnp.all(jnp.isfinite(g1)) & jnp.all(jnp.isfinite(y1))
         )  # fmt: skip
         improved = v < 0.9 * st.best_viol
-        stall = jnp.where(improved | (v <= o.constraint_tol), 0, st.stall + 1)
+        stall = jnp.where(improved | (v <= ctol), 0, st.stall + 1)
         fails = jnp.where(ok | converged, 0, st.fails + 1)
         # A failed line search regularizes the next step towards steepest descent.
         delta1 = jnp.where(ok | converged, delta, jnp.maximum(1e2 * delta, 1e-4))
         outer = st.outer + jnp.where(converged, 0, 1)
         # Infeasible: stuck far from feasibility (no 10 % decrease of the violation for
-        # `ipm_stall` iterations, or five failed line searches, and never below 1e-3).  An
+        # `stall_limit` iterations, or five failed line searches, and never below 1e-3).  An
         # iterate that has been nearly feasible runs on (its objective is still improving).
-        far = jnp.minimum(st.best_viol, v) > jnp.maximum(o.constraint_tol, _FAR)
-        infeasible = ((stall >= o.ipm_stall) | (fails >= 5)) & far
+        far = jnp.minimum(st.best_viol, v) > jnp.maximum(ctol, _FAR)
+        infeasible = ((stall >= self.stall_limit) | (fails >= 5)) & far
         stalled = fails >= 5
         status = jnp.select(
             [~finite, converged, infeasible, stalled],
             [RESULTS.diverged, RESULTS.converged, RESULTS.infeasible, RESULTS.max_iterations],
             RESULTS.max_iterations,
         ).astype(jnp.int32)
-        done = ~finite | converged | infeasible | stalled | (outer >= o.max_iterations)
-        mult = Multipliers(lam=lam1, nu=y1, nu_lo=nu_lo1, nu_hi=nu_hi1)
-        frozen = st.frozen & (outer < o.ipm_time_hold) & (v > o.time_release_violation)
+        done = ~finite | converged | infeasible | stalled | (outer >= self.max_steps)
+        mult = KKTMultipliers(lam=lam1, nu=y1, nu_lo=nu_lo1, nu_hi=nu_hi1)
+        frozen = st.frozen & (outer < self.time_hold) & (v > self.time_release_violation)
         # Releasing the final time changes the problem: the filter starts afresh.
         f_theta = jnp.where(frozen != st.frozen, jnp.inf, f_theta)
         f_phi = jnp.where(frozen != st.frozen, jnp.inf, f_phi)
         infeasible = infeasible & ~st.frozen
-        if o.verbose:
+        if self.verbose:
             # IPOPT's columns: the iterate's objective (scaled), constraint violation and
             # optimality error, the barrier weight of this step and its length (negative: a
             # second-order correction; 0: rejected, or converged).
@@ -402,7 +450,7 @@ class InteriorPoint(eqx.Module):
             mult=mult,
             slack=s1,
             nu_s=nu_s1,
-            mu=rho,
+            rho=rho,
             barrier=beta,
             delta=delta1,
             step_size=jnp.where(ok, jnp.where(use_soc, -alpha, alpha), 0.0),
@@ -429,11 +477,18 @@ class InteriorPoint(eqx.Module):
         )
         return jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), new, keep)
 
-    def terminate(self, nlp: NLP, st: IPState) -> Bool[Array, ""]:
+    def terminate(self, nlp: AbstractNLP, st: IPState) -> Bool[Array, ""]:
         return st.done
 
-    def run(self, nlp: NLP, z0) -> IPState:
-        st = self.init(nlp, z0)
-        return jax.lax.while_loop(
-            lambda s: ~self.terminate(nlp, s), lambda s: self.step(nlp, s), st
+    def postprocess(self, nlp: AbstractNLP, st: IPState) -> SolverResult:
+        return SolverResult(
+            z=st.z,
+            multipliers=st.mult,
+            status=st.status,
+            violation=st.viol,
+            steps=st.outer,
+            inner_steps=st.inner,
+            kkt=st.kkt,
+            penalty=st.rho,
+            barrier=st.barrier,
         )

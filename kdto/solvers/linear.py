@@ -1,4 +1,8 @@
-r"""Block-tridiagonal Cholesky factorization and solves in `lax.scan` (O(K b^3)).
+r"""Linear solvers for block-tridiagonal SPD systems: `BlockCholesky` (a `lax.scan`) and
+`CyclicReduction` (log2 K levels), objects with `init` (factor) and `compute` (solve), as
+lineax's; the kernels below them.
+
+Block-tridiagonal Cholesky factorization and solves in `lax.scan` (O(K b^3)).
 
 For a symmetric positive-definite matrix with diagonal blocks $D_k$ and sub-diagonal blocks
 $E_k = H_{k+1,k}$ ($k = 0..K-1$, blocks $b \times b$):
@@ -13,9 +17,50 @@ collocation NLP.  A non-positive-definite matrix shows up as NaN in the factor; 
 
 from __future__ import annotations
 
+import abc
+
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
+
+
+class AbstractLinearSolver(eqx.Module):
+    """Solves $H x = r$ for a symmetric block-tridiagonal $H$ (diagonal blocks D (K, b, b),
+    sub-diagonal blocks E (K-1, b, b)): `state = init(D, E)` factors once, `compute(state, r)`
+    solves for r (K, b) or (K, b, nrhs), as often as needed.  A matrix that is not positive
+    definite gives NaN in the factor (callers test `jnp.isfinite` and regularize)."""
+
+    @abc.abstractmethod
+    def init(self, D, E):
+        """The factor of H (a pytree of arrays)."""
+
+    @abc.abstractmethod
+    def compute(self, state, r):
+        """H^{-1} r with the factor `state` of `init`."""
+
+
+class BlockCholesky(AbstractLinearSolver):
+    """The sequential block Cholesky recursion (`factor`, `solve`): K dependent steps of one
+    block each, the fewest flops (the default)."""
+
+    def init(self, D, E):
+        return factor(D, E)
+
+    def compute(self, state, r):
+        return solve(*state, r)
+
+
+class CyclicReduction(AbstractLinearSolver):
+    """Block cyclic reduction (`cyclic_factor`, `cyclic_solve`): log2 K levels of independent
+    blocks, about twice the flops; the same factor up to rounding.  For GPUs, where the scan's
+    per-block steps are latency-bound."""
+
+    def init(self, D, E):
+        return cyclic_factor(D, E)
+
+    def compute(self, state, r):
+        return cyclic_solve(*state, r)
 
 
 def factor(D, E):

@@ -14,6 +14,7 @@ import numpy as np
 
 from kdto.detumble import target as tgt
 from kdto.detumble.robot import Arm, RobotModel
+from kdto.detumble.rotations import np_quat_to_matrix
 
 __all__ = ["DUAL_ARM_SPACE_ROBOT", "load", "load_mujoco", "model_path"]
 
@@ -39,14 +40,6 @@ def load_mujoco(path: str | os.PathLike | None = None):
         raise ValueError(f"could not compile MJCF {p}: {e}") from e
 
 
-def _quat_to_mat(q) -> np.ndarray:
-    import mujoco
-
-    out = np.zeros(9)
-    mujoco.mju_quat2Mat(out, np.asarray(q, dtype=np.float64))
-    return out.reshape(3, 3)
-
-
 def _id(m, objtype, name: str, what: str, path) -> int:
     import mujoco
 
@@ -57,7 +50,7 @@ def _id(m, objtype, name: str, what: str, path) -> int:
 
 
 def _inertia(m, b) -> np.ndarray:
-    R = _quat_to_mat(m.body_iquat[b])
+    R = np_quat_to_matrix(m.body_iquat[b])
     return R @ np.diag(m.body_inertia[b]) @ R.T
 
 
@@ -115,7 +108,7 @@ def load(path: str | os.PathLike | None = None, dtype=None) -> RobotModel:
             if m.body_mass[b] <= 0:
                 raise ValueError(f"MJCF {p}: body '{arm}_link{i}' must have a positive mass")
             fields["body_pos"].append(m.body_pos[b])
-            fields["body_rot"].append(_quat_to_mat(m.body_quat[b]))
+            fields["body_rot"].append(np_quat_to_matrix(m.body_quat[b]))
             fields["joint_axis"].append(m.jnt_axis[j] / np.linalg.norm(m.jnt_axis[j]))
             fields["joint_pos"].append(m.jnt_pos[j])
             fields["com"].append(m.body_ipos[b])
@@ -129,7 +122,7 @@ def load(path: str | os.PathLike | None = None, dtype=None) -> RobotModel:
             Arm(
                 **{k: arr(np.stack(v)) for k, v in fields.items()},
                 ee_pos=arr(m.site_pos[site]),
-                ee_rot=arr(_quat_to_mat(m.site_quat[site])),
+                ee_rot=arr(np_quat_to_matrix(m.site_quat[site])),
             )
         )
 
@@ -144,7 +137,7 @@ def load(path: str | os.PathLike | None = None, dtype=None) -> RobotModel:
         if m.site_bodyid[s] != tb:
             raise ValueError(f"MJCF {p}: site 'target_grasp_{arm}' must be on body 'target'")
         grasp_pos.append(m.site_pos[s])
-        grasp_rot.append(_quat_to_mat(m.site_quat[s]))
+        grasp_rot.append(np_quat_to_matrix(m.site_quat[s]))
     target = tgt.TargetParams(
         mass=arr(m.body_mass[tb]),
         inertia=arr(_inertia(m, tb)),

@@ -1,9 +1,14 @@
 r"""Physical cross-check: execute a detumbling plan on the full free-floating system in MJX.
 
-The planner (`kdto.detumble.plan`) works in the base frame $\Sigma_0$, treats it as inertial in the target
-dynamics, and predicts the base motion from momentum conservation.  Here the plan is executed on
-the whole multibody system of `kdto/models/dual_arm_space_robot.xml` (free base, two 7-DOF arms,
-a free target welded to both tool tips, zero gravity, RK4) and the base disturbance is measured.
+The planner (`kdto.detumble.plan`) works in the base frame $\Sigma_0$, treats it as inertial in
+the target dynamics, and predicts the base motion from momentum conservation.  Here the plan is
+executed on the whole multibody system of `kdto/detumble/models/dual_arm_space_robot.xml` (free
+base, two 7-DOF arms, a free target welded to both tool tips, zero gravity, RK4) and the base
+disturbance is measured.
+
+**Input**: `kdto.detumble.record.PlanRecord`s, what the planner hands over
+(`kdto.detumble.plan.record`: dense joint and target samples, wrenches, masses and inertias,
+the planner's predictions); `load_plan` reads them from a plan file (`kdto solve`'s JSON).
 
 **Initial state** (consistent with the plan): base at rest at the origin with identity attitude
 (so $\Sigma_0$ = world at t = 0); arms at the planned $q(0)$, $\dot q(0)$; target at $s_{ini}$:
@@ -72,8 +77,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from kdto import _io
-from kdto.detumble import models
+from kdto import io as _io
+from kdto.detumble import models, pipeline
+from kdto.detumble import record as plan_record
+from kdto.detumble import rotations as rot
+from kdto.detumble.record import PlanRecord, load_plan
 from kdto.detumble.sim import engine as E
 from kdto.detumble.sim import figures as F
 from kdto.detumble.sim.engine import OFF, Gains, momentum
@@ -86,6 +94,7 @@ __all__ = [
     "simulate",
     "simulate_scenario",
     "simulate_free",
+    "load_plan",
     "mass_properties",
     "analyze",
     "momentum",
@@ -185,67 +194,32 @@ def default_simulator(n_records: int = 200) -> Simulator:
     return _DEFAULT[n_records]
 
 
-# -- cases from plan dictionaries -----------------------------------------------------------------
+# -- cases from plan records ---------------------------------------------------------------------
 
 
-def _diag(x):
-    a = np.asarray(x, dtype=float)
-    return np.diag(a) if a.ndim == 2 else np.broadcast_to(a, (3,)).copy()
+def _as_record(case, where: str | None = None) -> PlanRecord:
+    """A `PlanRecord`; a plan case dict (as `kdto.detumble.plan.plan_json` builds it or a
+    file holds it) goes through the plan reader, `kdto.detumble.record.from_json`."""
+    return case if isinstance(case, PlanRecord) else plan_record.from_json(case, where)
 
 
-def mass_properties(case: dict, mj_model=None) -> dict:
-    """Base and target mass and principal inertia of a plan case: from `problem` (masses, and
-    inertias where present), else the inertias of the named scenario's case with these masses,
-    else the MJCF's."""
-    import mujoco
-
-    m = mj_model or models.load_mujoco()
-    bid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, n)
-    prob = case.get("problem", {})
-    out = {}
-    for key in ("base", "target"):
-        out[f"{key}_mass"] = float(prob.get(f"{key}_mass_kg", m.body_mass[bid(key)]))
-        inert = prob.get(f"{key}_inertia_kg_m2")
-        out[f"{key}_inertia"] = None if inert is None else _diag(inert)
-    if out["base_inertia"] is None or out["target_inertia"] is None:
-        found = _scenario_inertia(case, out)
-        for key in ("base", "target"):
-            if out[f"{key}_inertia"] is None:
-                default = np.array(m.body_inertia[bid(key)])
-                if found is not None:
-                    out[f"{key}_inertia"] = found[key]
-                elif math.isclose(out[f"{key}_mass"], m.body_mass[bid(key)]):
-                    out[f"{key}_inertia"] = default
-                else:
-                    raise ValueError(
-                        f"plan case {case.get('label')!r}: {key} inertia unknown for mass "
-                        f"{out[f'{key}_mass']} kg (add problem.{key}_inertia_kg_m2)"
-                    )
-    return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in out.items()}
+def mass_properties(case, mj_model=None) -> dict:
+    """Base and target mass and principal inertia of a plan (`base_mass`, `base_inertia`,
+    `target_mass`, `target_inertia`): a `PlanRecord`'s own; for a plan case dict, what the plan
+    reader gives it (`kdto.detumble.record.masses_from_json`: older files without inertias
+    default to their scenario's or to `mj_model`'s, the MJCF's)."""
+    if isinstance(case, PlanRecord):
+        return case.mass_properties
+    m = plan_record.masses_from_json(case, mj_model=mj_model)
+    return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in m.items()}
 
 
-def _scenario_inertia(case, masses):
-    from kdto.detumble import scenarios
-
-    try:
-        sc = scenarios.get(case.get("scenario", ""))
-    except ValueError:
-        return None
-    for i in range(sc.size):
-        r = sc.case(i).robot
-        if math.isclose(float(r.base_mass), masses["base_mass"]) and math.isclose(
-            float(r.target.mass), masses["target_mass"]
-        ):
-            return {"base": _diag(r.base_inertia), "target": _diag(r.target.inertia)}
-    return None
-
-
-def initial_state(case: dict, mj_model, ix: E.Index | None = None):
-    """(qpos, qvel) consistent with the plan at t = 0 (see the module docstring)."""
-    from kdto.detumble import rotations as rot
-
+def initial_state(case, mj_model, ix: E.Index | None = None):
+    """(qpos, qvel) consistent with the plan (a `PlanRecord`) at t = 0 (see the module
+    docstring)."""
+    case = _as_record(case)
     ix = ix or E.index(mj_model)
-    s = np.asarray(case["problem"]["s_ini"] if "problem" in case else case["dense"]["states"][0])
+    s = np.asarray(case.s_ini, dtype=float)
     psi = jnp.asarray(s[3:6])
     R = np.asarray(rot.euler_zyx_to_matrix(psi))
     omega = np.asarray(rot.angular_velocity(psi, jnp.asarray(s[9:12])))
@@ -253,21 +227,20 @@ def initial_state(case: dict, mj_model, ix: E.Index | None = None):
     qvel = np.zeros(mj_model.nv)
     b = mj_model.jnt_qposadr[mj_model.body_jntadr[ix.base_body]]
     qpos[b : b + 7] = [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]
-    qpos[list(ix.arm_qpos)] = case["joints"]["q_rad"][0]
-    qvel[list(ix.arm_dof)] = case["joints"]["qdot_rad_s"][0]
+    qpos[list(ix.arm_qpos)] = case.q[0]
+    qvel[list(ix.arm_dof)] = case.qdot[0]
     qpos[list(ix.target_qpos)] = np.concatenate([s[:3], np.asarray(rot.euler_zyx_to_quat(psi))])
     qvel[list(ix.target_dof)] = np.concatenate([s[6:9], R.T @ omega])
     return qpos, qvel
 
 
-def _traj(case: dict, K: int) -> E.Traj:
+def _traj(case: PlanRecord, K: int) -> E.Traj:
     """The plan's joint trajectory, wrenches and target states on K uniform samples over
     [0, T] (resampled with the controller's own interpolation unless the dense grid already is
     that grid), so that plans of any mesh share one compiled rollout."""
-    j, dn = case["joints"], case["dense"]
-    keys = (j["q_rad"], j["qdot_rad_s"], j["qddot_rad_s2"], dn["controls"], dn["states"])
-    tr = E.Traj(np.asarray(j["t_s"], dtype=float), *(np.asarray(a, dtype=float) for a in keys),
-                T=np.asarray(float(case["T_s"])))  # fmt: skip
+    keys = (case.q, case.qdot, case.qddot, case.controls, case.states)
+    tr = E.Traj(np.asarray(case.t, dtype=float), *(np.asarray(a, dtype=float) for a in keys),
+                T=np.asarray(float(case.T)))  # fmt: skip
     tk = np.linspace(0.0, float(tr.t[-1]), K)
     if tr.t.shape == tk.shape and np.allclose(tr.t, tk, rtol=0, atol=1e-12):
         return tr
@@ -287,6 +260,7 @@ def _prepare(sim: Simulator, case, props, gains, timestep, K, qpos0=None, qvel0=
         traj = E.Traj(*(np.zeros((K, w)) for w in (1, 14, 14, 14, 12, 12)), T=np.asarray(T))
         traj = eqx.tree_at(lambda tr: tr.t, traj, np.linspace(0.0, T, K))
     else:
+        case = _as_record(case)
         traj = _traj(case, K)
         qpos_p, qvel_p = initial_state(case, m, sim.ix)
         qpos0 = qpos_p if qpos0 is None else qpos0
@@ -302,33 +276,9 @@ def _prepare(sim: Simulator, case, props, gains, timestep, K, qpos0=None, qvel0=
 # -- analysis -------------------------------------------------------------------------------------
 
 
-def _quat_mat(q):
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        -2,
-    )
-
-
-def _euler(R):
-    """z-y-x Euler angles (alpha, beta, gamma) of rotation matrices (as kdto.detumble.rotations)."""
-    a = np.arctan2(R[..., 1, 0], R[..., 0, 0])
-    b = np.arcsin(np.clip(-R[..., 2, 0], -1.0, 1.0))
-    g = np.arctan2(R[..., 2, 1], R[..., 2, 2])
-    return np.stack([a, b, g], -1)
-
-
-def _angle(q):
-    return 2 * np.arctan2(np.linalg.norm(q[..., 1:], axis=-1), np.abs(q[..., 0]))
-
-
-_mv = lambda R, v: np.einsum("...ij,...j->...i", R, v)
-_mtv = lambda R, v: np.einsum("...ji,...j->...i", R, v)
+# The recorded samples are post-processed on the host: the NumPy section of
+# kdto.detumble.rotations.
+_mv, _mtv = rot.np_rotate, rot.np_rotate_inverse
 
 
 def _interp_rows(t, ts, ys):
@@ -342,7 +292,9 @@ def _disturbance(pos, euler):
             "M_d_position": dp, "M_d_attitude": do}  # fmt: skip
 
 
-def analyze(rec: dict, case: dict | None, props: dict, sim: Simulator, engine: str, c: E.Case):
+def analyze(
+    rec: dict, case: PlanRecord | None, props: dict, sim: Simulator, engine: str, c: E.Case
+):
     """Turn one case's records into the reported quantities (JSON-ready, SI units; base
     velocities in base coordinates, the target relative to the base in $\\Sigma_0$ like the
     plan, M_d by eq. 32 with w_p = w_o = 1)."""
@@ -350,16 +302,16 @@ def analyze(rec: dict, case: dict | None, props: dict, sim: Simulator, engine: s
     qpos, qvel, qacc, t = rec["qpos"], rec["qvel"], rec["qacc"], rec["t"]
     b0 = m.jnt_qposadr[m.body_jntadr[ix.base_body]]
     bd, td = list(ix.base_dof), list(ix.target_dof)
-    pb, Rb = qpos[:, b0 : b0 + 3], _quat_mat(qpos[:, b0 + 3 : b0 + 7])
+    pb, Rb = qpos[:, b0 : b0 + 3], rot.np_quat_to_matrix(qpos[:, b0 + 3 : b0 + 7])
     tq = list(ix.target_qpos)
-    pt, Rt = qpos[:, tq[:3]], _quat_mat(qpos[:, tq[3:]])
+    pt, Rt = qpos[:, tq[:3]], rot.np_quat_to_matrix(qpos[:, tq[3:]])
     vb_w, wb = qvel[:, bd[:3]], qvel[:, bd[3:]]
     wb_w, vt_w, wt_w = _mv(Rb, wb), qvel[:, td[:3]], _mv(Rt, qvel[:, td[3:]])
     r = pt - pb
     p_rel, R_rel = _mtv(Rb, r), np.einsum("tji,tjk->tik", Rb, Rt)
     v_rel = _mtv(Rb, vt_w - vb_w - np.cross(wb_w, r))
     w_rel = _mtv(Rb, wt_w - wb_w)
-    euler_b = _euler(Rb)
+    euler_b = rot.np_matrix_to_euler_zyx(Rb)
     # the wrench the arms exert on the base, about its CoM, in base coordinates
     Ib = np.diag(props["base_inertia"])
     f_base = props["base_mass"] * _mtv(Rb, qacc[:, bd[:3]])
@@ -377,8 +329,8 @@ def analyze(rec: dict, case: dict | None, props: dict, sim: Simulator, engine: s
     P, L = rec["momentum"][:, :3], rec["momentum"][:, 3:]
     dP, dL = np.linalg.norm(P - P[0], axis=1).max(), np.linalg.norm(L - L[0], axis=1).max()
     out = {
-        "scenario": case.get("scenario") if case else None,
-        "label": case.get("label") if case else None,
+        "scenario": case.scenario if case else None,
+        "label": case.label if case else None,
         "engine": engine,
         "T_s": float(c.traj.T),
         "timestep_s": float(c.timestep),
@@ -388,11 +340,11 @@ def analyze(rec: dict, case: dict | None, props: dict, sim: Simulator, engine: s
         "t_s": t,
         "base_position_m": pb,
         "base_euler_rad": euler_b,
-        "base_rotation_angle_rad": _angle(qpos[:, b0 + 3 : b0 + 7]),
+        "base_rotation_angle_rad": rot.np_quat_angle(qpos[:, b0 + 3 : b0 + 7]),
         "base_linear_velocity_m_s": _mtv(Rb, vb_w),
         "base_angular_velocity_rad_s": wb,
         "base_disturbance_wrench": {"force_N": f_base, "torque_N_m": tau_base},
-        "target_relative": {"position_m": p_rel, "euler_rad": _euler(R_rel),
+        "target_relative": {"position_m": p_rel, "euler_rad": rot.np_matrix_to_euler_zyx(R_rel),
                             "linear_velocity_m_s": v_rel, "angular_velocity_rad_s": w_rel},
         "joints": {"q_rad": q, "q_des_rad": rec["q_des"],
                    "torque_N_m": rec["ctrl"][:, list(ix.ctrl_of_joint)]},
@@ -417,38 +369,24 @@ def analyze(rec: dict, case: dict | None, props: dict, sim: Simulator, engine: s
     if case is None:
         return out
     e = q - rec["q_des"]
-    s_plan = _interp_rows(t, case["dense"]["t_s"], case["dense"]["states"])
+    s_plan = _interp_rows(t, case.t, case.states)
     out["tracking"] = {
         "joint_max_rad": float(np.abs(e).max()),
         "joint_rms_rad": float(np.sqrt(np.mean(e**2))),
         "joint_rate_max_rad_s": float(np.abs(qvel[:, list(ix.arm_dof)] - rec["qdot_des"]).max()),
         "target_position_max_m": float(np.linalg.norm(p_rel - s_plan[:, :3], axis=1).max()),
-        "target_attitude_max_rad": float(np.abs(_euler(R_rel) - s_plan[:, 3:6]).max()),
+        "target_attitude_max_rad": float(
+            np.abs(rot.np_matrix_to_euler_zyx(R_rel) - s_plan[:, 3:6]).max()
+        ),
     }
-    for key, name in (
-        ("base_momentum_prediction", "predicted"),
-        ("base_rigid_prediction", "predicted_rigid"),
-    ):
-        bp = case.get(key)
-        if bp is None:
+    for rigid, name in ((False, "predicted"), (True, "predicted_rigid")):
+        series = plan_record.prediction_series(case, rigid=rigid)
+        if series is None:
             continue
-        pos, eul = (
-            np.asarray(bp["position_disturbance_m"]),
-            np.asarray(bp["attitude_disturbance_rad"]),
-        )
-        out[name] = _disturbance(pos, eul)
-        out[name]["base_residual_angular_velocity_rad_s"] = np.asarray(
-            bp["angular_velocity_rad_s"][-1]
-        )
-        if name == "predicted":
-            keys = (
-                "t_s",
-                "position_m",
-                "euler_rad",
-                "linear_velocity_m_s",
-                "angular_velocity_rad_s",
-            )
-            out["predicted_series"] = {k: bp[k] for k in keys}
+        out[name] = _disturbance(series["position_m"][-1], series["euler_rad"][-1])
+        out[name]["base_residual_angular_velocity_rad_s"] = series["angular_velocity_rad_s"][-1]
+        if not rigid:
+            out["predicted_series"] = series
     if "predicted" in out:
         p = out["predicted"]
         da = out["attitude_disturbance_rad"] - p["attitude_disturbance_rad"]
@@ -458,118 +396,27 @@ def analyze(rec: dict, case: dict | None, props: dict, sim: Simulator, engine: s
             "M_d": out["M_d"] - p["M_d"],
             "attitude_relative": float(np.linalg.norm(da) / max(p["M_d_attitude"], 1e-12)),
         }
-    if "disturbance_wrench" in case:
-        dw = case["disturbance_wrench"]
-        out["planned_disturbance_wrench"] = {"t_s": dw["t_s"], "force_N": dw["force_N"],
-                                             "torque_N_m": dw["torque_N_m"]}  # fmt: skip
+    if case.disturbance_wrench is not None:
+        dw = case.disturbance_wrench
+        out["planned_disturbance_wrench"] = {"t_s": case.t, "force_N": dw[:, :3],
+                                             "torque_N_m": dw[:, 3:]}  # fmt: skip
     return out
 
 
 # -- public entry points --------------------------------------------------------------------------
 
 
-# What `simulate` reads of a plan case (`kdto.detumble.plan.plan_json`): key path -> array rank.
-_PLAN_KEYS = {
-    ("T_s",): 0,
-    ("joints", "t_s"): 1,
-    ("joints", "q_rad"): 2,
-    ("joints", "qdot_rad_s"): 2,
-    ("joints", "qddot_rad_s2"): 2,
-    ("dense", "t_s"): 1,
-    ("dense", "states"): 2,
-    ("dense", "controls"): 2,
-}
-
-
-def _check_schema(doc, where: str) -> None:
-    """A file without `schema_version` is an older plan of the same layout; a newer version
-    than this kdto writes is refused."""
-    from kdto.detumble.plan import PLAN_SCHEMA_VERSION
-
-    if not isinstance(doc, dict) or "schema_version" not in doc:
-        return
-    v = doc["schema_version"]
-    if not isinstance(v, int) or isinstance(v, bool) or v < 0:
-        raise _io.FileFormatError(
-            f"{where}: key 'schema_version' must be a whole number >= 0, got {_kind(v)} {v!r}"
-        )
-    if v > PLAN_SCHEMA_VERSION:
-        raise _io.FileFormatError(
-            f"{where}: plan schema_version {v} is newer than this kdto reads "
-            f"({PLAN_SCHEMA_VERSION}); upgrade kdto or solve the plan again with this one"
-        )
-
-
-def _check_case(case, where: str) -> None:
-    if not isinstance(case, dict):
-        raise _io.FileFormatError(f"{where}: a plan case must be a JSON object, got {_kind(case)}")
-    _check_schema(case, where)
-    if case.get("compact") is True or ("nodes" in case and "dense" not in case):
-        raise _io.FileFormatError(
-            f"{where}: a compact plan (nodes only, `kdto solve --compact`) has no dense "
-            "samples ('dense', 'joints'), which simulate needs; solve again without --compact"
-        )
-    for keys, rank in _PLAN_KEYS.items():
-        v, name = case, ".".join(keys)
-        for k in keys:
-            if not isinstance(v, dict) or k not in v:
-                raise _io.FileFormatError(f"{where}: missing key '{name}'")
-            v = v[k]
-        try:
-            a = np.asarray(v, dtype=float)
-        except (TypeError, ValueError):
-            a = None
-        if a is None or a.ndim != rank or (rank and a.shape[0] == 0):
-            what = "a number" if rank == 0 else f"a non-empty {rank}-d numeric array"
-            raise _io.FileFormatError(f"{where}: key '{name}' must be {what}, got {_kind(v)}")
-    n = len(case["joints"]["t_s"])
-    for k in ("q_rad", "qdot_rad_s", "qddot_rad_s2"):
-        if len(case["joints"][k]) != n:
-            raise _io.FileFormatError(
-                f"{where}: key 'joints.{k}' has {len(case['joints'][k])} rows, 'joints.t_s' {n}"
-            )
-
-
-def _kind(v) -> str:
-    return {dict: "an object", list: "a list", str: "a string"}.get(type(v), type(v).__name__)
-
-
-def load_plan(path) -> tuple[list[dict], bool]:
-    """The cases of a plan JSON (`kdto solve`'s `NAME.json`: one case, or a batch with `cases`)
-    and whether it is a batch.  A truncated or structurally wrong file raises
-    `kdto._io.FileFormatError` (a `ValueError`) naming the file and the missing key; so do a
-    `schema_version` newer than `kdto.detumble.plan.PLAN_SCHEMA_VERSION` (a file without the key is an
-    older plan, read as before) and a compact plan (`kdto solve --compact`), which lacks the
-    dense samples that the simulation follows."""
-    plan = _io.read_json(path)
-    _check_schema(plan, str(path))
-    if isinstance(plan, dict) and "cases" in plan:
-        cases, batched = plan["cases"], True
-        if not isinstance(cases, list) or not cases:
-            raise _io.FileFormatError(
-                f"{path}: key 'cases' must be a non-empty list of plan cases, got {_kind(cases)}"
-            )
-    elif isinstance(plan, dict):
-        cases, batched = [plan], False
-    elif isinstance(plan, list) and plan:
-        cases, batched = plan, True
-    else:
-        raise _io.FileFormatError(
-            f"{path}: not a plan (a JSON object or a list of plan cases), got {_kind(plan)}"
-        )
-    for i, c in enumerate(cases):
-        label = c.get("label") if isinstance(c, dict) else None
-        where = f"{path}, case {i}" + (f" ({label})" if label else "") if batched else str(path)
-        _check_case(c, where)
-    return list(cases), batched
-
-
-def _as_cases(plan) -> tuple[list[dict], bool]:
-    if isinstance(plan, dict) and "cases" in plan:
-        return list(plan["cases"]), True
-    if isinstance(plan, dict):
+def _as_records(plan) -> tuple[list[PlanRecord], bool]:
+    """(records, batched) of `simulate`'s `plan` argument."""
+    if isinstance(plan, PlanRecord):
         return [plan], False
-    return list(plan), True
+    if isinstance(plan, dict) and "cases" in plan:
+        plan_record.check_schema(plan, "plan")
+        cases = list(plan["cases"])
+        return [_as_record(c, f"plan case {i}") for i, c in enumerate(cases)], True
+    if isinstance(plan, dict):
+        return [_as_record(plan)], False
+    return [_as_record(c, f"plan case {i}") for i, c in enumerate(plan)], True
 
 
 def simulate(
@@ -586,27 +433,30 @@ def simulate(
 
     **Arguments:**
 
-    - `plan`: a case dictionary of `kdto.detumble.plan.plan_json`, a list of them, or a batch result
-      `{"scenario": ..., "cases": [...]}`.  A batch runs as one jitted `vmap` in MJX.
+    - `plan`: a `kdto.detumble.record.PlanRecord` (`kdto.detumble.plan.record`, or
+      `load_plan` of a file), a list of them, or the same as plan case dictionaries
+      (`kdto.detumble.plan.plan_json`; a batch result `{"scenario": ..., "cases": [...]}`),
+      which go through the plan reader `kdto.detumble.record.from_json`.  A list or batch runs
+      as one jitted `vmap` in MJX.
     - `engine`: `"mjx"` or `"mujoco"` (the C engine, `mj_step` in a Python loop, case by case).
     - `gains`: `Gains` (default: 20 Hz bandwidth, damping ratio 1, full feedforward).
     - `timestep`: upper bound of the step (s); default the model's 0.002 s.  Each case uses
       $T/N \\le$ `timestep` so that it ends at its own $T$.
     - `n_records`: records per case (plus one at the end); static, changing it recompiles.
     - `mass_properties`: per case, override base/target mass and inertia (see
-      `mass_properties`); default from each plan's `problem`.
+      `mass_properties`); default each plan's own.
     - `simulator`: a `Simulator` to reuse (default: a shared one).
 
     **Returns:** the `analyze` dictionary of each case (a list for a list or batch input).
     """
-    cases, batched = _as_cases(plan)
+    cases, batched = _as_records(plan)
     if engine not in ("mjx", "mujoco"):
         raise ValueError(f"engine must be 'mjx' or 'mujoco', got {engine!r}")
     sim = simulator or default_simulator(n_records)
     gains = gains or Gains()
     dt = float(timestep or sim.mj_model.opt.timestep)
     K = sim.samples
-    props = mass_properties or [mass_properties_of(c, sim) for c in cases]
+    props = mass_properties or [c.mass_properties for c in cases]
     prepared = [_prepare(sim, c, p, gains, dt, K) for c, p in zip(cases, props, strict=True)]
     if engine == "mjx":
         recs = sim.rollout([c for c, _ in prepared])
@@ -620,10 +470,6 @@ def simulate(
     return out if batched else out[0]
 
 
-def mass_properties_of(case: dict, sim: Simulator) -> dict:
-    return mass_properties(case, sim.mj_model)
-
-
 def simulate_free(
     qpos, qvel, duration: float, timesteps, *, engine: str = "mjx", gains: Gains = OFF,
     simulator: Simulator | None = None,
@@ -632,7 +478,9 @@ def simulate_free(
     once per time step bound in `timesteps` (one vmapped MJX batch); the `analyze` dictionary of
     each (momentum drift, weld violation, trajectories)."""
     sim = simulator or default_simulator()
-    props = mass_properties({}, sim.mj_model)
+    props = {
+        k: np.asarray(v).tolist() for k, v in plan_record.mjcf_mass_properties(sim.mj_model).items()
+    }
     prepared = [
         _prepare(sim, None, props, gains, float(dt), sim.samples, qpos, qvel, T=float(duration))
         for dt in timesteps
@@ -670,7 +518,8 @@ def simulate_scenario(
 ) -> list[Path]:
     """Simulate every case of a planned scenario and write `out/NAME.sim.json` and figures.
 
-    Reads `out/NAME.json` (or plans it with `kdto.detumble.cli.solve_scenario` if absent), runs every
+    Reads `out/NAME.json` (`load_plan`; planned first with
+    `kdto.detumble.pipeline.solve_scenario` if absent), runs every
     case in one vmapped MJX batch and the first case again on the C engine (`cpu_reference`),
     and for `paper-table4` also the nominal plan on the 0 / 10 / 20 % heavier targets
     (`replay_nominal`, the paper's Fig. 9).  Figures (mirroring the paper's Figs. 6, 9, 15) go to
@@ -680,9 +529,7 @@ def simulate_scenario(
     out = Path(out)
     src = out / f"{name}.json"
     if not src.exists():
-        from kdto.detumble.cli import solve_scenario
-
-        solve_scenario(name, segments=segments, out=out)
+        pipeline.solve_scenario(name, segments=segments, out=out)
     cases, batched = load_plan(src)
     t0 = time.perf_counter()
     results = simulate(cases)
@@ -690,11 +537,11 @@ def simulate_scenario(
     results[0]["cpu_reference"] = _cpu_reference(results[0], simulate(cases[0], engine="mujoco"))
     doc = {"scenario": name, "engine": "mjx", "wall_time_s": wall}
     if name == "paper-table4" and batched:
-        sim = default_simulator()
-        props = [mass_properties_of(c, sim) for c in cases]
+        # The nominal plan executed with each case's masses.
+        props = [c.mass_properties for c in cases]
         rep = simulate([cases[0]] * len(cases), mass_properties=props)
         doc["replay_nominal"] = [
-            {"label": c.get("label"), **_summary(r), "t_s": r["t_s"],
+            {"label": c.label, **_summary(r), "t_s": r["t_s"],
              "base_disturbance_wrench": r["base_disturbance_wrench"]}
             for c, r in zip(cases, rep, strict=True)
         ]  # fmt: skip

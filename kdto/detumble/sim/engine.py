@@ -5,8 +5,6 @@
 
 from __future__ import annotations
 
-import contextlib
-import io
 from dataclasses import dataclass
 
 import equinox as eqx
@@ -18,10 +16,11 @@ _ARMS = ("left", "right")
 
 
 def load_mjx():
-    """`mujoco.mjx`, imported lazily with its 'Failed to import warp' lines kept quiet."""
-    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-        from mujoco import mjx
-    return mjx
+    """`mujoco.mjx`, imported lazily (`kdto.detumble.quiet_mjx_import`: its 'Failed to import
+    warp' lines kept quiet)."""
+    from kdto.detumble import quiet_mjx_import
+
+    return quiet_mjx_import()
 
 
 class Gains(eqx.Module):

@@ -12,11 +12,13 @@ from pathlib import Path
 
 import numpy as np
 
-from kdto import _io
+from kdto import io as _io
 from kdto.detumble import models
+from kdto.detumble import record as plan_record
 
-# One figure writer (`kdto._io.atomic_write`: unique temp file + rename) for the planner's and the simulator's figures.
-from kdto.detumble.plotting import _plt, _save  # noqa: E402
+# One figure writer for the planner's and the simulator's figures (`plotting._save`, through
+# `kdto.io.atomic_write`: a unique temp file, then a rename).
+from kdto.detumble.plotting import _plt, _save
 
 
 def _rows(results, title, panels, path):
@@ -104,9 +106,9 @@ def pair_figure(name, result: dict, out: Path) -> list[Path]:
     if not (sim_path.exists() and plan_path.exists()):
         return []
     o = _io.read_json(sim_path)
-    bp = _io.read_json(plan_path)["base_momentum_prediction"]
-    keys = ("t_s", "position_m", "euler_rad", "linear_velocity_m_s", "angular_velocity_rad_s")
-    o["predicted_series"] = {k: bp[k] for k in keys}
+    # The other plan's prediction, through the plan reader (like the simulated one).
+    [rec], _ = plan_record.load_plan(plan_path)
+    o["predicted_series"] = plan_record.prediction_series(rec)
     pair = sorted([result, o], key=lambda r: _PAIR.index(r["scenario"]))
     return [comparison(pair, out / "figures" / "sim_fig6_base_disturbance.png")]
 

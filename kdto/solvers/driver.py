@@ -1,0 +1,37 @@
+"""The one driver loop of every solver: `init`, `step` until `terminate`, `postprocess`.
+
+`kdto.solve` and `solve_batch` run `run` (under `vmap` each member is stepped until the last
+is done; a finished member is frozen by the batching rule of `while_loop`, which selects the
+old state where the member's condition is false, so one member never changes another's
+answer); `solve_stream` runs `advance` a few steps at a time and refills finished slots.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from kdto.solvers.base import AbstractNLP, AbstractSolver, SolverResult
+
+
+def advance(solver: AbstractSolver, nlp: AbstractNLP, state, max_steps: int | None = None):
+    """Step `state` until `solver.terminate` (at most `max_steps` more steps when given)."""
+    if max_steps is None:
+        return jax.lax.while_loop(
+            lambda s: ~solver.terminate(nlp, s), lambda s: solver.step(nlp, s), state
+        )
+
+    def cond(carry):
+        s, k = carry
+        return ~solver.terminate(nlp, s) & (k < max_steps)
+
+    def body(carry):
+        s, k = carry
+        return solver.step(nlp, s), k + 1
+
+    return jax.lax.while_loop(cond, body, (state, jnp.zeros((), jnp.int32)))[0]
+
+
+def run(solver: AbstractSolver, nlp: AbstractNLP, z0) -> SolverResult:
+    """Solve `nlp` from `z0`: the `SolverResult` of the final state."""
+    return solver.postprocess(nlp, advance(solver, nlp, solver.init(nlp, z0)))

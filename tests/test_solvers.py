@@ -1,0 +1,79 @@
+"""The solver protocol (`kdto.solvers.base.AbstractSolver`: `init / step / terminate /
+postprocess`, run by `kdto.solvers.driver`): every solver object of `tests/problems.py`, run on
+the block move's collocation NLP by `driver.run`, ends where `kdto.solve` ends; a subclass that
+leaves a method of the protocol out cannot be instantiated."""
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from problems import BLOCK, BLOCK_COST, SOLVERS
+
+import kdto
+from kdto import RESULTS
+from kdto._solve import _build_nlp, _cast, _prepare, _Setup, _transcription
+from kdto.solvers import driver
+from kdto.solvers.base import AbstractSolver, SolverResult
+
+N = 10
+
+
+def _block_nlp(solver):
+    """The scaled collocation NLP of the block move and its starting point, as `kdto.solve`
+    builds them."""
+    dtype = jnp.float64
+    ocp, p = _cast(BLOCK, dtype), {}
+    tr = _transcription(N, "hermite_simpson", None, dtype, ocp)
+    scaling, z0 = _prepare(ocp, p, None, tr, _Setup(solver))
+    return _build_nlp(ocp, tr, p, scaling, solver.linear_solver), z0
+
+
+@pytest.mark.parametrize("solver", list(SOLVERS.values()), ids=list(SOLVERS))
+def test_driver_run_of_every_solver_equals_kdto_solve(solver):
+    assert isinstance(solver, AbstractSolver)
+    nlp, z0 = _block_nlp(solver)
+    res = eqx.filter_jit(driver.run)(solver, nlp, z0)
+    assert isinstance(res, SolverResult)
+    sol = kdto.solve(BLOCK, num_segments=N, solver=solver)
+    assert int(sol.status) == int(res.status) == RESULTS.converged
+    assert abs(float(sol.cost) - BLOCK_COST) < 1e-4
+    assert res.z.shape == sol.z.shape == z0.shape
+    np.testing.assert_allclose(np.asarray(res.z), np.asarray(sol.z), rtol=0, atol=1e-9)
+    assert int(res.steps) == int(sol.iterations.outer)
+    assert int(res.inner_steps) == int(sol.iterations.inner)
+    np.testing.assert_allclose(float(res.kkt), float(sol.kkt_residual), rtol=1e-6, atol=1e-12)
+
+
+class _Complete(AbstractSolver):
+    constraint_tol: float | None = None
+    optimality_tol: float | None = None
+    verbose: bool = False
+
+    def init(self, nlp, z0):
+        return z0
+
+    def step(self, nlp, state):
+        return state
+
+    def terminate(self, nlp, state):
+        return jnp.asarray(True)
+
+    def postprocess(self, nlp, state):
+        raise NotImplementedError
+
+
+@pytest.mark.parametrize("missing", ["init", "step", "terminate", "postprocess"])
+def test_a_solver_missing_a_protocol_method_cannot_be_instantiated(missing):
+    _Complete()  # all four methods and the three options: fine
+    body = {
+        "__annotations__": {"constraint_tol": float | None, "optimality_tol": float | None,
+                            "verbose": bool},
+        "constraint_tol": None, "optimality_tol": None, "verbose": False,
+        "__module__": __name__,
+    }  # fmt: skip
+    for name in ("init", "step", "terminate", "postprocess"):
+        if name != missing:
+            body[name] = getattr(_Complete, name)
+    Incomplete = type(f"No_{missing}", (AbstractSolver,), body)
+    with pytest.raises(TypeError, match=missing):
+        Incomplete()
