@@ -58,7 +58,9 @@ def edges(mods: dict[str, Path]) -> dict[str, set[str]]:
                     src = ".".join(base + ([node.module] if node.module else []))
                 else:
                     src = node.module or ""
-                targets = [f"{src}.{a.name}" if f"{src}.{a.name}" in mods else src for a in node.names]
+                targets = [
+                    f"{src}.{a.name}" if f"{src}.{a.name}" in mods else src for a in node.names
+                ]
             for t in targets:
                 if t == "mujoco" or t.startswith("mujoco."):
                     graph[mod].add("mujoco")
