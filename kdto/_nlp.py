@@ -154,6 +154,12 @@ class CollocationNLP(AbstractNLP):
         _, x, u, T = self._point(zeta, Tt, mask, fixed)
         return jnp.atleast_1d(self.ocp.path_constraints(T * tau, x, u, self.p))
 
+    def point_equality(self, zeta, Tt, tau, mask, fixed):
+        if self.ocp.path_equalities is None:
+            return jnp.zeros((0,), zeta.dtype)
+        _, x, u, T = self._point(zeta, Tt, mask, fixed)
+        return jnp.atleast_1d(self.ocp.path_equalities(T * tau, x, u, self.p))
+
     def boundary_terms(self, x0t, xTt, Tt):
         """(terminal cost / f_scale, boundary constraints h) from scaled boundary states."""
         T = self.time(Tt)
@@ -186,16 +192,18 @@ class CollocationNLP(AbstractNLP):
 
     # -- the flat evaluation ---------------------------------------------------------------------
     def evaluate(self, z):
-        """(f / f_scale, c, g): scaled objective, equality (defects then h), inequality rows."""
+        """(f / f_scale, c, g): scaled objective, equality rows (defects, then the boundary
+        constraints h, then the path equalities e point by point), inequality rows."""
         Z, Tt = self.split(z)
         tau, w, mask, fixed = self._point_data()
         Xt = jnp.where(mask, fixed, Z[:, : self.n])
         G = jax.vmap(self.point_G, in_axes=(0, None, 0, 0, 0))(Z, Tt, tau, mask, fixed)
         L = jax.vmap(self.point_cost, in_axes=(0, None, 0, 0, 0, 0))(Z, Tt, tau, w, mask, fixed)
         g = jax.vmap(self.point_path, in_axes=(0, None, 0, 0, 0))(Z, Tt, tau, mask, fixed)
+        e = jax.vmap(self.point_equality, in_axes=(0, None, 0, 0, 0))(Z, Tt, tau, mask, fixed)
         fB, h = self.boundary_terms(Xt[0], Xt[-1], Tt)
         d = self._defects(Xt, G)
-        return fB + jnp.sum(L), jnp.concatenate([d.ravel(), h]), g.ravel()
+        return fB + jnp.sum(L), jnp.concatenate([d.ravel(), h, e.ravel()]), g.ravel()
 
     @property
     def num_defect_rows(self):
@@ -239,8 +247,12 @@ class CollocationNLP(AbstractNLP):
         wbar = jnp.zeros((M, n), z.dtype).at[sp].add(contrib)
         ng = jax.eval_shape(self.point_path, Z[0], Tt, tau[0], mask[0], fixed[0]).shape[0]
         nu_path = mult.nu.reshape(M, ng) if ng else jnp.zeros((M, 0), z.dtype)
+        # Path equalities: their multipliers are the last rows of lam (`evaluate`).
+        ne = jax.eval_shape(self.point_equality, Z[0], Tt, tau[0], mask[0], fixed[0]).shape[0]
+        nh = mult.lam.size - nd - M * ne
+        lam_e = mult.lam[nd + nh :].reshape(M, ne) if ne else jnp.zeros((M, 0), z.dtype)
 
-        def psi(v, tj, wj, mj, fj, wbj, nuj):
+        def psi(v, tj, wj, mj, fj, wbj, nuj, lej):
             zeta, tt = v[:s], v[s]
             out = self.point_cost(zeta, tt, tj, wj, mj, fj) + jnp.dot(
                 wbj, self.point_G(zeta, tt, tj, mj, fj)
@@ -248,13 +260,22 @@ class CollocationNLP(AbstractNLP):
             if ng:
                 gj = self.point_path(zeta, tt, tj, mj, fj)
                 out = out + (jnp.dot(nuj, gj) if path_linear else _phr_inequality(nuj, gj, mu))
+            if ne:
+                ej = self.point_equality(zeta, tt, tj, mj, fj)
+                out = out + jnp.dot(lej, ej) + (0.0 if gauss_newton else 0.5 * mu * ej @ ej)
             return out
 
         V = jnp.concatenate([Z, jnp.broadcast_to(Tt, (M, 1))], axis=1)
         if constraints_only:
             Hp = jnp.zeros((M, s + 1, s + 1), z.dtype)
         else:
-            Hp = jax.vmap(jax.hessian(psi))(V, tau, w, mask, fixed, wbar, nu_path)
+            Hp = jax.vmap(jax.hessian(psi))(V, tau, w, mask, fixed, wbar, nu_path, lam_e)
+        if ne and gauss_newton:
+            # The penalty's Gauss-Newton term mu E_j^T E_j, point by point (block-diagonal).
+            Je = jax.vmap(
+                jax.jacfwd(lambda v, tj, mj, fj: self.point_equality(v[:s], v[s], tj, mj, fj))
+            )(V, tau, mask, fixed)  # (M, ne, s+1)
+            Hp = Hp + mu * jnp.einsum("mai,maj->mij", Je, Je)
         if ng and path_sigma is not None:
             Jp = jax.vmap(
                 jax.jacfwd(lambda v, tj, mj, fj: self.point_path(v[:s], v[s], tj, mj, fj))
@@ -296,7 +317,7 @@ class CollocationNLP(AbstractNLP):
         Dd = Dd + jnp.sum(S[:, P * s, P * s])
 
         if self.ocp.terminal_cost is not None or self.ocp.boundary_constraints is not None:
-            lam_h = mult.lam[nd:]
+            lam_h = mult.lam[nd : nd + nh]
 
             def fixB(v):
                 x0t, xTt, tt = v[:n], v[n : 2 * n], v[2 * n]

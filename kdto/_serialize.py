@@ -16,7 +16,9 @@ from pathlib import Path
 
 __all__ = ["SCHEMA_VERSION", "provenance"]
 
-SCHEMA_VERSION = 1
+#: 2: path equalities (`multipliers.path_equality`, `max_path_equality_violation`); files of
+#: schema 1 load with those zero-sized.
+SCHEMA_VERSION = 2
 
 
 def provenance() -> dict:

@@ -60,6 +60,7 @@ class Multipliers(eqx.Module):
     defects: Float[Array, "D n"]
     boundary: Float[Array, " nh"]
     path: Float[Array, "M ng"]
+    path_equality: Float[Array, "M ne"]
     lower: Float[Array, " nz"]
     upper: Float[Array, " nz"]
 
@@ -79,7 +80,8 @@ class Solution(eqx.Module):
     - `T`: final time; `cost`: objective value (grid quadrature).
     - `status`: a `RESULTS` code; `converged`: `status == converged`.
     - `max_defect`: max scaled defect; `max_bound_violation`: max scaled bound violation;
-      `max_path_violation`, `max_boundary_violation`: user constraints as given.
+      `max_path_violation`, `max_path_equality_violation`, `max_boundary_violation`: user
+      constraints as given.
     - `iterations`: `outer` and total `inner` iterations (augmented Lagrangian: outer
       iterations and subproblem iterations; interior point: both count its Newton steps).
     - `kkt_residual`: max-norm of the scaled Lagrangian gradient.
@@ -101,6 +103,7 @@ class Solution(eqx.Module):
     max_bound_violation: Float[Array, ""]
     max_path_violation: Float[Array, ""]
     max_boundary_violation: Float[Array, ""]
+    max_path_equality_violation: Float[Array, ""]
     iterations: Iterations
     kkt_residual: Float[Array, ""]
     multipliers: Multipliers
@@ -199,12 +202,21 @@ def load_solution(path: str | os.PathLike):
             f"({SCHEMA_VERSION}); upgrade kdto"
         )
 
+    # Fields added after schema 1 (path equalities): absent from older files, zero-sized there.
+    lead = np.shape(data.get("t", np.zeros(0)))
+    defaults = {
+        "multipliers.path_equality": np.zeros((*lead, 0)),
+        "max_path_equality_violation": np.zeros(lead[:-1]),
+    }
+
     def part(cls, prefix, **static):
         kw = {}
         for fld in dataclasses.fields(cls):
             if fld.name in static:
                 continue
             key = f"{prefix}.{fld.name}"
+            if key not in data and key in defaults:
+                data[key] = defaults[key]
             if key not in data:
                 raise ValueError(f"{path}: missing array {key!r}")
             kw[fld.name] = jnp.asarray(data.pop(key))
@@ -219,6 +231,8 @@ def load_solution(path: str | os.PathLike):
     for fld in dataclasses.fields(Solution):
         if fld.name in ("transcription", "iterations", "multipliers"):
             continue
+        if fld.name not in data and fld.name in defaults:
+            data[fld.name] = defaults[fld.name]
         if fld.name not in data:
             raise ValueError(f"{path}: missing array {fld.name!r}")
         kw[fld.name] = jnp.asarray(data[fld.name])

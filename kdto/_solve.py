@@ -133,6 +133,9 @@ def _initial_guess(ocp: OCP, r: ResolvedOCP, tr: Transcription, guess):
         )
         a = jnp.where(jnp.isnan(r.x0), jnp.where(jnp.isnan(r.xT), mid, r.xT), r.x0)
         b = jnp.where(jnp.isnan(r.xT), a, r.xT)
+        # Free boundary components start inside their own bounds.
+        a = jnp.where(jnp.isnan(r.x0), jnp.clip(a, r.x0_lo, r.x0_hi), a)
+        b = jnp.where(jnp.isnan(r.xT), jnp.clip(b, r.xT_lo, r.xT_hi), b)
         X = a[None] + tau[:, None] * (b - a)[None]
         U = jnp.broadcast_to(
             jnp.clip(0.0, r.control_lo, r.control_hi), (tr.num_points, ocp.num_controls)
@@ -166,11 +169,15 @@ def _evaluate_points(ocp: OCP, tr: Transcription, X, U, T, p):
         )
     else:
         g = jnp.zeros((tr.num_points, 0), X.dtype)
+    if ocp.path_equalities is not None:
+        e = jax.vmap(lambda ti, xi, ui: jnp.atleast_1d(ocp.path_equalities(ti, xi, ui, p)))(t, X, U)
+    else:
+        e = jnp.zeros((tr.num_points, 0), X.dtype)
     if ocp.boundary_constraints is not None:
         h = jnp.atleast_1d(ocp.boundary_constraints(T, X[0], X[-1], p))
     else:
         h = jnp.zeros((0,), X.dtype)
-    return t, F, terminal + running, g, h
+    return t, F, terminal + running, g, h, e
 
 
 def _scaling(ocp: OCP, r, tr: Transcription, X0, U0, T0, p, setup: _Setup) -> Scaling:
@@ -185,7 +192,7 @@ def _scaling(ocp: OCP, r, tr: Transcription, X0, U0, T0, p, setup: _Setup) -> Sc
         r.control_lo, r.control_hi, jnp.max(jnp.abs(U0), axis=0), setup.control_scale
     )
     Ts = jnp.where(T0 > 0, T0, 1.0)
-    _, _, f0, _, _ = _evaluate_points(ocp, tr, X0, U0, T0, p)
+    _, _, f0, _, _, _ = _evaluate_points(ocp, tr, X0, U0, T0, p)
     f_scale = jnp.maximum(1.0, jnp.where(jnp.isfinite(f0), jnp.abs(f0), 1.0))
     # The scaling only conditions the NLP; it is held fixed under differentiation.
     return jax.lax.stop_gradient(Scaling(xc, xs, uc, us, Ts, f_scale))
@@ -312,13 +319,15 @@ def _finish(ocp: OCP, p, tr: Transcription, scaling: Scaling, st: SolverResult) 
     xs, f_scale = scaling.x_scale, scaling.f_scale
     zc = _clip(st.z, lo, hi)
     X, U, T = nlp.unpack(zc)
-    t, F, cost, g, h = _evaluate_points(ocp, tr, X, U, T, p)
+    t, F, cost, g, h, e = _evaluate_points(ocp, tr, X, U, T, p)
     d = tr.defects(X, F, T) / xs
     nd = d.size
     lam = st.multipliers.lam
+    nh = h.size
     mult = Multipliers(
         defects=lam[:nd].reshape(d.shape) * f_scale,
-        boundary=lam[nd:] * f_scale,
+        boundary=lam[nd : nd + nh] * f_scale,
+        path_equality=lam[nd + nh :].reshape(e.shape) * f_scale,
         path=st.multipliers.nu.reshape(g.shape) * f_scale,
         lower=st.multipliers.nu_lo * f_scale,
         upper=st.multipliers.nu_hi * f_scale,
@@ -338,6 +347,7 @@ def _finish(ocp: OCP, p, tr: Transcription, scaling: Scaling, st: SolverResult) 
         max_bound_violation=st.violation.bounds,
         max_path_violation=jnp.max(jnp.maximum(g, 0.0), initial=zero),
         max_boundary_violation=jnp.max(jnp.abs(h), initial=zero),
+        max_path_equality_violation=jnp.max(jnp.abs(e), initial=zero),
         iterations=Iterations(outer=st.steps, inner=st.inner_steps),
         kkt_residual=st.kkt,
         multipliers=jax.lax.stop_gradient(mult),
@@ -358,8 +368,13 @@ def _rounding_violation(dtype) -> float:
 def _bounds(nlp: CollocationNLP):
     s, r = nlp.s, nlp.r
     free = ~jnp.asarray(nlp.fixed_mask())
-    xl = jnp.where(free, ((r.state_lo - s.x_center) / s.x_scale)[None], -jnp.inf)
-    xh = jnp.where(free, ((r.state_hi - s.x_center) / s.x_scale)[None], jnp.inf)
+    # State bounds at every point; the first and last points also meet x0_bounds / xT_bounds.
+    lo = jnp.broadcast_to(r.state_lo, (nlp.M, nlp.n))
+    hi = jnp.broadcast_to(r.state_hi, (nlp.M, nlp.n))
+    lo = lo.at[0].max(r.x0_lo).at[-1].max(r.xT_lo)
+    hi = hi.at[0].min(r.x0_hi).at[-1].min(r.xT_hi)
+    xl = jnp.where(free, (lo - s.x_center) / s.x_scale, -jnp.inf)
+    xh = jnp.where(free, (hi - s.x_center) / s.x_scale, jnp.inf)
     ul = jnp.broadcast_to((r.control_lo - s.u_center) / s.u_scale, (nlp.M, nlp.m))
     uh = jnp.broadcast_to((r.control_hi - s.u_center) / s.u_scale, (nlp.M, nlp.m))
     lo = [xl.ravel(), ul.ravel()]
@@ -698,7 +713,7 @@ def _traced_closures(ocp: OCP) -> list[str]:
             inner += [getattr(obj, "__self__", None)]
         return any(has_tracer(v, depth + 1) for v in inner if v is not None and v is not obj)
 
-    fields = ("dynamics", "running_cost", "terminal_cost", "path_constraints",
+    fields = ("dynamics", "running_cost", "terminal_cost", "path_constraints", "path_equalities",
               "boundary_constraints", "x0", "xT", "state_bounds", "control_bounds", "time_bounds")  # fmt: skip
     return [f for f in fields if callable(getattr(ocp, f)) and has_tracer(getattr(ocp, f))]
 

@@ -4,8 +4,10 @@ $$\min_{T, x(\cdot), u(\cdot)} \; \phi(T, x(0), x(T), p) + \int_0^T L(t, x, u, p
 
 subject to
 
-$$\dot x = f(t, x, u, p), \quad g(t, x, u, p) \le 0, \quad h(T, x(0), x(T), p) = 0,$$
-$$x_{lo} \le x(t) \le x_{hi}, \quad u_{lo} \le u(t) \le u_{hi}, \quad T_{min} \le T \le T_{max},$$
+$$\dot x = f(t, x, u, p), \quad g(t, x, u, p) \le 0, \quad e(t, x, u, p) = 0, \quad
+h(T, x(0), x(T), p) = 0,$$
+$$x_{lo} \le x(t) \le x_{hi}, \quad u_{lo} \le u(t) \le u_{hi}, \quad T_{min} \le T \le T_{max},
+\quad x^0_{lo} \le x(0) \le x^0_{hi}, \quad x^T_{lo} \le x(T) \le x^T_{hi},$$
 
 and the fixed components of $x(0)$ and $x(T)$.  The initial time is 0.
 
@@ -129,6 +131,8 @@ class OCP(eqx.Module):
     - `terminal_cost(T, x0, xT, p) -> scalar` (optional), e.g. `w1 * T`.
     - `path_constraints(t, x, u, p) -> g` (optional): meaning $g \le 0$ at every collocation
       point.
+    - `path_equalities(t, x, u, p) -> e` (optional): meaning $e = 0$ at every collocation
+      point (e.g. motion on a surface); at most as many rows as there are controls make sense.
     - `boundary_constraints(T, x0, xT, p) -> h` (optional): meaning $h = 0$.
     - `x0`, `xT`: boundary states, shape (n,); NaN marks a free component; `None` leaves all
       free.  Either may also be a callable `p -> (n,)` whose value is traced, so one compiled
@@ -136,6 +140,9 @@ class OCP(eqx.Module):
       default all True) say which components are fixed.
     - `state_bounds`, `control_bounds`: `(lo, hi)` pairs of shape (n,) / (m,) or scalars;
       ±inf allowed.  Either may be a callable `p -> (lo, hi)`.
+    - `x0_bounds`, `xT_bounds` (optional): `(lo, hi)` pairs of shape (n,) bounding the initial
+      and final states (the free components; a fixed component must lie inside); NaN or ±inf
+      marks an unbounded side.  They add to `state_bounds` at the first and last point.
     - `time_bounds`: `(T_min, T_max)`, $0 \le T_{min} \le T_{max}$; equal values fix the final
       time.  May be a callable `p -> (T_min, T_max)` (the time is then free within them).
     - `num_states`, `num_controls` (optional): only needed when the sizes cannot be read off
@@ -156,12 +163,15 @@ class OCP(eqx.Module):
     running_cost: Callable | None = eqx.field(static=True)
     terminal_cost: Callable | None = eqx.field(static=True)
     path_constraints: Callable | None = eqx.field(static=True)
+    path_equalities: Callable | None = eqx.field(static=True)
     boundary_constraints: Callable | None = eqx.field(static=True)
     x0: Any
     xT: Any
     state_bounds: Any
     control_bounds: Any
     time_bounds: Any
+    x0_bounds: Any
+    xT_bounds: Any
     num_states: int = eqx.field(static=True)
     num_controls: int = eqx.field(static=True)
     x0_fixed: tuple[bool, ...] = eqx.field(static=True)
@@ -175,12 +185,15 @@ class OCP(eqx.Module):
         running_cost: Callable | None = None,
         terminal_cost: Callable | None = None,
         path_constraints: Callable | None = None,
+        path_equalities: Callable | None = None,
         boundary_constraints: Callable | None = None,
         x0=None,
         xT=None,
         state_bounds=None,
         control_bounds=None,
         time_bounds=(0.0, math.inf),
+        x0_bounds=None,
+        xT_bounds=None,
         num_states: int | None = None,
         num_controls: int | None = None,
         x0_fixed=None,
@@ -191,6 +204,7 @@ class OCP(eqx.Module):
             ("running_cost", running_cost),
             ("terminal_cost", terminal_cost),
             ("path_constraints", path_constraints),
+            ("path_equalities", path_equalities),
             ("boundary_constraints", boundary_constraints),
         ):
             if fn is not None and not callable(fn):
@@ -210,9 +224,14 @@ class OCP(eqx.Module):
             for field, v in (("x0", x0), ("xT", xT))
             if v is not None and not callable(v) and np.ndim(v) == 1
         ]
-        if isinstance(state_bounds, tuple | list):
-            sides = [np.shape(b)[0] for b in state_bounds if np.ndim(b) == 1]
-            lengths += [("state_bounds", sides[0])] if sides else []
+        for field, v in (
+            ("state_bounds", state_bounds),
+            ("x0_bounds", x0_bounds),
+            ("xT_bounds", xT_bounds),
+        ):
+            if isinstance(v, tuple | list):
+                sides = [np.shape(b)[0] for b in v if np.ndim(b) == 1]
+                lengths += [(field, sides[0])] if sides else []
         n = num_states
         if n is None and lengths:
             votes = collections.Counter(size for _, size in lengths)
@@ -301,17 +320,35 @@ class OCP(eqx.Module):
             for v, field in ((x0v, "x0"), (xTv, "xT")):
                 if not callable(v):
                     _check_within(v, sb[0], sb[1], field, "state_bounds")
+        end_bounds = {}
+        for field, v, xv in (("x0_bounds", x0_bounds, x0v), ("xT_bounds", xT_bounds, xTv)):
+            if v is None:
+                end_bounds[field] = None
+                continue
+            if not isinstance(v, tuple | list) or len(v) != 2:
+                raise ValueError(f"OCP field '{field}' must be a pair (lo, hi)")
+            lo, hi = _as_vector(v[0], n, field), _as_vector(v[1], n, field)
+            # NaN (or the infinity of the unbounded side) means unbounded.
+            lo = np.where(np.isnan(lo), -np.inf, lo)
+            hi = np.where(np.isnan(hi), np.inf, hi)
+            _check_bounds(lo, hi, field)
+            if not callable(xv):
+                _check_within(xv, lo, hi, field[:2], field)
+            end_bounds[field] = (lo, hi)
 
         self.dynamics = dynamics
         self.running_cost = running_cost
         self.terminal_cost = terminal_cost
         self.path_constraints = path_constraints
+        self.path_equalities = path_equalities
         self.boundary_constraints = boundary_constraints
         self.x0 = x0v
         self.xT = xTv
         self.state_bounds = sb
         self.control_bounds = cb
         self.time_bounds = tb
+        self.x0_bounds = end_bounds["x0_bounds"]
+        self.xT_bounds = end_bounds["xT_bounds"]
         self.num_states = int(n)
         self.num_controls = int(m)
         self.x0_fixed = x0_fixed
@@ -329,6 +366,11 @@ class OCP(eqx.Module):
         slo, shi = call(self.state_bounds)
         clo, chi = call(self.control_bounds)
         tlo, thi = call(self.time_bounds)
+        n = self.num_states
+        ends = {}
+        for name, b in (("x0", self.x0_bounds), ("xT", self.xT_bounds)):
+            lo, hi = b if b is not None else (-jnp.inf, jnp.inf)
+            ends[name] = (jnp.broadcast_to(arr(lo), (n,)), jnp.broadcast_to(arr(hi), (n,)))
         return ResolvedOCP(
             x0=x0,
             xT=xT,
@@ -338,6 +380,10 @@ class OCP(eqx.Module):
             control_hi=jnp.broadcast_to(arr(chi), (self.num_controls,)),
             T_min=arr(tlo),
             T_max=arr(thi),
+            x0_lo=ends["x0"][0],
+            x0_hi=ends["x0"][1],
+            xT_lo=ends["xT"][0],
+            xT_hi=ends["xT"][1],
         )
 
 
@@ -352,6 +398,10 @@ class ResolvedOCP(eqx.Module):
     control_hi: Float[Array, " m"]
     T_min: Float[Array, ""]
     T_max: Float[Array, ""]
+    x0_lo: Float[Array, " n"]
+    x0_hi: Float[Array, " n"]
+    xT_lo: Float[Array, " n"]
+    xT_hi: Float[Array, " n"]
 
 
 def _leaf_paths(p):
@@ -446,6 +496,7 @@ _SIGNATURES = {
     "dynamics": "dynamics(t, x, u, p)",
     "running_cost": "running_cost(t, x, u, p)",
     "path_constraints": "path_constraints(t, x, u, p)",
+    "path_equalities": "path_equalities(t, x, u, p)",
     "terminal_cost": "terminal_cost(T, x0, xT, p)",
     "boundary_constraints": "boundary_constraints(T, x0, xT, p)",
 }
@@ -564,6 +615,7 @@ def _structure_key(ocp: OCP, p_spec, dtype):
         ocp.running_cost,
         ocp.terminal_cost,
         ocp.path_constraints,
+        ocp.path_equalities,
         ocp.boundary_constraints,
         *(
             v if callable(v) else None
@@ -606,6 +658,7 @@ def validate_functions(ocp: OCP, p, dtype=None) -> None:
         ("running_cost", point, ((),), "a scalar"),
         ("terminal_cost", ends, ((),), "a scalar"),
         ("path_constraints", point, None, "the constraint values g <= 0"),
+        ("path_equalities", point, None, "the constraint values e = 0"),
         ("boundary_constraints", ends, None, "the constraint values h = 0"),
     ):
         fn = getattr(ocp, field)

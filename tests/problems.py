@@ -28,6 +28,13 @@ Problems (state $x$, control $u$, final time $T$):
   `p["umax"]` (callable `control_bounds`).  While $6|x_f| \le u_{max}$ the bound is inactive and
   $J^* = 12 x_f^2$; a bang-bang move covers at most $u_{max}/4$ in $T = 1$, so
   $|x_f| > u_{max}/4$ is infeasible.
+- `CIRCLE` (a path equality): $\dot r = v$ in the plane, from (1, 0) to (0, 1) in $T = 1$,
+  $\min\int |v|^2$ subject to $r \cdot v = 0$ (the velocity stays tangent, so $|r| = 1$):
+  constant angular speed $\pi/2$ on the unit circle, $J^* = \pi^2/4$.
+- `LQ_X0` (bounds on the initial state): `LQ` with $x(0)$ free in $[1, 2]$: the cost
+  $\tanh(1)\,x_0^2$ grows with $x_0$, so $x_0^* = 1$ (the bound, active) and $J^* = \tanh 1$.
+- `BLOCK_XT` (bounds on the final state): the block move with the final position free in
+  $[1, 2]$ (at rest): $J = 12 x_f^2$ is least at the bound, $x_f^* = 1$, $J^* = 12$.
 - `PULSE`: $\dot x = u + b(t)$ with $b$ a narrow unit-area Gaussian at $t = 1/2$, $x(0) =
   x(1) = 0$, $\min\int u^2$: $u \equiv -\int b = -1$, $J^* = 1$; the state has a sharp step, a
   localized feature for mesh refinement.
@@ -155,6 +162,38 @@ BLOCK_P = OCP(
 )
 
 
+def tangent(t, x, u, p):
+    return jnp.atleast_1d(x[0] * u[0] + x[1] * u[1])
+
+
+def speed_squared(t, x, u, p):
+    return u[0] ** 2 + u[1] ** 2
+
+
+CIRCLE = OCP(
+    dynamics=integrator,
+    running_cost=speed_squared,
+    path_equalities=tangent,
+    x0=[1.0, 0.0],
+    xT=[0.0, 1.0],
+    time_bounds=(1.0, 1.0),
+    num_controls=2,
+)
+CIRCLE_COST = math.pi**2 / 4
+
+LQ_X0 = OCP(
+    dynamics=integrator,
+    running_cost=lq_cost,
+    x0=None,
+    x0_bounds=([1.0], [2.0]),
+    xT=None,
+    time_bounds=(1.0, 1.0),
+    num_controls=1,
+)
+
+BLOCK_XT = block(xT=[math.nan, 0.0], xT_bounds=([1.0, math.nan], [2.0, math.nan]))
+
+
 _BUMP_WIDTH = 0.05
 
 
@@ -189,6 +228,9 @@ CATALOGUE = {
     "lq": (LQ, None, 8, LQ_COST),
     "block_p": (BLOCK_P, {"xf": 0.5, "umax": 10.0}, 8, 12.0 * 0.5**2),
     "pulse": (PULSE, None, 20, PULSE_COST),
+    "circle": (CIRCLE, None, 8, CIRCLE_COST),
+    "lq_x0": (LQ_X0, None, 8, LQ_COST),
+    "block_xT": (BLOCK_XT, None, 8, BLOCK_COST),
 }
 #: The relative cost error every catalogue solve must reach at its coarse mesh (the
 #: discretization error of `BLOCK_PATH`'s junctions and of `PULSE`'s narrow pulse dominates).

@@ -87,3 +87,20 @@ def test_bad_files_are_named(sols, tmp_path):
     np.savez(newer, __meta__=np.array(json.dumps(meta)), **data)
     with pytest.raises(ValueError, match="newer than this kdto reads"):
         kdto.load(newer)
+
+
+def test_a_schema_1_file_without_path_equalities_still_loads(sols, tmp_path):
+    """Schema 2 added `multipliers.path_equality` and `max_path_equality_violation`; a file of
+    schema 1 (written before path equalities existed) loads with them zero-sized."""
+    for sol, name in zip(sols, ("one", "many"), strict=True):
+        path = sol.save(tmp_path / f"{name}.npz")
+        with np.load(path, allow_pickle=False) as f:
+            data = {k: f[k] for k in f.files}
+        meta = json.loads(str(data.pop("__meta__")))
+        meta["schema_version"] = 1
+        del data["multipliers.path_equality"], data["max_path_equality_violation"]
+        old = tmp_path / f"{name}-v1.npz"
+        np.savez(old, __meta__=np.array(json.dumps(meta)), **data)
+        back = kdto.load(old)
+        _same(sol, back)  # the saved arrays were zero-sized / zero already
+        assert back.multipliers.path_equality.shape == sol.x.shape[:-1] + (0,)
