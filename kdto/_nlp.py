@@ -17,6 +17,14 @@ stage order ($\zeta_j = (\tilde x_j, \tilde u_j)$) it is block-banded with a den
 for $\tilde T$; `newton_system` assembles it for `kdto.solvers.newton`.  (The cross block between
 $x(0)$ and $x(T)$ that a boundary term may create is left out of that matrix: an approximation
 that only matters when both ends are free and coupled.)
+
+Scaling (automatic, from the bounds): each state or control component with two finite bounds
+is mapped affinely onto [-1, 1]; one with an infinite bound is divided by its typical size (the
+largest of its boundary values, guess and finite bound; 1 if all are zero).  The final time is
+divided by its guess, defects by their state's scale, and the objective by
+max(1, |objective at the guess|).  Forces of 30 N, positions of 0.1 m and times of 5 s all become
+O(1) numbers.  The
+scaling is computed at the starting point (`_scaling`) and held fixed under differentiation.
 """
 
 from __future__ import annotations
@@ -33,6 +41,8 @@ from kdto.solvers.base import bound_gaps as _bound_gaps
 from kdto.solvers.base import clip as _clip
 from kdto.solvers.base import phr_inequality as _phr_inequality
 from kdto.solvers.linear import AbstractLinearSolver, BlockCholesky
+
+_DEFAULT_LINEAR = BlockCholesky()
 
 
 class Scaling(eqx.Module):
@@ -474,3 +484,114 @@ class Factor(eqx.Module):
         else:
             x, xT = y, jnp.zeros((), rZ.dtype)
         return x.reshape(-1, s)[:M], xT
+
+
+# -- building the NLP of an OCP: scaling, bounds ------------------------------------------
+
+
+def _component_scales(lo, hi, typical, override):
+    """Center and scale of each component: two finite bounds map onto [-1, 1] unless the
+    component's typical size (boundary values, guess) is far smaller than the box, in which case
+    that size is the scale (a box of +-1000 around values of order 1 must not make a scaled
+    tolerance of 1e-8 mean 1e-5); otherwise the typical size, or 1."""
+    finite = jnp.isfinite(lo) & jnp.isfinite(hi) & (hi > lo)
+    lo_s, hi_s = jnp.where(finite, lo, 0.0), jnp.where(finite, hi, 0.0)
+    half = 0.5 * (hi_s - lo_s)
+    # A magnitude far below the vector's largest one carries no scale information (a zero rate
+    # in the guess, say): fall back to 1.
+    tiny = typical <= 1e-6 * jnp.maximum(
+        1.0, jnp.max(jnp.where(jnp.isfinite(typical), typical, 0.0))
+    )
+    typ = jnp.where(tiny, 1.0, typical)
+    informative = ~tiny & (typ < 1e-2 * half)
+    center = jnp.where(finite & ~informative, 0.5 * (lo_s + hi_s), 0.0)
+    scale = jnp.where(finite, jnp.where(informative, typ, half), typ)
+    if override is not None:
+        scale = jnp.broadcast_to(jnp.asarray(override, lo.dtype), lo.shape)
+        center = jnp.zeros_like(lo)
+    return center, scale
+
+
+def _finite_abs(a):
+    return jnp.where(jnp.isfinite(a), jnp.abs(a), 0.0)
+
+
+def _evaluate_points(ocp: OCP, tr: Transcription, X, U, T, p):
+    t = T * tr.point_tau()
+    F = jax.vmap(lambda ti, xi, ui: ocp.dynamics(ti, xi, ui, p))(t, X, U)
+    if ocp.running_cost is not None:
+        L = jax.vmap(lambda ti, xi, ui: ocp.running_cost(ti, xi, ui, p))(t, X, U)
+        running = T * jnp.dot(tr.quadrature_weights(), L)
+    else:
+        running = jnp.zeros((), X.dtype)
+    terminal = ocp.terminal_cost(T, X[0], X[-1], p) if ocp.terminal_cost is not None else 0.0
+    if ocp.path_constraints is not None:
+        g = jax.vmap(lambda ti, xi, ui: jnp.atleast_1d(ocp.path_constraints(ti, xi, ui, p)))(
+            t, X, U
+        )
+    else:
+        g = jnp.zeros((tr.num_points, 0), X.dtype)
+    if ocp.path_equalities is not None:
+        e = jax.vmap(lambda ti, xi, ui: jnp.atleast_1d(ocp.path_equalities(ti, xi, ui, p)))(t, X, U)
+    else:
+        e = jnp.zeros((tr.num_points, 0), X.dtype)
+    if ocp.boundary_constraints is not None:
+        h = jnp.atleast_1d(ocp.boundary_constraints(T, X[0], X[-1], p))
+    else:
+        h = jnp.zeros((0,), X.dtype)
+    return t, F, terminal + running, g, h, e
+
+
+def _scaling(ocp: OCP, r, tr: Transcription, X0, U0, T0, p, setup) -> Scaling:
+    """The NLP's `Scaling` at the starting point (`setup.state_scale` / `control_scale`
+    override the automatic scales)."""
+    typical_x = jnp.maximum(
+        jnp.maximum(_finite_abs(r.x0), _finite_abs(r.xT)), jnp.max(jnp.abs(X0), axis=0)
+    )
+    typical_x = jnp.maximum(
+        typical_x, jnp.maximum(_finite_abs(r.state_lo), _finite_abs(r.state_hi))
+    )
+    xc, xs = _component_scales(r.state_lo, r.state_hi, typical_x, setup.state_scale)
+    uc, us = _component_scales(
+        r.control_lo, r.control_hi, jnp.max(jnp.abs(U0), axis=0), setup.control_scale
+    )
+    Ts = jnp.where(T0 > 0, T0, 1.0)
+    _, _, f0, _, _, _ = _evaluate_points(ocp, tr, X0, U0, T0, p)
+    f_scale = jnp.maximum(1.0, jnp.where(jnp.isfinite(f0), jnp.abs(f0), 1.0))
+    # The scaling only conditions the NLP; it is held fixed under differentiation.
+    return jax.lax.stop_gradient(Scaling(xc, xs, uc, us, Ts, f_scale))
+
+
+def _build_nlp(
+    ocp: OCP,
+    tr: Transcription,
+    p,
+    scaling: Scaling,
+    linear_solver: AbstractLinearSolver = _DEFAULT_LINEAR,
+) -> CollocationNLP:
+    dtype = tr.mesh.dtype
+    r = ocp.resolve(p, dtype)
+    z0 = jnp.zeros(0, dtype)
+    nlp = CollocationNLP(ocp, tr, r, scaling, p, z0, z0, linear_solver=linear_solver)
+    lo, hi = _bounds(nlp)
+    return eqx.tree_at(lambda a: (a.lower, a.upper), nlp, (lo, hi))
+
+
+def _bounds(nlp: CollocationNLP):
+    s, r = nlp.s, nlp.r
+    free = ~jnp.asarray(nlp.fixed_mask())
+    # State bounds at every point; the first and last points also meet x0_bounds / xT_bounds.
+    lo = jnp.broadcast_to(r.state_lo, (nlp.M, nlp.n))
+    hi = jnp.broadcast_to(r.state_hi, (nlp.M, nlp.n))
+    lo = lo.at[0].max(r.x0_lo).at[-1].max(r.xT_lo)
+    hi = hi.at[0].min(r.x0_hi).at[-1].min(r.xT_hi)
+    xl = jnp.where(free, (lo - s.x_center) / s.x_scale, -jnp.inf)
+    xh = jnp.where(free, (hi - s.x_center) / s.x_scale, jnp.inf)
+    ul = jnp.broadcast_to((r.control_lo - s.u_center) / s.u_scale, (nlp.M, nlp.m))
+    uh = jnp.broadcast_to((r.control_hi - s.u_center) / s.u_scale, (nlp.M, nlp.m))
+    lo = [xl.ravel(), ul.ravel()]
+    hi = [xh.ravel(), uh.ravel()]
+    if nlp.free_time:
+        lo.append(jnp.atleast_1d(r.T_min / s.T_scale))
+        hi.append(jnp.atleast_1d(r.T_max / s.T_scale))
+    return jnp.concatenate(lo), jnp.concatenate(hi)

@@ -1,11 +1,7 @@
-"""`solve`: transcribe an `OCP`, scale it, run a solver (`kdto.solvers`).
-
-Scaling (automatic, from the bounds): each state or control component with two finite bounds
-is mapped affinely onto [-1, 1]; one with an infinite bound is divided by its typical size (the
-largest of its boundary values, guess and finite bound; 1 if all are zero).  The final time is
-divided by its guess, defects by their state's scale, and the objective by
-max(1, |objective at the guess|).  Forces of 30 N, positions of 0.1 m and times of 5 s all become
-O(1) numbers.
+"""`solve`: transcribe an `OCP`, scale it, run a solver (`kdto.solvers`), and the solver's
+result as a `Solution` (unscaled, with multipliers and checks), differentiable by the implicit
+function theorem (`kdto._implicit`).  The NLP, its scaling and bounds are built by `kdto._nlp`,
+the starting point by `kdto._guess`.
 """
 
 from __future__ import annotations
@@ -15,39 +11,35 @@ import math
 import threading
 import time
 import warnings
-from collections.abc import Mapping
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from kdto._nlp import CollocationNLP, Scaling
+from kdto._guess import (  # noqa: F401 (re-exported: kdto.Guess, tests)
+    Guess,
+    _check_batched_guess,
+    _check_guess,
+    _initial_guess,
+)
+from kdto._nlp import (  # noqa: F401 (re-exported for tests and benchmarks)
+    CollocationNLP,
+    Scaling,
+    _bounds,
+    _build_nlp,
+    _evaluate_points,
+    _scaling,
+)
 from kdto._solution import FLOAT32_REACH, RESULTS, Iterations, Multipliers, Solution, status_code
 from kdto._transcription import Transcription, refine_mesh, uniform_mesh
-from kdto.ocp import OCP, ResolvedOCP, validate_parameters
+from kdto.ocp import OCP, validate_parameters
 from kdto.solvers import driver
 from kdto.solvers.base import AbstractSolver, SolverResult, logger
 from kdto.solvers.base import clip as _clip
 from kdto.solvers.interior_point import InteriorPoint
-from kdto.solvers.linear import AbstractLinearSolver, BlockCholesky
 
 __all__ = ["solve", "solve_refined", "Guess"]
-
-
-class Guess(eqx.Module):
-    """An initial guess: the final time and states/controls at times `t` (linearly
-    interpolated onto the collocation points).  With `t`, `x`, `u` left `None`, only the final
-    time is given and the default guess (boundary states interpolated linearly, zero controls)
-    is used with it."""
-
-    T: object
-    t: object = None
-    x: object = None
-    u: object = None
-
-
-_DEFAULT_LINEAR = BlockCholesky()
 
 
 class _Setup(eqx.Module):
@@ -79,138 +71,6 @@ def _cast(tree, dtype):
         return v
 
     return jax.tree_util.tree_map(c, tree)
-
-
-def _component_scales(lo, hi, typical, override):
-    """Center and scale of each component: two finite bounds map onto [-1, 1] unless the
-    component's typical size (boundary values, guess) is far smaller than the box, in which case
-    that size is the scale (a box of +-1000 around values of order 1 must not make a scaled
-    tolerance of 1e-8 mean 1e-5); otherwise the typical size, or 1."""
-    finite = jnp.isfinite(lo) & jnp.isfinite(hi) & (hi > lo)
-    lo_s, hi_s = jnp.where(finite, lo, 0.0), jnp.where(finite, hi, 0.0)
-    half = 0.5 * (hi_s - lo_s)
-    # A magnitude far below the vector's largest one carries no scale information (a zero rate
-    # in the guess, say): fall back to 1.
-    tiny = typical <= 1e-6 * jnp.maximum(
-        1.0, jnp.max(jnp.where(jnp.isfinite(typical), typical, 0.0))
-    )
-    typ = jnp.where(tiny, 1.0, typical)
-    informative = ~tiny & (typ < 1e-2 * half)
-    center = jnp.where(finite & ~informative, 0.5 * (lo_s + hi_s), 0.0)
-    scale = jnp.where(finite, jnp.where(informative, typ, half), typ)
-    if override is not None:
-        scale = jnp.broadcast_to(jnp.asarray(override, lo.dtype), lo.shape)
-        center = jnp.zeros_like(lo)
-    return center, scale
-
-
-def _finite_abs(a):
-    return jnp.where(jnp.isfinite(a), jnp.abs(a), 0.0)
-
-
-def _default_T(r: ResolvedOCP):
-    finite_hi = jnp.isfinite(r.T_max)
-    mid = 0.5 * (r.T_min + jnp.where(finite_hi, r.T_max, 0.0))
-    return jnp.where(finite_hi, mid, jnp.maximum(r.T_min, 1.0))
-
-
-def _initial_guess(ocp: OCP, r: ResolvedOCP, tr: Transcription, guess):
-    """States (M, n), controls (M, m) and T for the collocation points."""
-    tau = tr.point_tau()
-    if guess is None or (isinstance(guess, Guess) and guess.t is None):
-        if ocp.fixed_time:
-            T = r.T_min
-        else:
-            T = _default_T(r) if guess is None else jnp.asarray(guess.T, r.x0.dtype)
-        mid = jnp.where(
-            jnp.isfinite(r.state_lo) & jnp.isfinite(r.state_hi),
-            0.5
-            * (
-                jnp.where(jnp.isfinite(r.state_lo), r.state_lo, 0)
-                + jnp.where(jnp.isfinite(r.state_hi), r.state_hi, 0)
-            ),
-            jnp.clip(0.0, r.state_lo, r.state_hi),
-        )
-        a = jnp.where(jnp.isnan(r.x0), jnp.where(jnp.isnan(r.xT), mid, r.xT), r.x0)
-        b = jnp.where(jnp.isnan(r.xT), a, r.xT)
-        # Free boundary components start inside their own bounds.
-        a = jnp.where(jnp.isnan(r.x0), jnp.clip(a, r.x0_lo, r.x0_hi), a)
-        b = jnp.where(jnp.isnan(r.xT), jnp.clip(b, r.xT_lo, r.xT_hi), b)
-        X = a[None] + tau[:, None] * (b - a)[None]
-        U = jnp.broadcast_to(
-            jnp.clip(0.0, r.control_lo, r.control_hi), (tr.num_points, ocp.num_controls)
-        )
-        return X, U, jnp.asarray(T, X.dtype)
-    if isinstance(guess, Solution):
-        T = jnp.asarray(r.T_min if ocp.fixed_time else guess.T, r.x0.dtype)
-        X, U = guess.transcription.interpolate(guess.x, guess.u, guess.xdot, guess.T, tau * guess.T)
-        return X, U, T
-    T = jnp.asarray(r.T_min if ocp.fixed_time else guess.T, r.x0.dtype)
-    tg = jnp.asarray(guess.t, r.x0.dtype)
-    tq = tau * T
-    xg, ug = jnp.asarray(guess.x, r.x0.dtype), jnp.asarray(guess.u, r.x0.dtype)
-    X = jax.vmap(lambda col: jnp.interp(tq, tg * (T / tg[-1]), col), in_axes=1, out_axes=1)(xg)
-    U = jax.vmap(lambda col: jnp.interp(tq, tg * (T / tg[-1]), col), in_axes=1, out_axes=1)(ug)
-    return X, U, T
-
-
-def _evaluate_points(ocp: OCP, tr: Transcription, X, U, T, p):
-    t = T * tr.point_tau()
-    F = jax.vmap(lambda ti, xi, ui: ocp.dynamics(ti, xi, ui, p))(t, X, U)
-    if ocp.running_cost is not None:
-        L = jax.vmap(lambda ti, xi, ui: ocp.running_cost(ti, xi, ui, p))(t, X, U)
-        running = T * jnp.dot(tr.quadrature_weights(), L)
-    else:
-        running = jnp.zeros((), X.dtype)
-    terminal = ocp.terminal_cost(T, X[0], X[-1], p) if ocp.terminal_cost is not None else 0.0
-    if ocp.path_constraints is not None:
-        g = jax.vmap(lambda ti, xi, ui: jnp.atleast_1d(ocp.path_constraints(ti, xi, ui, p)))(
-            t, X, U
-        )
-    else:
-        g = jnp.zeros((tr.num_points, 0), X.dtype)
-    if ocp.path_equalities is not None:
-        e = jax.vmap(lambda ti, xi, ui: jnp.atleast_1d(ocp.path_equalities(ti, xi, ui, p)))(t, X, U)
-    else:
-        e = jnp.zeros((tr.num_points, 0), X.dtype)
-    if ocp.boundary_constraints is not None:
-        h = jnp.atleast_1d(ocp.boundary_constraints(T, X[0], X[-1], p))
-    else:
-        h = jnp.zeros((0,), X.dtype)
-    return t, F, terminal + running, g, h, e
-
-
-def _scaling(ocp: OCP, r, tr: Transcription, X0, U0, T0, p, setup: _Setup) -> Scaling:
-    typical_x = jnp.maximum(
-        jnp.maximum(_finite_abs(r.x0), _finite_abs(r.xT)), jnp.max(jnp.abs(X0), axis=0)
-    )
-    typical_x = jnp.maximum(
-        typical_x, jnp.maximum(_finite_abs(r.state_lo), _finite_abs(r.state_hi))
-    )
-    xc, xs = _component_scales(r.state_lo, r.state_hi, typical_x, setup.state_scale)
-    uc, us = _component_scales(
-        r.control_lo, r.control_hi, jnp.max(jnp.abs(U0), axis=0), setup.control_scale
-    )
-    Ts = jnp.where(T0 > 0, T0, 1.0)
-    _, _, f0, _, _, _ = _evaluate_points(ocp, tr, X0, U0, T0, p)
-    f_scale = jnp.maximum(1.0, jnp.where(jnp.isfinite(f0), jnp.abs(f0), 1.0))
-    # The scaling only conditions the NLP; it is held fixed under differentiation.
-    return jax.lax.stop_gradient(Scaling(xc, xs, uc, us, Ts, f_scale))
-
-
-def _build_nlp(
-    ocp: OCP,
-    tr: Transcription,
-    p,
-    scaling: Scaling,
-    linear_solver: AbstractLinearSolver = _DEFAULT_LINEAR,
-) -> CollocationNLP:
-    dtype = tr.mesh.dtype
-    r = ocp.resolve(p, dtype)
-    z0 = jnp.zeros(0, dtype)
-    nlp = CollocationNLP(ocp, tr, r, scaling, p, z0, z0, linear_solver=linear_solver)
-    lo, hi = _bounds(nlp)
-    return eqx.tree_at(lambda a: (a.lower, a.upper), nlp, (lo, hi))
 
 
 @eqx.filter_custom_vjp
@@ -365,26 +225,6 @@ def _rounding_violation(dtype) -> float:
     return 10.0 * math.sqrt(float(jnp.finfo(dtype).eps))
 
 
-def _bounds(nlp: CollocationNLP):
-    s, r = nlp.s, nlp.r
-    free = ~jnp.asarray(nlp.fixed_mask())
-    # State bounds at every point; the first and last points also meet x0_bounds / xT_bounds.
-    lo = jnp.broadcast_to(r.state_lo, (nlp.M, nlp.n))
-    hi = jnp.broadcast_to(r.state_hi, (nlp.M, nlp.n))
-    lo = lo.at[0].max(r.x0_lo).at[-1].max(r.xT_lo)
-    hi = hi.at[0].min(r.x0_hi).at[-1].min(r.xT_hi)
-    xl = jnp.where(free, (lo - s.x_center) / s.x_scale, -jnp.inf)
-    xh = jnp.where(free, (hi - s.x_center) / s.x_scale, jnp.inf)
-    ul = jnp.broadcast_to((r.control_lo - s.u_center) / s.u_scale, (nlp.M, nlp.m))
-    uh = jnp.broadcast_to((r.control_hi - s.u_center) / s.u_scale, (nlp.M, nlp.m))
-    lo = [xl.ravel(), ul.ravel()]
-    hi = [xh.ravel(), uh.ravel()]
-    if nlp.free_time:
-        lo.append(jnp.atleast_1d(r.T_min / s.T_scale))
-        hi.append(jnp.atleast_1d(r.T_max / s.T_scale))
-    return jnp.concatenate(lo), jnp.concatenate(hi)
-
-
 def _solve_one(ocp: OCP, p, guess, tr: Transcription, setup: _Setup, throw: bool):
     sol = _solve_impl(ocp, p, guess, tr, setup)
     if throw:
@@ -399,68 +239,6 @@ def _solve_one(ocp: OCP, p, guess, tr: Transcription, setup: _Setup, throw: bool
 
 
 _solve_jit = eqx.filter_jit(_solve_one)
-
-
-def _check_guess(ocp: OCP, guess):
-    if guess is None or isinstance(guess, Solution):
-        return guess
-    if isinstance(guess, Mapping):
-        guess = Guess(**{k: guess.get(k) for k in ("T", "t", "x", "u")})
-    if not isinstance(guess, Guess):
-        raise ValueError(
-            "guess must be None, a Solution, a Guess or a mapping with keys T, t, x, u"
-        )
-    if guess.t is None:
-        if guess.x is not None or guess.u is not None:
-            raise ValueError("guess: give t, x and u together (or only T)")
-        _check_guess_T(guess.T)
-        return guess
-    t, x, u = (np.asarray(v) for v in (guess.t, guess.x, guess.u))
-    if t.ndim != 1 or x.shape != (t.size, ocp.num_states) or u.shape != (t.size, ocp.num_controls):
-        raise ValueError(
-            f"guess shapes must be t (K,), x (K, {ocp.num_states}), u (K, {ocp.num_controls}); "
-            f"got {t.shape}, {x.shape}, {u.shape}"
-        )
-    for name, a in (("t", t), ("x", x), ("u", u)):
-        if a.dtype.kind == "c":
-            raise ValueError(f"guess.{name} must be real; got a complex array")
-        if a.dtype.kind in "f" and not np.all(np.isfinite(a)):
-            idx = np.argwhere(~np.isfinite(a))[0].tolist()
-            raise ValueError(
-                f"guess.{name} has a non-finite value ({a[tuple(idx)]} at index {idx})"
-            )
-    if np.any(np.diff(t) <= 0) or t[0] != 0:
-        raise ValueError("guess.t must start at 0 and increase strictly")
-    _check_guess_T(guess.T)
-    return guess
-
-
-def _check_batched_guess(guess, p_batch):
-    if guess is None:
-        raise ValueError("guess_batched=True needs a guess")
-    b = jax.tree_util.tree_leaves(p_batch)[0].shape[0]
-    leaves = jax.tree_util.tree_leaves(guess)
-    bad = [np.shape(v) for v in leaves if np.ndim(v) == 0 or np.shape(v)[0] != b]
-    if bad:
-        raise ValueError(
-            f"guess_batched=True: every leaf of guess needs the batch axis of size {b} first; "
-            f"got shapes {bad}"
-        )
-
-
-def _check_guess_T(T):
-    if np.ndim(T) != 0:
-        raise ValueError(
-            f"guess.T must be a scalar; got shape {np.shape(T)} (a guess with a batch axis "
-            "needs solve_batch(..., guess_batched=True))"
-        )
-    # Traced values (a guess built inside the caller's jit) cannot be checked here.
-    if not isinstance(T, jax.core.Tracer):
-        a = np.asarray(T)
-        if a.dtype.kind == "c":
-            raise ValueError("guess.T must be real; got a complex value")
-        if not (np.isfinite(a) and a > 0):
-            raise ValueError(f"guess.T must be positive and finite; got {T}")
 
 
 #: The most mesh segments `solve` accepts (a bound checked before anything is built or compiled).
