@@ -11,7 +11,7 @@ import pytest
 from problems import MIN_TIME
 
 import kdto
-from kdto import OCP, _solve
+from kdto import OCP, _nlp, _solve
 from kdto._nlp import CollocationNLP, NewtonSystem, Scaling
 from kdto.solvers import auglag as _auglag
 from kdto.solvers import barrier as _barrier
@@ -78,21 +78,21 @@ def build_nlp(ocp, num_segments, method, p=None) -> CollocationNLP:
     X0, U0, T0 = _solve._initial_guess(ocp, r, tr, None)
     T0 = jnp.clip(T0, r.T_min, r.T_max)
     typical_x = jnp.maximum(
-        jnp.maximum(_solve._finite_abs(r.x0), _solve._finite_abs(r.xT)),
+        jnp.maximum(_nlp._finite_abs(r.x0), _nlp._finite_abs(r.xT)),
         jnp.max(jnp.abs(X0), axis=0),
     )
     typical_x = jnp.maximum(
-        typical_x, jnp.maximum(_solve._finite_abs(r.state_lo), _solve._finite_abs(r.state_hi))
+        typical_x, jnp.maximum(_nlp._finite_abs(r.state_lo), _nlp._finite_abs(r.state_hi))
     )
-    xc, xs = _solve._component_scales(r.state_lo, r.state_hi, typical_x, None)
-    uc, us = _solve._component_scales(
+    xc, xs = _nlp._component_scales(r.state_lo, r.state_hi, typical_x, None)
+    uc, us = _nlp._component_scales(
         r.control_lo, r.control_hi, jnp.max(jnp.abs(U0), axis=0), None
     )
-    _, _, f0, _, _ = _solve._evaluate_points(ocp, tr, X0, U0, T0, p)
+    _, _, f0, _, _, _ = _nlp._evaluate_points(ocp, tr, X0, U0, T0, p)
     f_scale = jnp.maximum(1.0, jnp.where(jnp.isfinite(f0), jnp.abs(f0), 1.0))
     scaling = Scaling(xc, xs, uc, us, jnp.where(T0 > 0, T0, 1.0), f_scale)
     nlp = CollocationNLP(ocp, tr, r, scaling, p, jnp.zeros(0, dtype), jnp.zeros(0, dtype))
-    lo, hi = _solve._bounds(nlp)
+    lo, hi = _nlp._bounds(nlp)
     return eqx.tree_at(lambda a: (a.lower, a.upper), nlp, (lo, hi))
 
 
