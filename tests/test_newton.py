@@ -85,9 +85,7 @@ def build_nlp(ocp, num_segments, method, p=None) -> CollocationNLP:
         typical_x, jnp.maximum(_nlp._finite_abs(r.state_lo), _nlp._finite_abs(r.state_hi))
     )
     xc, xs = _nlp._component_scales(r.state_lo, r.state_hi, typical_x, None)
-    uc, us = _nlp._component_scales(
-        r.control_lo, r.control_hi, jnp.max(jnp.abs(U0), axis=0), None
-    )
+    uc, us = _nlp._component_scales(r.control_lo, r.control_hi, jnp.max(jnp.abs(U0), axis=0), None)
     _, _, f0, _, _, _ = _nlp._evaluate_points(ocp, tr, X0, U0, T0, p)
     f_scale = jnp.maximum(1.0, jnp.where(jnp.isfinite(f0), jnp.abs(f0), 1.0))
     scaling = Scaling(xc, xs, uc, us, jnp.where(T0 > 0, T0, 1.0), f_scale)
