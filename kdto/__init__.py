@@ -43,3 +43,15 @@ from kdto.solvers import (
     CyclicReduction,
     InteriorPoint,
 )
+
+
+def __getattr__(name):
+    # The options bag of kdto <= 0.1's first API: say where its fields went.
+    if name == "SolverOptions":
+        raise AttributeError(
+            "kdto.SolverOptions was replaced by solver objects that carry their own options: "
+            "kdto.solve(ocp, p, solver=kdto.InteriorPoint(max_steps=...)) (or "
+            "kdto.AugmentedLagrangian(inner=kdto.LBFGS() | kdto.BarrierNewton())); dtype, "
+            "state_scale, control_scale are keywords of kdto.solve, batch= of kdto.solve_batch"
+        )
+    raise AttributeError(f"module 'kdto' has no attribute {name!r}")

@@ -41,3 +41,14 @@ def test_import_kdto_loads_no_client_and_no_mujoco():
     )
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
+
+
+def test_the_old_options_bag_says_where_its_fields_went():
+    import pytest
+
+    import kdto
+
+    with pytest.raises(AttributeError, match=r"solver=kdto\.InteriorPoint"):
+        kdto.SolverOptions  # noqa: B018
+    with pytest.raises(AttributeError, match="no attribute 'nope'"):
+        kdto.nope  # noqa: B018
