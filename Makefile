@@ -10,7 +10,7 @@ export PYTHONUNBUFFERED := 1
 # XLA:CPU's thread pools are sized to one worker by kdto itself (`import kdto` sets NPROC=1;
 # kdto/config.py, docs/decisions/cpu-thread-pool.md); nothing to do here.
 
-.PHONY: install demo test test-slow lint format bench render-deps clean
+.PHONY: install demo test test-slow lint format bench docs render-deps clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -41,6 +41,17 @@ test-slow: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_batch.py --quick
+
+# The API reference from the docstrings (mkdocs + mkdocstrings): the `docs` extra, pinned by
+# constraints.txt, into the same .venv; warnings are errors; the site goes to site/.
+DOCS_STAMP := $(VENV)/.kdto-docs-installed
+$(DOCS_STAMP): pyproject.toml constraints.txt | $(BIN)/python
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -c constraints.txt -e ".[docs]"
+	touch $(DOCS_STAMP)
+
+docs: $(DOCS_STAMP)
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --site-dir site
 
 # Headless OpenGL for the snapshots / GIF of `kdto simulate` (MuJoCo's offscreen renderer): EGL
 # through Mesa (libegl1, libgl1-mesa-dri), OSMesa (libosmesa6) as the fallback.  Installs them

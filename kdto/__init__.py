@@ -33,6 +33,7 @@ from kdto._watchdog import Watchdog, beat, watchdog
 from kdto.batching.batch import solve_batch
 from kdto.batching.stream import solve_stream
 from kdto.config import setup
+from kdto.multiphase import MultiPhaseOCP, MultiPhaseSolution
 from kdto.ocp import OCP
 from kdto.solvers import (
     LBFGS,

@@ -60,6 +60,9 @@ def _initial_guess(ocp: OCP, r: ResolvedOCP, tr: Transcription, guess):
         a = jnp.where(jnp.isnan(r.x0), jnp.clip(a, r.x0_lo, r.x0_hi), a)
         b = jnp.where(jnp.isnan(r.xT), jnp.clip(b, r.xT_lo, r.xT_hi), b)
         X = a[None] + tau[:, None] * (b - a)[None]
+        if ocp.layout is not None:
+            # Decision parameters and the initial time start at their guesses (kdto._augment).
+            X = ocp.layout.pad(X[:, : ocp.layout.num_states])
         U = jnp.broadcast_to(
             jnp.clip(0.0, r.control_lo, r.control_hi), (tr.num_points, ocp.num_controls)
         )

@@ -187,6 +187,15 @@ class CollocationNLP(AbstractNLP):
         )
         return f, h
 
+    def boundary_inequality(self, x0t, xTt, Tt):
+        """The boundary inequality values b (<= 0) from scaled boundary states."""
+        if self.ocp.boundary_inequalities is None:
+            return jnp.zeros((0,), x0t.dtype)
+        T = self.time(Tt)
+        x0 = self.s.x_center + self.s.x_scale * x0t
+        xT = self.s.x_center + self.s.x_scale * xTt
+        return jnp.atleast_1d(self.ocp.boundary_inequalities(T, x0, xT, self.p))
+
     def _point_data(self):
         return (
             self.tr.point_tau(),
@@ -203,7 +212,8 @@ class CollocationNLP(AbstractNLP):
     # -- the flat evaluation ---------------------------------------------------------------------
     def evaluate(self, z):
         """(f / f_scale, c, g): scaled objective, equality rows (defects, then the boundary
-        constraints h, then the path equalities e point by point), inequality rows."""
+        constraints h, then the path equalities e point by point), inequality rows (the path
+        constraints point by point, then the boundary inequalities b)."""
         Z, Tt = self.split(z)
         tau, w, mask, fixed = self._point_data()
         Xt = jnp.where(mask, fixed, Z[:, : self.n])
@@ -212,8 +222,13 @@ class CollocationNLP(AbstractNLP):
         g = jax.vmap(self.point_path, in_axes=(0, None, 0, 0, 0))(Z, Tt, tau, mask, fixed)
         e = jax.vmap(self.point_equality, in_axes=(0, None, 0, 0, 0))(Z, Tt, tau, mask, fixed)
         fB, h = self.boundary_terms(Xt[0], Xt[-1], Tt)
+        b = self.boundary_inequality(Xt[0], Xt[-1], Tt)
         d = self._defects(Xt, G)
-        return fB + jnp.sum(L), jnp.concatenate([d.ravel(), h, e.ravel()]), g.ravel()
+        return (
+            fB + jnp.sum(L),
+            jnp.concatenate([d.ravel(), h, e.ravel()]),
+            jnp.concatenate([g.ravel(), b]),
+        )
 
     @property
     def num_defect_rows(self):
@@ -236,9 +251,11 @@ class CollocationNLP(AbstractNLP):
         constraint curvature is weighted by the multipliers alone and the penalty enters only as
         $\\mu J^T J$: the condensed primal-dual KKT matrix $\\nabla^2 L + \\mu J^T J$ of
         `kdto.solvers.interior_point`; with `constraints_only` as well, only $\\mu J^T J$ (for
-        least-squares multiplier estimates).  `path_sigma` (M * ng,) adds
+        least-squares multiplier estimates).  `path_sigma` (M * ng + nb,) adds
         $G_j^T \\mathrm{diag}(\\sigma_j) G_j$ per point, $G_j$ the path-constraint Jacobian: the
-        interior point's eliminated slacks (`kdto.solvers.interior_point`)."""
+        interior point's eliminated slacks (`kdto.solvers.interior_point`); its last nb entries,
+        of the boundary inequalities, add $B^T \\mathrm{diag}(\\sigma_b) B$ to the boundary
+        block."""
         n, m, M = self.n, self.m, self.M
         s = n + m
         zc = _clip(z, self.lower, self.upper)
@@ -256,7 +273,10 @@ class CollocationNLP(AbstractNLP):
         contrib = jnp.einsum("krp,krn->kpn", cg, ybar)
         wbar = jnp.zeros((M, n), z.dtype).at[sp].add(contrib)
         ng = jax.eval_shape(self.point_path, Z[0], Tt, tau[0], mask[0], fixed[0]).shape[0]
-        nu_path = mult.nu.reshape(M, ng) if ng else jnp.zeros((M, 0), z.dtype)
+        nu_path = mult.nu[: M * ng].reshape(M, ng) if ng else jnp.zeros((M, 0), z.dtype)
+        # Boundary inequalities: the last rows of g (`evaluate`), with their multipliers.
+        nu_b = mult.nu[M * ng :]
+        sigma_b = path_sigma[M * ng :] if path_sigma is not None else None
         # Path equalities: their multipliers are the last rows of lam (`evaluate`).
         ne = jax.eval_shape(self.point_equality, Z[0], Tt, tau[0], mask[0], fixed[0]).shape[0]
         nh = mult.lam.size - nd - M * ne
@@ -290,7 +310,7 @@ class CollocationNLP(AbstractNLP):
             Jp = jax.vmap(
                 jax.jacfwd(lambda v, tj, mj, fj: self.point_path(v[:s], v[s], tj, mj, fj))
             )(V, tau, mask, fixed)  # (M, ng, s+1)
-            Hp = Hp + jnp.einsum("mai,ma,maj->mij", Jp, path_sigma.reshape(M, ng), Jp)
+            Hp = Hp + jnp.einsum("mai,ma,maj->mij", Jp, path_sigma[: M * ng].reshape(M, ng), Jp)
         JG = jax.vmap(jax.jacfwd(lambda v, tj, mj, fj: self.point_G(v[:s], v[s], tj, mj, fj)))(
             V, tau, mask, fixed
         )  # (M, n, s+1)
@@ -326,7 +346,11 @@ class CollocationNLP(AbstractNLP):
         Cd = Cd.at[sp].add(S[:, : P * s, P * s].reshape(N, P, s))
         Dd = Dd + jnp.sum(S[:, P * s, P * s])
 
-        if self.ocp.terminal_cost is not None or self.ocp.boundary_constraints is not None:
+        if (
+            self.ocp.terminal_cost is not None
+            or self.ocp.boundary_constraints is not None
+            or self.ocp.boundary_inequalities is not None
+        ):
             lam_h = mult.lam[nd : nd + nh]
 
             def fixB(v):
@@ -338,15 +362,26 @@ class CollocationNLP(AbstractNLP):
             def hB(v):
                 return self.boundary_terms(*fixB(v))[1]
 
+            def bB(v):
+                return self.boundary_inequality(*fixB(v))
+
             def psiB(v):
                 f, h = self.boundary_terms(*fixB(v))
-                return f + jnp.dot(lam_h, h) + (0.0 if gauss_newton else 0.5 * mu * jnp.dot(h, h))
+                out = f + jnp.dot(lam_h, h) + (0.0 if gauss_newton else 0.5 * mu * jnp.dot(h, h))
+                if nu_b.size:
+                    b = bB(v)
+                    out = out + (jnp.dot(nu_b, b) if path_linear else _phr_inequality(nu_b, b, mu))
+                return out
 
             vB = jnp.concatenate([Xt[0], Xt[-1], jnp.atleast_1d(Tt)])
             HB = jnp.zeros((2 * n + 1,) * 2, z.dtype) if constraints_only else jax.hessian(psiB)(vB)
             if gauss_newton and lam_h.size:
                 Jh = jax.jacfwd(hB)(vB)
                 HB = HB + mu * Jh.T @ Jh
+            if nu_b.size and sigma_b is not None:
+                # The interior point's eliminated slacks of b, as for the path constraints.
+                Jb = jax.jacfwd(bB)(vB)
+                HB = HB + jnp.einsum("ai,a,aj->ij", Jb, sigma_b, Jb)
             Pd = Pd.at[0, :n, :n].add(HB[:n, :n]).at[-1, :n, :n].add(HB[n : 2 * n, n : 2 * n])
             Cd = Cd.at[0, :n].add(HB[:n, 2 * n]).at[-1, :n].add(HB[n : 2 * n, 2 * n])
             Dd = Dd + HB[2 * n, 2 * n]
@@ -540,6 +575,13 @@ def _evaluate_points(ocp: OCP, tr: Transcription, X, U, T, p):
     else:
         h = jnp.zeros((0,), X.dtype)
     return t, F, terminal + running, g, h, e
+
+
+def _boundary_inequality_values(ocp: OCP, X, T, p):
+    """b(T, x(0), x(T), p), or an empty array."""
+    if ocp.boundary_inequalities is None:
+        return jnp.zeros((0,), X.dtype)
+    return jnp.atleast_1d(ocp.boundary_inequalities(T, X[0], X[-1], p))
 
 
 def _scaling(ocp: OCP, r, tr: Transcription, X0, U0, T0, p, setup) -> Scaling:

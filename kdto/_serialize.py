@@ -16,9 +16,11 @@ from pathlib import Path
 
 __all__ = ["SCHEMA_VERSION", "provenance"]
 
-#: 2: path equalities (`multipliers.path_equality`, `max_path_equality_violation`); files of
-#: schema 1 load with those zero-sized.
-SCHEMA_VERSION = 2
+#: 2: path equalities (`multipliers.path_equality`, `max_path_equality_violation`); 3: boundary
+#: inequalities (`multipliers.boundary_inequality`, `max_boundary_inequality_violation`),
+#: decision parameters (`parameters.<name>`) and the initial time (`t0`).
+#: Files of older schemas load with the newer fields zero-sized.
+SCHEMA_VERSION = 3
 
 
 def provenance() -> dict:

@@ -61,6 +61,7 @@ class Multipliers(eqx.Module):
     boundary: Float[Array, " nh"]
     path: Float[Array, "M ng"]
     path_equality: Float[Array, "M ne"]
+    boundary_inequality: Float[Array, " nb"]
     lower: Float[Array, " nz"]
     upper: Float[Array, " nz"]
 
@@ -78,10 +79,12 @@ class Solution(eqx.Module):
     - `t` (M,), `x` (M, n), `u` (M, m): the collocation points (mesh nodes, and for
       Hermite-Simpson the segment midpoints interleaved); `xdot` (M, n) the dynamics there.
     - `T`: final time; `cost`: objective value (grid quadrature).
+    - `t0`: initial time (0 unless the OCP has `t0_bounds`); `parameters`: the optimized
+      `decision_parameters` by name (`{}` if none).
     - `status`: a `RESULTS` code; `converged`: `status == converged`.
     - `max_defect`: max scaled defect; `max_bound_violation`: max scaled bound violation;
-      `max_path_violation`, `max_path_equality_violation`, `max_boundary_violation`: user
-      constraints as given.
+      `max_path_violation`, `max_path_equality_violation`, `max_boundary_violation`,
+      `max_boundary_inequality_violation`: user constraints as given.
     - `iterations`: `outer` and total `inner` iterations (augmented Lagrangian: outer
       iterations and subproblem iterations; interior point: both count its Newton steps).
     - `kkt_residual`: max-norm of the scaled Lagrangian gradient.
@@ -104,6 +107,7 @@ class Solution(eqx.Module):
     max_path_violation: Float[Array, ""]
     max_boundary_violation: Float[Array, ""]
     max_path_equality_violation: Float[Array, ""]
+    max_boundary_inequality_violation: Float[Array, ""]
     iterations: Iterations
     kkt_residual: Float[Array, ""]
     multipliers: Multipliers
@@ -111,6 +115,8 @@ class Solution(eqx.Module):
     z: Float[Array, " nz"]
     segment_error: Float[Array, "N n"]
     transcription: Transcription
+    t0: Float[Array, ""]
+    parameters: dict
 
     @property
     def method(self) -> str:
@@ -139,7 +145,8 @@ class Solution(eqx.Module):
         """
         if self.T.ndim:
             raise ValueError("interpolate() needs an unbatched Solution; use jax.vmap over a batch")
-        return self.transcription.interpolate(self.x, self.u, self.xdot, self.T, t)
+        t = jnp.asarray(t, self.x.dtype) - self.t0
+        return self.transcription.interpolate(self.x, self.u, self.xdot, self.T - self.t0, t)
 
     def message(self) -> str:
         return RESULTS(int(self.status)).message if self.status.ndim == 0 else str(self.status)
@@ -157,7 +164,10 @@ _KIND = "kdto.Solution"
 def _flatten(sol) -> dict[str, np.ndarray]:
     out = {}
     for name, value in vars(sol).items():
-        if isinstance(value, Iterations | Multipliers | Transcription):
+        if isinstance(value, dict):
+            for sub, leaf in value.items():
+                out[f"{name}.{sub}"] = np.asarray(leaf)
+        elif isinstance(value, Iterations | Multipliers | Transcription):
             for sub, leaf in vars(value).items():
                 if not isinstance(leaf, str | int):
                     out[f"{name}.{sub}"] = np.asarray(leaf)
@@ -202,11 +212,15 @@ def load_solution(path: str | os.PathLike):
             f"({SCHEMA_VERSION}); upgrade kdto"
         )
 
-    # Fields added after schema 1 (path equalities): absent from older files, zero-sized there.
+    # Fields added after schema 1 (path equalities; schema 3: boundary inequalities): absent
+    # from older files, zero-sized there.
     lead = np.shape(data.get("t", np.zeros(0)))
     defaults = {
         "multipliers.path_equality": np.zeros((*lead, 0)),
         "max_path_equality_violation": np.zeros(lead[:-1]),
+        "multipliers.boundary_inequality": np.zeros((*lead[:-1], 0)),
+        "max_boundary_inequality_violation": np.zeros(lead[:-1]),
+        "t0": np.zeros(lead[:-1]),
     }
 
     def part(cls, prefix, **static):
@@ -228,8 +242,12 @@ def load_solution(path: str | os.PathLike):
     its = part(Iterations, "iterations")
     mult = part(Multipliers, "multipliers")
     kw = {}
+    prefix = "parameters."
+    kw["parameters"] = {
+        k[len(prefix) :]: jnp.asarray(v) for k, v in data.items() if k.startswith(prefix)
+    }
     for fld in dataclasses.fields(Solution):
-        if fld.name in ("transcription", "iterations", "multipliers"):
+        if fld.name in ("transcription", "iterations", "multipliers", "parameters"):
             continue
         if fld.name not in data and fld.name in defaults:
             data[fld.name] = defaults[fld.name]

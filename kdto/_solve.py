@@ -6,6 +6,7 @@ the starting point by `kdto._guess`.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import threading
@@ -17,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from kdto._augment import lower
 from kdto._guess import (  # noqa: F401 (re-exported: kdto.Guess, tests)
     Guess,
     _check_batched_guess,
@@ -26,6 +28,7 @@ from kdto._guess import (  # noqa: F401 (re-exported: kdto.Guess, tests)
 from kdto._nlp import (  # noqa: F401 (re-exported for tests and benchmarks)
     CollocationNLP,
     Scaling,
+    _boundary_inequality_values,
     _bounds,
     _build_nlp,
     _evaluate_points,
@@ -33,9 +36,10 @@ from kdto._nlp import (  # noqa: F401 (re-exported for tests and benchmarks)
 )
 from kdto._solution import FLOAT32_REACH, RESULTS, Iterations, Multipliers, Solution, status_code
 from kdto._transcription import Transcription, refine_mesh, uniform_mesh
+from kdto.multiphase import MultiPhaseOCP
 from kdto.ocp import OCP, validate_parameters
 from kdto.solvers import driver
-from kdto.solvers.base import AbstractSolver, SolverResult, logger
+from kdto.solvers.base import AbstractSolver, KKTMultipliers, SolverResult, logger
 from kdto.solvers.base import clip as _clip
 from kdto.solvers.interior_point import InteriorPoint
 
@@ -74,20 +78,22 @@ def _cast(tree, dtype):
 
 
 @eqx.filter_custom_vjp
-def _optimize(p, ocp, tr, setup: _Setup, scaling, z0) -> SolverResult:
-    """Run the solver; differentiable in `p` by the implicit function theorem."""
+def _optimize(p, ocp, tr, setup: _Setup, scaling, start) -> SolverResult:
+    """Run the solver from `start` = (z0, warm multipliers or None); differentiable in `p` by
+    the implicit function theorem."""
     nlp = _build_nlp(ocp, tr, p, scaling, setup.solver.linear_solver)
-    return driver.run(setup.solver, nlp, z0)
+    z0, warm = start
+    return driver.run(setup.solver, nlp, z0, warm)
 
 
 @_optimize.def_fwd
-def _optimize_fwd(perturbed, p, ocp, tr, setup, scaling, z0):
-    st = _optimize.fn(p, ocp, tr, setup, scaling, z0)
+def _optimize_fwd(perturbed, p, ocp, tr, setup, scaling, start):
+    st = _optimize.fn(p, ocp, tr, setup, scaling, start)
     return st, st
 
 
 @_optimize.def_bwd
-def _optimize_bwd(st: SolverResult, grad_obj, perturbed, p, ocp, tr, setup, scaling, z0):
+def _optimize_bwd(st: SolverResult, grad_obj, perturbed, p, ocp, tr, setup, scaling, start):
     from kdto._implicit import kkt_vjp
 
     zbar = grad_obj.z if grad_obj.z is not None else jnp.zeros_like(st.z)
@@ -154,9 +160,32 @@ def _prepare(ocp: OCP, p, guess, tr: Transcription, setup: _Setup):
     return scaling, z0
 
 
+def _warm_multipliers(ocp: OCP, guess, scaling: Scaling, z0):
+    """The scaled multipliers of a `Solution` used as the guess, when its NLP has this one's
+    layout (same mesh size, method and problem); else `None` (a primal warm start).
+
+    `Solution.multipliers` are those of the NLP's scaled constraints times the objective
+    scale; the constraint scales (state scales from the starting point) may differ a little
+    between the two solves, so the transfer is a warm start, not an exact restart."""
+    if not isinstance(guess, Solution) or ocp.layout is not None:
+        return None
+    m = guess.multipliers
+    if m.lower.shape != z0.shape:
+        return None
+    f = scaling.f_scale
+    warm = KKTMultipliers(
+        lam=jnp.concatenate([m.defects.ravel(), m.boundary, m.path_equality.ravel()]) / f,
+        nu=jnp.concatenate([m.path.ravel(), m.boundary_inequality]) / f,
+        nu_lo=m.lower / f,
+        nu_hi=m.upper / f,
+    )
+    return jax.lax.stop_gradient(warm)
+
+
 def _solve_impl(ocp: OCP, p, guess, tr: Transcription, setup: _Setup) -> Solution:
     scaling, z0 = _prepare(ocp, p, guess, tr, setup)
-    st = _optimize(p, ocp, tr, setup, scaling, z0)
+    warm = _warm_multipliers(ocp, guess, scaling, z0)
+    st = _optimize(p, ocp, tr, setup, scaling, (z0, warm))
     return _finish(ocp, p, tr, scaling, st)
 
 
@@ -180,6 +209,7 @@ def _finish(ocp: OCP, p, tr: Transcription, scaling: Scaling, st: SolverResult) 
     zc = _clip(st.z, lo, hi)
     X, U, T = nlp.unpack(zc)
     t, F, cost, g, h, e = _evaluate_points(ocp, tr, X, U, T, p)
+    b = _boundary_inequality_values(ocp, X, T, p)
     d = tr.defects(X, F, T) / xs
     nd = d.size
     lam = st.multipliers.lam
@@ -188,13 +218,14 @@ def _finish(ocp: OCP, p, tr: Transcription, scaling: Scaling, st: SolverResult) 
         defects=lam[:nd].reshape(d.shape) * f_scale,
         boundary=lam[nd : nd + nh] * f_scale,
         path_equality=lam[nd + nh :].reshape(e.shape) * f_scale,
-        path=st.multipliers.nu.reshape(g.shape) * f_scale,
+        path=st.multipliers.nu[: g.size].reshape(g.shape) * f_scale,
+        boundary_inequality=st.multipliers.nu[g.size :] * f_scale,
         lower=st.multipliers.nu_lo * f_scale,
         upper=st.multipliers.nu_hi * f_scale,
     )
     seg_err = tr.segment_errors(ocp.dynamics, X, U, F, T, p)
     zero = jnp.zeros((), dtype)
-    return Solution(
+    sol = Solution(
         t=t,
         x=X,
         u=U,
@@ -208,6 +239,7 @@ def _finish(ocp: OCP, p, tr: Transcription, scaling: Scaling, st: SolverResult) 
         max_path_violation=jnp.max(jnp.maximum(g, 0.0), initial=zero),
         max_boundary_violation=jnp.max(jnp.abs(h), initial=zero),
         max_path_equality_violation=jnp.max(jnp.abs(e), initial=zero),
+        max_boundary_inequality_violation=jnp.max(jnp.maximum(b, 0.0), initial=zero),
         iterations=Iterations(outer=st.steps, inner=st.inner_steps),
         kkt_residual=st.kkt,
         multipliers=jax.lax.stop_gradient(mult),
@@ -215,7 +247,13 @@ def _finish(ocp: OCP, p, tr: Transcription, scaling: Scaling, st: SolverResult) 
         z=st.z,
         segment_error=jax.lax.stop_gradient(seg_err / xs),
         transcription=tr,
+        t0=zero,
+        parameters={},
     )
+    if ocp.layout is not None:
+        # Decision parameters / a free initial time: back to the user's problem (kdto._augment).
+        sol = ocp.layout.solution(sol, h.size, b.size)
+    return sol
 
 
 def _rounding_violation(dtype) -> float:
@@ -298,6 +336,27 @@ def _transcription(num_segments, method, mesh, dtype, ocp: OCP | None = None) ->
     return Transcription(method=method, num_segments=int(num_segments), mesh=mesh)
 
 
+#: Keywords of kdto's first API and where their settings went.
+_MOVED = {
+    "options": "solver options live on the solver object: solver=kdto.InteriorPoint(max_steps=...)"
+    " (or kdto.AugmentedLagrangian(inner=kdto.LBFGS() | kdto.BarrierNewton()))",
+    "inner": "the inner solver is a field of the AL: solver=kdto.AugmentedLagrangian("
+    "inner=kdto.BarrierNewton()) (or kdto.LBFGS())",
+    "max_steps": "it is a field of the solver: solver=kdto.InteriorPoint(max_steps=...)",
+    "tol": "tolerances are fields of the solver: solver=kdto.InteriorPoint(constraint_tol=..., "
+    "optimality_tol=...)",
+}
+
+
+def _no_unknown_keywords(where: str, unknown: dict) -> None:
+    """A `TypeError` that says where a keyword of the old API went, or lists the valid ones."""
+    if not unknown:
+        return
+    name = sorted(unknown)[0]
+    hint = _MOVED.get(name, "see help(" + where + ") for its keywords")
+    raise TypeError(f"{where}() got an unexpected keyword argument {name!r}: {hint}")
+
+
 def _check_ocp(ocp):
     if not isinstance(ocp, OCP):
         raise ValueError(f"expected a kdto.OCP; got {type(ocp).__name__}")
@@ -316,6 +375,7 @@ def solve(
     state_scale=None,
     control_scale=None,
     throw: bool = False,
+    **unknown,
 ) -> Solution:
     """Solve an `OCP` by direct collocation (by default with the primal-dual interior point,
     `kdto.InteriorPoint()`).
@@ -354,6 +414,12 @@ def solve(
     The whole solve is one jitted function of `(ocp arrays, p, guess)`; calling it again with new
     values reuses the compiled code.
     """
+    _no_unknown_keywords("kdto.solve", unknown)
+    if isinstance(ocp, MultiPhaseOCP):
+        kw = dict(num_segments=num_segments, method=method, guess=guess, mesh=mesh)
+        kw.update(solver=solver, dtype=dtype, state_scale=state_scale)
+        kw.update(control_scale=control_scale, throw=throw)
+        return ocp.split(solve(ocp.ocp, p, **kw))
     _check_ocp(ocp)
     setup = _make_setup(ocp, solver, state_scale, control_scale)
     dtype = _dtype(dtype)
@@ -362,6 +428,7 @@ def solve(
     validate_parameters(ocp, p, dtype=dtype)
     guess = _check_guess(ocp, guess)
     tr = _transcription(num_segments, method, mesh, dtype, ocp)
+    ocp, guess, setup = _lowered(ocp, guess, setup, dtype)
     args = (_cast(ocp, dtype), _cast(p, dtype), _cast(guess, dtype), tr, setup, bool(throw))
     with _closure_hint(ocp), _compile_log(f"kdto.solve, {tr.num_segments} segments", setup):
         return _solve_jit(*args)
@@ -430,6 +497,19 @@ def _ensure_handler():
         _handler.append(h)
     if logger.level == logging.NOTSET and not logger.isEnabledFor(logging.INFO):
         logger.setLevel(logging.INFO)
+
+
+def _lowered(ocp: OCP, guess, setup: _Setup, dtype):
+    """The core problem of an OCP with decision parameters or a free initial time
+    (`kdto._augment`), with the guess and a state-scale override extended to it."""
+    core = lower(ocp)
+    if core is ocp:
+        return ocp, guess, setup
+    guess = core.layout.guess(guess, dtype)
+    if setup.state_scale is not None:
+        extra = (1.0,) * core.layout.num_extra
+        setup = dataclasses.replace(setup, state_scale=setup.state_scale + extra)
+    return core, guess, setup
 
 
 def _make_setup(ocp: OCP, solver, state_scale, control_scale) -> _Setup:
@@ -572,6 +652,7 @@ def _batch_inputs(
     else:
         guess = _check_guess(ocp, guess)
     tr = _transcription(num_segments, method, mesh, dtype, ocp)
+    ocp, guess, setup = _lowered(ocp, guess, setup, dtype)
     return _cast(ocp, dtype), _cast(p_batch, dtype), _cast(guess, dtype), tr, setup
 
 

@@ -5,11 +5,13 @@ $$\min_{T, x(\cdot), u(\cdot)} \; \phi(T, x(0), x(T), p) + \int_0^T L(t, x, u, p
 subject to
 
 $$\dot x = f(t, x, u, p), \quad g(t, x, u, p) \le 0, \quad e(t, x, u, p) = 0, \quad
-h(T, x(0), x(T), p) = 0,$$
+h(T, x(0), x(T), p) = 0, \quad b(T, x(0), x(T), p) \le 0,$$
 $$x_{lo} \le x(t) \le x_{hi}, \quad u_{lo} \le u(t) \le u_{hi}, \quad T_{min} \le T \le T_{max},
 \quad x^0_{lo} \le x(0) \le x^0_{hi}, \quad x^T_{lo} \le x(T) \le x^T_{hi},$$
 
-and the fixed components of $x(0)$ and $x(T)$.  The initial time is 0.
+and the fixed components of $x(0)$ and $x(T)$.  The initial time is 0 unless `t0_bounds`
+frees it; static `decision_parameters` are optimized with the trajectory (both by
+`kdto._augment`, as constant states).
 
 This layer knows nothing about robots: the detumbling problem (`kdto.detumble.problem`) is one client.
 """
@@ -17,8 +19,9 @@ This layer knows nothing about robots: the detumbling problem (`kdto.detumble.pr
 from __future__ import annotations
 
 import collections
+import collections.abc
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import equinox as eqx
@@ -134,6 +137,8 @@ class OCP(eqx.Module):
     - `path_equalities(t, x, u, p) -> e` (optional): meaning $e = 0$ at every collocation
       point (e.g. motion on a surface); at most as many rows as there are controls make sense.
     - `boundary_constraints(T, x0, xT, p) -> h` (optional): meaning $h = 0$.
+    - `boundary_inequalities(T, x0, xT, p) -> b` (optional): meaning $b \le 0$ (e.g. land
+      inside a ball, $|x(T) - c|^2 - r^2 \le 0$).
     - `x0`, `xT`: boundary states, shape (n,); NaN marks a free component; `None` leaves all
       free.  Either may also be a callable `p -> (n,)` whose value is traced, so one compiled
       solver serves every initial state; then `x0_fixed` / `xT_fixed` (static boolean masks,
@@ -145,6 +150,15 @@ class OCP(eqx.Module):
       marks an unbounded side.  They add to `state_bounds` at the first and last point.
     - `time_bounds`: `(T_min, T_max)`, $0 \le T_{min} \le T_{max}$; equal values fix the final
       time.  May be a callable `p -> (T_min, T_max)` (the time is then free within them).
+    - `decision_parameters` (optional): `{"name": (lower, upper, guess)}`, static parameters
+      optimized with the trajectory (scalars or 1-d arrays; ±inf bounds allowed).  The
+      functions read them from `p` under their names (`p["mass"]`), so `p` must be a dict; the
+      callable fields (`x0`, bounds) do not see them.  The solution reports them as
+      `sol.parameters["name"]`.
+    - `t0_bounds` (optional): `(lo, hi)` or `(lo, hi, guess)`: a free initial time in
+      $[lo, hi]$ (finite).  Then `time_bounds` bound the *final* time, the functions get
+      absolute times, the initial time is `p["t0"]` to them and `sol.t0` after the solve, and a
+      `Guess`'s `T` is the final time (its `t` counted from the initial time).
     - `num_states`, `num_controls` (optional): only needed when the sizes cannot be read off
       the arrays above.
 
@@ -165,6 +179,7 @@ class OCP(eqx.Module):
     path_constraints: Callable | None = eqx.field(static=True)
     path_equalities: Callable | None = eqx.field(static=True)
     boundary_constraints: Callable | None = eqx.field(static=True)
+    boundary_inequalities: Callable | None = eqx.field(static=True)
     x0: Any
     xT: Any
     state_bounds: Any
@@ -177,6 +192,9 @@ class OCP(eqx.Module):
     x0_fixed: tuple[bool, ...] = eqx.field(static=True)
     xT_fixed: tuple[bool, ...] = eqx.field(static=True)
     fixed_time: bool = eqx.field(static=True)
+    decision_parameters: dict
+    t0_bounds: tuple[float, float, float] | None = eqx.field(static=True)
+    layout: Any = eqx.field(static=True)
 
     def __init__(
         self,
@@ -187,6 +205,7 @@ class OCP(eqx.Module):
         path_constraints: Callable | None = None,
         path_equalities: Callable | None = None,
         boundary_constraints: Callable | None = None,
+        boundary_inequalities: Callable | None = None,
         x0=None,
         xT=None,
         state_bounds=None,
@@ -198,6 +217,9 @@ class OCP(eqx.Module):
         num_controls: int | None = None,
         x0_fixed=None,
         xT_fixed=None,
+        decision_parameters=None,
+        t0_bounds=None,
+        _layout=None,
     ):
         for name, fn in (
             ("dynamics", dynamics),
@@ -206,6 +228,7 @@ class OCP(eqx.Module):
             ("path_constraints", path_constraints),
             ("path_equalities", path_equalities),
             ("boundary_constraints", boundary_constraints),
+            ("boundary_inequalities", boundary_inequalities),
         ):
             if fn is not None and not callable(fn):
                 raise ValueError(f"OCP field '{name}' must be callable; got {type(fn).__name__}")
@@ -342,6 +365,7 @@ class OCP(eqx.Module):
         self.path_constraints = path_constraints
         self.path_equalities = path_equalities
         self.boundary_constraints = boundary_constraints
+        self.boundary_inequalities = boundary_inequalities
         self.x0 = x0v
         self.xT = xTv
         self.state_bounds = sb
@@ -354,6 +378,9 @@ class OCP(eqx.Module):
         self.x0_fixed = x0_fixed
         self.xT_fixed = xT_fixed
         self.fixed_time = bool(fixed_time)
+        self.decision_parameters = _decision_parameters(decision_parameters)
+        self.t0_bounds = _t0_bounds(t0_bounds, tb, self.decision_parameters)
+        self.layout = _layout
 
     # -- values, evaluated with the parameters (callables resolved) --------------------------
     def resolve(self, p, dtype=None) -> ResolvedOCP:
@@ -387,6 +414,63 @@ class OCP(eqx.Module):
         )
 
 
+def _decision_parameters(spec) -> dict:
+    """`{name: (lower, upper, guess)}` checked, as numpy arrays of one shape per name."""
+    if spec is None:
+        return {}
+    field = "decision_parameters"
+    if not isinstance(spec, collections.abc.Mapping):
+        raise ValueError(f"OCP field '{field}' must be a dict name -> (lower, upper, guess)")
+    out = {}
+    for name, v in spec.items():
+        where = f"OCP field '{field}' entry {name!r}"
+        if not isinstance(name, str) or not name.isidentifier():
+            raise ValueError(f"OCP field '{field}': names must be identifiers; got {name!r}")
+        if not isinstance(v, tuple | list) or len(v) != 3:
+            raise ValueError(f"{where} must be a triple (lower, upper, guess)")
+        lo, hi, guess = (_real_array(a, f"{field}[{name!r}]") for a in v)
+        try:
+            shape = np.broadcast_shapes(lo.shape, hi.shape, guess.shape)
+        except ValueError:
+            raise ValueError(f"{where}: lower, upper and guess differ in shape") from None
+        if len(shape) > 1:
+            raise ValueError(f"{where}: a scalar or a 1-d array, got shape {shape}")
+        lo, hi, guess = (np.broadcast_to(a, shape).copy() for a in (lo, hi, guess))
+        _check_bounds(lo.ravel(), hi.ravel(), f"{field}[{name!r}]")
+        if not np.all(np.isfinite(guess)):
+            raise ValueError(f"{where}: the guess must be finite; got {guess}")
+        if np.any((guess < lo) | (guess > hi)):
+            raise ValueError(f"{where}: the guess {guess} lies outside [{lo}, {hi}]")
+        out[name] = (lo, hi, guess)
+    return out
+
+
+def _t0_bounds(spec, time_bounds, params):
+    """`(lo, hi, guess)` of a free initial time, checked against the final-time bounds."""
+    if spec is None:
+        return None
+    field = "t0_bounds"
+    if not isinstance(spec, tuple | list) or len(spec) not in (2, 3):
+        raise ValueError(f"OCP field '{field}' must be a pair (lo, hi) or a triple (lo, hi, guess)")
+    vals = [_real_array(a, field) for a in spec]
+    if any(v.ndim for v in vals):
+        raise ValueError(f"OCP field '{field}' must hold scalars")
+    lo, hi = float(vals[0]), float(vals[1])
+    guess = float(vals[2]) if len(vals) == 3 else 0.5 * (lo + hi)
+    if not (math.isfinite(lo) and math.isfinite(hi) and math.isfinite(guess)):
+        raise ValueError(f"OCP field '{field}' must be finite; got {tuple(spec)}")
+    if lo > hi or not lo <= guess <= hi:
+        raise ValueError(f"OCP field '{field}': need lo <= guess <= hi; got {(lo, hi, guess)}")
+    if "t0" in params:
+        raise ValueError("OCP field 'decision_parameters': the name 't0' is the initial time's")
+    if not callable(time_bounds) and lo >= float(time_bounds[1]):
+        raise ValueError(
+            f"OCP field '{field}': the initial time's lower bound {lo} must lie below the final "
+            f"time's upper bound (time_bounds[1] = {float(time_bounds[1])})"
+        )
+    return (lo, hi, guess)
+
+
 class ResolvedOCP(eqx.Module):
     """The numeric fields of an `OCP` at one parameter value (all arrays)."""
 
@@ -402,6 +486,45 @@ class ResolvedOCP(eqx.Module):
     x0_hi: Float[Array, " n"]
     xT_lo: Float[Array, " n"]
     xT_hi: Float[Array, " n"]
+
+
+# -- decision parameters and a free initial time (lowered to constant states by kdto._augment) --
+
+#: The key under which the user's functions find a free initial time in `p`.
+T0_KEY = "t0"
+
+
+def needs_lowering(ocp) -> bool:
+    return ocp.layout is None and (bool(ocp.decision_parameters) or ocp.t0_bounds is not None)
+
+
+def check_parameters(ocp, p) -> None:
+    """`p` of an OCP with decision parameters or a free t0: a dict without those names."""
+    if not needs_lowering(ocp):
+        return
+    if not isinstance(p, Mapping):
+        raise ValueError(
+            "an OCP with decision_parameters or t0_bounds needs p to be a dict (the parameters "
+            f"are passed to its functions under their names); got {type(p).__name__}"
+        )
+    taken = set(ocp.decision_parameters) | ({T0_KEY} if ocp.t0_bounds is not None else set())
+    clash = sorted(taken & set(p))
+    if clash:
+        raise ValueError(
+            f"p has the key(s) {clash}, which the OCP optimizes (decision_parameters / t0_bounds); "
+            "remove them from p"
+        )
+
+
+def parameter_specs(ocp, dtype) -> dict:
+    """ShapeDtypeStructs of what `lower` adds to `p` (for `validate_functions`)."""
+    out = {
+        name: jax.ShapeDtypeStruct(np.shape(lo), dtype)
+        for name, (lo, _, _) in ocp.decision_parameters.items()
+    }
+    if ocp.t0_bounds is not None:
+        out[T0_KEY] = jax.ShapeDtypeStruct((), dtype)
+    return out
 
 
 def _leaf_paths(p):
@@ -499,6 +622,7 @@ _SIGNATURES = {
     "path_equalities": "path_equalities(t, x, u, p)",
     "terminal_cost": "terminal_cost(T, x0, xT, p)",
     "boundary_constraints": "boundary_constraints(T, x0, xT, p)",
+    "boundary_inequalities": "boundary_inequalities(T, x0, xT, p)",
 }
 
 
@@ -617,6 +741,7 @@ def _structure_key(ocp: OCP, p_spec, dtype):
         ocp.path_constraints,
         ocp.path_equalities,
         ocp.boundary_constraints,
+        ocp.boundary_inequalities,
         *(
             v if callable(v) else None
             for v in (ocp.x0, ocp.xT, ocp.state_bounds, ocp.control_bounds, ocp.time_bounds)
@@ -637,6 +762,10 @@ def validate_functions(ocp: OCP, p, dtype=None) -> None:
     `p`, dtype)."""
     dtype = jnp.dtype(dtype or (jnp.float64 if jax.config.jax_enable_x64 else jnp.float32))
     p_spec = jax.tree_util.tree_map(lambda v: _spec_of(v, dtype), p)
+    if needs_lowering(ocp):
+        # The decision parameters and the initial time reach the functions through p.
+        check_parameters(ocp, p_spec)
+        p_spec = {**p_spec, **parameter_specs(ocp, dtype)}
     key = _structure_key(ocp, p_spec, dtype)
     if key is not None and key in _VALIDATED:
         _VALIDATED.move_to_end(key)
@@ -660,6 +789,7 @@ def validate_functions(ocp: OCP, p, dtype=None) -> None:
         ("path_constraints", point, None, "the constraint values g <= 0"),
         ("path_equalities", point, None, "the constraint values e = 0"),
         ("boundary_constraints", ends, None, "the constraint values h = 0"),
+        ("boundary_inequalities", ends, None, "the constraint values b <= 0"),
     ):
         fn = getattr(ocp, field)
         if fn is None:

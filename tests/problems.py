@@ -35,6 +35,22 @@ Problems (state $x$, control $u$, final time $T$):
   $\tanh(1)\,x_0^2$ grows with $x_0$, so $x_0^* = 1$ (the bound, active) and $J^* = \tanh 1$.
 - `BLOCK_XT` (bounds on the final state): the block move with the final position free in
   $[1, 2]$ (at rest): $J = 12 x_f^2$ is least at the bound, $x_f^* = 1$, $J^* = 12$.
+- `BALL` (a boundary inequality): a planar double integrator (position $r$, velocity $v$,
+  $\dot v = u$) from rest at the origin, at rest at $T = 1$ inside the ball
+  $|r(T) - c| \le \rho$, $c = (3, 4)$, $\rho = 3$, $\min\int|u|^2$.  It lands on the ball's
+  nearest point, $r(T) = c(1 - \rho/|c|) = (1.2, 1.6)$, a rest-to-rest move of length
+  $d = |c| - \rho = 2$ along one line: $J^* = 12 d^2 = 48$.
+- `MASS` (a decision parameter): the block move with a mass $m \in [0.5, 2]$ to choose,
+  $\ddot x = u/m$, $\min\int u^2 + w/m$ (a lighter block costs more to build): the move
+  costs $12m^2$, so $J(m) = 12m^2 + w/m$, $m^* = (w/24)^{1/3}$ and, at $w = 24$, $m^* = 1$,
+  $J^* = 36$; by the envelope theorem $dJ^*/dw = 1/m^*$.
+- `FREE_T0` (a free initial time): $\dot x = u$ from $x(t_0) = 0$ to $x(t_f) = 1$ with both
+  times free ($t_0 \in [0, 0.9]$, $t_f \in [1, 3]$), $\min\int_{t_0}^{t_f} u^2 + (t - 1)^2 dt$.
+  With $D = t_f - t_0$: $J = 1/D + ((t_f - 1)^3 - (t_0 - 1)^3)/3$; stationarity gives
+  $t_f - 1 = 1 - t_0 = 1/D$, so $t_0^* = 1 - 1/\sqrt2$, $t_f^* = 1 + 1/\sqrt2$ and
+  $J^* = 1/\sqrt2 + 2(1/\sqrt2)^3/3 = (4/3)/\sqrt 2$.  Both time-bound rows are inactive;
+  `FREE_T0_FIXED` fixes $t_f = 2$: $(2 - t_0)(1 - t_0) = 1$, $t_0^* = (3 - \sqrt5)/2$,
+  $J^* = 1/\varphi + (1 + \varphi^{-3})/3$ with $\varphi$ the golden ratio.
 - `PULSE`: $\dot x = u + b(t)$ with $b$ a narrow unit-area Gaussian at $t = 1/2$, $x(0) =
   x(1) = 0$, $\min\int u^2$: $u \equiv -\int b = -1$, $J^* = 1$; the state has a sharp step, a
   localized feature for mesh refinement.
@@ -194,6 +210,82 @@ LQ_X0 = OCP(
 BLOCK_XT = block(xT=[math.nan, 0.0], xT_bounds=([1.0, math.nan], [2.0, math.nan]))
 
 
+BALL_CENTER = (3.0, 4.0)
+BALL_RADIUS = 3.0
+BALL_COST = 12.0 * (5.0 - BALL_RADIUS) ** 2
+BALL_END = (1.2, 1.6)
+
+
+def planar_double_integrator(t, x, u, p):
+    return jnp.concatenate([x[2:], u])
+
+
+def inside_ball(T, x0, xT, p):
+    c = jnp.asarray(BALL_CENTER, xT.dtype)
+    return jnp.atleast_1d(jnp.sum((xT[:2] - c) ** 2) - BALL_RADIUS**2)
+
+
+BALL = OCP(
+    dynamics=planar_double_integrator,
+    running_cost=speed_squared,
+    boundary_inequalities=inside_ball,
+    x0=[0.0, 0.0, 0.0, 0.0],
+    xT=[math.nan, math.nan, 0.0, 0.0],
+    time_bounds=(1.0, 1.0),
+    num_controls=2,
+)
+
+
+def massive_double_integrator(t, x, u, p):
+    return jnp.stack([x[1], u[0] / p["mass"]])
+
+
+def build_cost(T, x0, xT, p):
+    return p["w"] / p["mass"]
+
+
+MASS = OCP(
+    dynamics=massive_double_integrator,
+    running_cost=effort,
+    terminal_cost=build_cost,
+    x0=[0.0, 0.0],
+    xT=[1.0, 0.0],
+    time_bounds=(1.0, 1.0),
+    num_controls=1,
+    decision_parameters={"mass": (0.5, 2.0, 1.5)},
+)
+MASS_COST = 36.0
+
+
+def time_penalized_effort(t, x, u, p):
+    return u[0] ** 2 + (t - 1.0) ** 2
+
+
+FREE_T0 = OCP(
+    dynamics=integrator,
+    running_cost=time_penalized_effort,
+    x0=[0.0],
+    xT=[1.0],
+    time_bounds=(1.0, 3.0),
+    t0_bounds=(0.0, 0.9),
+    num_controls=1,
+)
+FREE_T0_START = 1.0 - 2**-0.5
+FREE_T0_COST = (4.0 / 3.0) * 2**-0.5
+FREE_T0_FIXED = OCP(
+    dynamics=integrator,
+    running_cost=time_penalized_effort,
+    x0=[0.0],
+    xT=[1.0],
+    time_bounds=(2.0, 2.0),
+    t0_bounds=(0.0, 1.8),
+    num_controls=1,
+)
+_GOLDEN = (1.0 + 5**0.5) / 2
+FREE_T0_FIXED_START = (3.0 - 5**0.5) / 2
+FREE_T0_FIXED_COST = 1.0 / _GOLDEN + (1.0 + _GOLDEN**-3) / 3.0
+
+
 _BUMP_WIDTH = 0.05
 
 
@@ -231,6 +323,9 @@ CATALOGUE = {
     "circle": (CIRCLE, None, 8, CIRCLE_COST),
     "lq_x0": (LQ_X0, None, 8, LQ_COST),
     "block_xT": (BLOCK_XT, None, 8, BLOCK_COST),
+    "ball": (BALL, None, 8, BALL_COST),
+    "mass": (MASS, {"w": 24.0}, 8, MASS_COST),
+    "free_t0": (FREE_T0, None, 8, FREE_T0_COST),
 }
 #: The relative cost error every catalogue solve must reach at its coarse mesh (the
 #: discretization error of `BLOCK_PATH`'s junctions and of `PULSE`'s narrow pulse dominates).

@@ -99,7 +99,7 @@ def test_bad_values_are_one_line_exit_2(argv, words, capsys, stub_solve):
 def test_every_flag_has_help():
     ap = cli._parser()
     subs = [a for a in ap._actions if isinstance(a, argparse._SubParsersAction)][0]
-    assert set(subs.choices) == {"solve", "simulate", "demo", "scenarios"}
+    assert set(subs.choices) == {"solve", "simulate", "demo", "scenarios", "robust"}
     for name, p in [("kdto", ap), *subs.choices.items()]:
         for a in p._actions:
             if isinstance(a, argparse._SubParsersAction):

@@ -43,7 +43,9 @@ def test_path_equality_keeps_the_motion_on_the_circle(solver):
     assert sol.multipliers.path_equality.shape == (sol.x.shape[0], 1)
 
 
-@pytest.mark.parametrize("method", ["hermite_simpson", "trapezoidal"])
+@pytest.mark.parametrize(
+    "method", ["hermite_simpson", pytest.param("trapezoidal", marks=pytest.mark.slow)]
+)
 def test_bounds_on_the_initial_and_final_state_are_met_at_the_optimum(method):
     for ocp, fixed, exact, end in ((LQ_X0, LQ, LQ_COST, 0), (BLOCK_XT, BLOCK, BLOCK_COST, -1)):
         sol = kdto.solve(ocp, num_segments=N, method=method)

@@ -88,6 +88,7 @@ def test_lq_matches_the_euler_lagrange_solution():
     np.testing.assert_allclose(float(sol.cost), float(al.cost), rtol=1e-9)
 
 
+@pytest.mark.slow  # the AL side is crossed with the catalogue in tests/test_catalogue_cross.py
 def test_same_optimum_and_multipliers_as_the_augmented_lagrangian():
     ip, al = _solved("rich", IPM_TIGHT), _solved("rich", NEWTON_TIGHT)
     assert int(ip.status) == RESULTS.converged and int(al.status) == RESULTS.converged
@@ -103,6 +104,7 @@ def test_same_optimum_and_multipliers_as_the_augmented_lagrangian():
     )
 
 
+@pytest.mark.slow  # an iteration-count comparison (benchmarks/catalogue_iterations.py prints it)
 def test_far_fewer_newton_iterations_than_the_augmented_lagrangian():
     """The reason the interior point exists: one Newton step per iteration, multipliers updated
     every step, instead of a penalty subproblem solved to completion per outer iteration."""

@@ -52,3 +52,11 @@ def test_the_old_options_bag_says_where_its_fields_went():
         kdto.SolverOptions  # noqa: B018
     with pytest.raises(AttributeError, match="no attribute 'nope'"):
         kdto.nope  # noqa: B018
+    # ... and so do the old keywords of kdto.solve / solve_batch (before anything is built).
+    ocp = kdto.OCP(dynamics=lambda t, x, u, p: u, x0=[0.0], xT=[1.0], num_controls=1)
+    with pytest.raises(TypeError, match=r"'options': solver options live on the solver object"):
+        kdto.solve(ocp, options=None)
+    with pytest.raises(TypeError, match=r"'inner': the inner solver is a field of the AL"):
+        kdto.solve_batch(ocp, {"a": [1.0]}, inner="newton")
+    with pytest.raises(TypeError, match=r"'nope': see help\(kdto.solve\)"):
+        kdto.solve(ocp, nope=1)

@@ -6,7 +6,7 @@ there), with the repository's persistent compilation cache (`.jax_cache`, shared
 the suite through `KDTO_CACHE_DIR`, which `kdto.setup()` reads).  Each is its own xdist group so
 they run in parallel with the other groups.  The wall time of each is printed (`-s`).
 
-The quickstart runs in CI; the paper reproduction and the batched/differentiable notebooks
+The quickstart and the constraint kinds (04) run in CI; the paper reproduction and the batched/differentiable notebooks
 compile the detumbling solver, its analysis and MJX several times over and are marked `slow`
 (`make test-slow`).
 """
@@ -83,6 +83,10 @@ def run_notebook(path: pathlib.Path, workdir: pathlib.Path) -> float:
             "03_batched_and_differentiable.ipynb",
             marks=[pytest.mark.slow, pytest.mark.xdist_group("nb03")],
         ),
+        pytest.param("04_constraint_kinds.ipynb", marks=pytest.mark.xdist_group("nb04")),
+        pytest.param(
+            "05_robust_planning.ipynb", marks=[pytest.mark.slow, pytest.mark.xdist_group("nb05")]
+        ),
     ],
 )
 def test_notebook_runs_in_small_mode(name, tmp_path):
@@ -91,9 +95,17 @@ def test_notebook_runs_in_small_mode(name, tmp_path):
     run_notebook(path, tmp_path)
 
 
-def test_notebooks_are_stored_without_outputs():
+def test_notebooks_are_stored_with_modest_error_free_outputs():
+    """The notebooks are committed executed (so the figures show where the repository is
+    browsed), small (< 1 MB each) and without an error output."""
     for path in sorted(NOTEBOOKS.glob("*.ipynb")):
+        assert path.stat().st_size < 1_000_000, path.name
         nb = nbformat.read(path, as_version=4)
-        for cell in nb.cells:
-            if cell.cell_type == "code":
-                assert not cell.get("outputs") and cell.get("execution_count") is None, path.name
+        errors = [
+            o
+            for c in nb.cells
+            if c.cell_type == "code"
+            for o in c.get("outputs", [])
+            if o.get("output_type") == "error"
+        ]
+        assert not errors, path.name

@@ -461,13 +461,7 @@ def _paper_41_float64_and_float32():
     ocp = dt.detumble_ocp(sc.config)
     guess = dt.default_guess(sc.params)
     return {
-        dtype: kdto.solve(
-            ocp,
-            sc.params,
-            num_segments=50,
-            guess=guess,
-            options=kdto.SolverOptions(inner="ipm", dtype=dtype),
-        )  # fmt: skip
+        dtype: kdto.solve(ocp, sc.params, num_segments=50, guess=guess, dtype=dtype)
         for dtype in ("float64", "float32")
     }
 

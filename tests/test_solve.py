@@ -251,7 +251,11 @@ def test_batch_map_mode_equals_vmap_with_per_member_iterations():
         kdto.solve_batch(BLOCK_P, p, num_segments=N_SEG, batch="pmap")
 
 
-@pytest.mark.parametrize("solver", [SOLVERS["al-newton"], SOLVERS["ipm"]], ids=["al-newton", "ipm"])
+@pytest.mark.parametrize(
+    "solver",
+    [pytest.param(SOLVERS["al-newton"], marks=pytest.mark.slow), SOLVERS["ipm"]],
+    ids=["al-newton", "ipm"],
+)
 def test_solve_stream_equals_solve_batch_member_by_member(solver):
     """`solve_stream` with fewer slots than members (finished slots refilled every `chunk`
     iterations) returns, in member order, what `solve_batch` returns: same statuses and

@@ -28,7 +28,16 @@ def _block_nlp(solver):
     return _build_nlp(ocp, tr, p, scaling, solver.linear_solver), z0
 
 
-@pytest.mark.parametrize("solver", list(SOLVERS.values()), ids=list(SOLVERS))
+# The default solver in the fast suite; the augmented Lagrangian's two inner solvers in the slow
+# one (each compiles its own solver twice: suite time).
+@pytest.mark.parametrize(
+    "solver",
+    [
+        pytest.param(s, marks=[pytest.mark.slow] if name != "ipm" else [])
+        for name, s in SOLVERS.items()
+    ],
+    ids=list(SOLVERS),
+)
 def test_driver_run_of_every_solver_equals_kdto_solve(solver):
     assert isinstance(solver, AbstractSolver)
     nlp, z0 = _block_nlp(solver)
@@ -77,3 +86,22 @@ def test_a_solver_missing_a_protocol_method_cannot_be_instantiated(missing):
     Incomplete = type(f"No_{missing}", (AbstractSolver,), body)
     with pytest.raises(TypeError, match=missing):
         Incomplete()
+
+
+def test_a_warm_start_carries_the_multipliers_and_restarts_at_the_optimum():
+    """A `Solution` as the guess hands its multipliers to the solver's `init` (the protocol's
+    `warm`): the interior point restarts from its own optimum in at most two steps (from the
+    primal point alone it took 6 of 9, issue 20), at the same optimum and multipliers."""
+    from problems import BLOCK_PATH, BLOCK_PATH_COST
+
+    cold = kdto.solve(BLOCK_PATH, num_segments=8)
+    warm = kdto.solve(BLOCK_PATH, num_segments=8, guess=cold)
+    assert int(cold.status) == int(warm.status) == RESULTS.converged
+    assert int(warm.iterations.outer) <= 2 < int(cold.iterations.outer)
+    assert abs(float(warm.cost) - BLOCK_PATH_COST) < 1e-6 * BLOCK_PATH_COST
+    # The path constraint's multipliers total -dJ*/dV = 38.4 (tests/problems.py), both times.
+    for sol in (cold, warm):
+        assert abs(float(jnp.sum(sol.multipliers.path)) - 38.4) < 0.5
+    np.testing.assert_allclose(
+        np.asarray(warm.multipliers.path), np.asarray(cold.multipliers.path), atol=1e-3
+    )

@@ -6,7 +6,13 @@ from __future__ import annotations
 import equinox as eqx
 
 from kdto._solution import Solution
-from kdto._solve import _batch_inputs, _batched_solve, _closure_hint, _compile_log
+from kdto._solve import (
+    _batch_inputs,
+    _batched_solve,
+    _closure_hint,
+    _compile_log,
+    _no_unknown_keywords,
+)
 from kdto.batching.sharded import solve_sharded
 from kdto.ocp import OCP
 from kdto.solvers.base import AbstractSolver
@@ -34,6 +40,7 @@ def solve_batch(
     chunk_size: int | None = None,
     workdir=None,
     progress=None,
+    **unknown,
 ) -> Solution:
     """`vmap` of `solve` over the leading axis of every leaf of `p_batch`.
 
@@ -47,9 +54,11 @@ def solve_batch(
 
     `devices` ("all" or a list) shards the batch over several devices, `chunk_size` bounds the
     members per call, `workdir` makes the chunks resumable and `progress(k, n)` is called after
-    each chunk (see `kdto.batching.sharded`).  Other arguments as `solve`.
+    each chunk (`True`: a tqdm bar on stderr; see `kdto.batching.sharded`).  Other arguments as
+    `solve`.
     """
-    if devices is not None or chunk_size is not None or workdir is not None or progress is not None:
+    _no_unknown_keywords("kdto.solve_batch", unknown)
+    if devices is not None or chunk_size is not None or workdir is not None or progress:
         return solve_sharded(
             ocp, p_batch, devices=devices, chunk_size=chunk_size, workdir=workdir, progress=progress,
             num_segments=num_segments, method=method, guess=guess, guess_batched=guess_batched,

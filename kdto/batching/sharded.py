@@ -152,7 +152,7 @@ def solve_sharded(
     devices="all",
     chunk_size: int | None = None,
     workdir: str | Path | None = None,
-    progress: Callable[[int, int], None] | None = None,
+    progress: Callable[[int, int], None] | bool | None = None,
     num_segments: int = 50,
     method: str = "hermite_simpson",
     guess=None,

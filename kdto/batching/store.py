@@ -12,19 +12,50 @@ the "kdto" logger).
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import logging
-from collections.abc import Callable
+import sys
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
 
 from kdto._io import atomic_write, read_json, write_json
 
-__all__ = ["run_chunked", "chunk_ranges", "key", "JSON_ITEMS", "NpzLeaves"]
+__all__ = ["run_chunked", "chunk_ranges", "key", "progress_bar", "JSON_ITEMS", "NpzLeaves"]
 
 log = logging.getLogger("kdto")
+
+
+@contextlib.contextmanager
+def progress_bar(
+    progress: bool | Callable[[int, int], None] | None, total: int, *, desc: str, unit: str
+) -> Iterator[Callable[[int, int], None] | None]:
+    """What a `progress=` argument of the batch drivers becomes, as a context: `None` or
+    `False` (the default everywhere): `None`, nothing is reported; a callable
+    `progress(done, total)`: itself; `True`: a `tqdm` bar on stderr (`desc`, counted in `unit`),
+    closed on exit, and the callable `(done, total)` that moves it to `done`."""
+    if progress is None or progress is False:
+        yield None
+    elif progress is True:
+        from tqdm import tqdm
+
+        with tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, dynamic_ncols=True) as bar:
+
+            def update(done: int, n: int) -> None:
+                if bar.total != n:
+                    bar.total = n
+                bar.update(done - bar.n)
+
+            yield update
+    elif callable(progress):
+        yield progress
+    else:
+        raise TypeError(
+            f"progress must be True, False, None or a callable (done, total); got {progress!r}"
+        )
 
 
 def chunk_ranges(n: int, chunk: int) -> list[tuple[int, int]]:
@@ -120,7 +151,7 @@ def run_chunked(
     chunk: int,
     workdir: str | Path | None,
     meta: dict | str,
-    progress: Callable[[int, int], None] | None = None,
+    progress: bool | Callable[[int, int], None] | None = None,
     codec=JSON_ITEMS,
     ranges: list[tuple[int, int]] | None = None,
 ) -> tuple[list, dict]:
@@ -128,7 +159,9 @@ def run_chunked(
 
     Finished chunks live in `workdir` (one file each, named by the codec), tagged with
     `key(meta)` (or `meta` itself when it is a string tag); with `workdir=None` nothing is
-    stored.  Returns the payloads in order (`JSON_ITEMS`: the items, concatenated) and counts
+    stored.  `progress(k, len(ranges))` is called after each chunk (computed or reused);
+    `progress=True` shows a tqdm bar of the members done on stderr instead (`progress_bar`).
+    Returns the payloads in order (`JSON_ITEMS`: the items, concatenated) and counts
     `{"computed": k, "reused": k}`."""
     wd = Path(workdir) if workdir is not None else None
     if wd is not None:
@@ -137,23 +170,27 @@ def run_chunked(
     ranges = chunk_ranges(n, chunk) if ranges is None else ranges
     parts: list = []
     counts = {"computed": 0, "reused": 0}
-    for i, (a, b) in enumerate(ranges):
-        path = codec.path(wd, a, b) if wd is not None else None
-        payload = (
-            load_chunk(codec, path, tag, b - a) if path is not None and path.exists() else None
-        )
-        if payload is not None:
-            counts["reused"] += 1
-        else:
-            payload = work(a, b)
-            if codec.size(payload) != b - a:
-                raise RuntimeError(f"chunk [{a}, {b}) returned {codec.size(payload)} members")
-            if path is not None:
-                payload = codec.save(path, payload, tag, a, b)
-            counts["computed"] += 1
-        parts.append(payload)
-        if progress is not None:
-            progress(i + 1, len(ranges))
+    done = 0
+    with progress_bar(progress, n, desc="kdto: chunks", unit="member") as report:
+        for i, (a, b) in enumerate(ranges):
+            path = codec.path(wd, a, b) if wd is not None else None
+            payload = (
+                load_chunk(codec, path, tag, b - a) if path is not None and path.exists() else None
+            )
+            if payload is not None:
+                counts["reused"] += 1
+            else:
+                payload = work(a, b)
+                if codec.size(payload) != b - a:
+                    raise RuntimeError(f"chunk [{a}, {b}) returned {codec.size(payload)} members")
+                if path is not None:
+                    payload = codec.save(path, payload, tag, a, b)
+                counts["computed"] += 1
+            parts.append(payload)
+            done += b - a
+            if report is not None:
+                # the bar counts members; a callable gets (chunks done, chunks)
+                report(*((done, n) if progress is True else (i + 1, len(ranges))))
     if counts["reused"]:
         log.info(
             "kdto: resumed from %s: reused %d of %d chunk(s), computed %d",

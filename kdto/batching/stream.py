@@ -25,6 +25,7 @@ import numpy as np
 
 from kdto._solution import Solution
 from kdto._solve import _batch_inputs, _build_nlp, _finish, _prepare
+from kdto.batching.store import progress_bar
 from kdto.ocp import OCP
 from kdto.solvers import driver
 
@@ -125,15 +126,17 @@ def solve_stream(
     dtype: str = "float64",
     state_scale=None,
     control_scale=None,
-    progress: Callable[[int, int], None] | None = None,
+    progress: bool | Callable[[int, int], None] | None = None,
 ) -> Solution:
     """Solve every member of `p_batch` (leading axis of every leaf) with at most `slots` in
     flight, refilling finished slots every `chunk` iterations (module docstring).
 
     Arguments as `solve_batch`, plus `slots` (the vmapped batch size), `chunk` (iterations
-    between refills) and `progress(finished, total)`, called after each chunk.  Returns the
-    batched `Solution` in member order, as `solve_batch` does (the same member-by-member
-    computation, up to rounding).  Not traceable (no `jit` / `grad` around it)."""
+    between refills) and `progress`: `True` shows a tqdm bar of the finished members on
+    stderr, a callable `progress(finished, total)` is called after each chunk (default `None`:
+    silent; the results do not depend on it).  Returns the batched `Solution` in member order,
+    as `solve_batch` does (the same member-by-member computation, up to rounding).  Not
+    traceable (no `jit` / `grad` around it)."""
     if slots < 1 or chunk < 1:
         raise ValueError(f"slots and chunk must be >= 1; got slots={slots}, chunk={chunk}")
     if any(isinstance(a, jax.core.Tracer) for a in jax.tree_util.tree_leaves((p_batch, guess))):
@@ -154,25 +157,26 @@ def solve_stream(
         lambda a: jnp.zeros((n + 1,) + a.shape[1:], a.dtype), (scaling, st)
     )
     finished = 0
-    while True:
-        st, terminated = _run_slots(ocp, p_s, scaling, st, tr, setup, chunk)
-        done = np.asarray(terminated) & (member >= 0)
-        if done.any():
-            buf = _collect(buf, scaling, st, done, np.maximum(member, 0))
-            finished += int(done.sum())
-            member[done] = -1
-            load = np.flatnonzero(done)[: max(0, n - pending)]
-            if load.size:
-                member[load] = np.arange(pending, pending + load.size)
-                pending += load.size
-                mask = np.zeros(slots, bool)
-                mask[load] = True
-                p_s, g_s, scaling, st = _refill(
-                    ocp, p_batch, guess, tr, setup, guess_batched, p_s, g_s, scaling, st,
-                    mask, np.maximum(member, 0),
-                )  # fmt: skip
-        if progress is not None:
-            progress(finished, n)
-        if np.all(member < 0):
-            break
+    with progress_bar(progress, n, desc="kdto.solve_stream", unit="problem") as report:
+        while True:
+            st, terminated = _run_slots(ocp, p_s, scaling, st, tr, setup, chunk)
+            done = np.asarray(terminated) & (member >= 0)
+            if done.any():
+                buf = _collect(buf, scaling, st, done, np.maximum(member, 0))
+                finished += int(done.sum())
+                member[done] = -1
+                load = np.flatnonzero(done)[: max(0, n - pending)]
+                if load.size:
+                    member[load] = np.arange(pending, pending + load.size)
+                    pending += load.size
+                    mask = np.zeros(slots, bool)
+                    mask[load] = True
+                    p_s, g_s, scaling, st = _refill(
+                        ocp, p_batch, guess, tr, setup, guess_batched, p_s, g_s, scaling, st,
+                        mask, np.maximum(member, 0),
+                    )  # fmt: skip
+            if report is not None:
+                report(finished, n)
+            if np.all(member < 0):
+                break
     return _finish_all(ocp, p_batch, buf, tr, setup)

@@ -8,6 +8,8 @@ Liang).  It uses the generic library (`kdto`) through its public API only.
   (`plan`), the named scenarios (`scenarios`), figures (`plotting`);
 - what the planner hands the simulator (`record`: `PlanRecord` and its one JSON reader and
   writer);
+- plans for an uncertain target (`robust`: K sampled target models in one OCP, the paper's
+  conservative plan, MJX evaluation on fresh samples, gradients of the planned cost);
 - the MuJoCo MJX cross-check (`sim`, imported on first use: MJX is heavy to import);
 - the pipeline, scenario -> plans -> files (`pipeline`), and the command line on top of it
   (`cli`, the `kdto` command).
@@ -22,6 +24,7 @@ from kdto.detumble import (
     problem,
     record,
     robot,
+    robust,
     rotations,
     scenarios,
     target,

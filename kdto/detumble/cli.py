@@ -5,6 +5,11 @@
 `kdto simulate SCENARIO [--out DIR]` executes the plan in MuJoCo MJX (solving it first if
 `DIR/SCENARIO.json` is absent) and writes `DIR/SCENARIO.sim.json` and figures.  `kdto demo`
 runs both for `paper-4.1` and `paper-4.1-min-force` and prints a comparison table.
+`kdto robust SCENARIO --samples K --uncertainty U [--eval-samples N] [--out DIR]` plans the
+nominal, the conservative (largest mass and inertia) and the robust plan (K sampled targets,
+`kdto.detumble.robust`), executes all three in MJX on N fresh sampled targets and writes
+`DIR/SCENARIO.robust.json` (median / p95 / max of residual velocities, base attitude
+disturbance, peak joint torque) and `DIR/figures/SCENARIO_robust.png` (histograms).
 `kdto scenarios` lists the scenario names with a line each; `kdto --version` prints the version;
 `-q/--quiet` keeps only warnings and errors, `-v/--verbose` adds debug messages (all through
 the `kdto` logger).
@@ -108,6 +113,55 @@ def cmd_simulate(args):
         paths = sim.simulate_scenario(args.scenario, out=args.out, segments=args.segments)
     except _io.FileFormatError as e:
         raise CLIError(f"bad plan file: {e}") from None
+    _wrote(paths)
+    return 0
+
+
+def _check_robust(args) -> None:
+    """The robust study's numbers, checked before any work (one-line errors)."""
+    from kdto.detumble import scenarios as S
+
+    _check_scenario(args.scenario)
+    if S.parse(args.scenario)[0] not in ("paper-4.1", "paper-4.1-min-force"):
+        raise CLIError(
+            f"robust: scenario '{args.scenario}' is a batch; pick a single-case scenario "
+            "(paper-4.1, paper-4.1-min-force)"
+        )
+    if not 0 <= args.uncertainty < 1:
+        raise CLIError(f"--uncertainty must be in [0, 1); got {args.uncertainty}")
+    if args.segments < 2:
+        raise CLIError(f"--segments must be >= 2; got {args.segments}")
+    for flag, v in (("--seed", args.seed), ("--eval-seed", args.eval_seed)):
+        if v < 0:
+            raise CLIError(f"{flag} must be >= 0; got {v}")
+
+
+def cmd_robust(args):
+    _check_robust(args)
+    name = args.scenario
+    out = _prepare_out(args.out, f"{name}.robust.json", f"figures/{name}_robust.png")
+    _setup_jax()
+    quiet_mjx_import()
+    from kdto.detumble.robust import study as St
+
+    doc, extra = St.study(
+        name, samples=args.samples, uncertainty=args.uncertainty,
+        eval_samples=args.eval_samples, segments=args.segments, seed=args.seed,
+        eval_seed=args.eval_seed, n_records=args.n_records, chunk=args.chunk,
+    )  # fmt: skip
+    paths = [St.write(doc, out / f"{name}.robust.json")]
+    try:
+        title = f"{name}: {args.eval_samples} targets, {args.uncertainty:.0%}, K = {args.samples}"
+        paths.append(St.figure(extra["metrics"], out / "figures" / f"{name}_robust.png", title))
+    except Exception as e:  # a figure must never lose the JSON
+        log.warning("kdto: robust figure failed: %s", e)
+    for k in St.PLANS:
+        w = doc[k]["residual_angular_velocity"]
+        log.info(
+            "  %-12s T %.3f s, nominal cost %.4f, residual angular velocity median %.2e p95 "
+            "%.2e max %.2e rad/s", k, doc[k]["T_s"], doc[k]["nominal_cost"], w["median"],
+            w["p95"], w["max"],
+        )  # fmt: skip
     _wrote(paths)
     return 0
 
@@ -240,6 +294,37 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--no-simulate", action="store_true", help="skip the MuJoCo MJX execution")
     _verbosity(d, top=False)
     d.set_defaults(fn=cmd_demo)
+    r = sub.add_parser(
+        "robust", help="nominal vs conservative vs robust plans on uncertain targets, in MJX"
+    )
+    r.add_argument("scenario", help="a single-case scenario (paper-4.1, paper-4.1-min-force)")
+    r.add_argument(
+        "--samples", type=_positive_int, default=16, metavar="K",
+        help="sampled target models the robust plan is optimized against (default: %(default)s)",
+    )  # fmt: skip
+    r.add_argument(
+        "--uncertainty", type=float, default=0.2, metavar="U",
+        help="relative mass / inertia uncertainty, in [0, 1); axes U/2 rad, centre of mass "
+        "U/10 m (default: %(default)s)",
+    )  # fmt: skip
+    r.add_argument(
+        "--eval-samples", type=_positive_int, default=256, metavar="N",
+        help="fresh true targets each plan is executed on in MJX (default: %(default)s)",
+    )  # fmt: skip
+    r.add_argument("--seed", type=int, default=0, help="seed of the plan's K samples (default: 0)")
+    r.add_argument("--eval-seed", type=int, default=1, help="seed of the true targets (default: 1)")
+    r.add_argument(
+        "--n-records", type=_positive_int, default=50, metavar="R",
+        help="MJX records per case (default: %(default)s)",
+    )  # fmt: skip
+    r.add_argument(
+        "--chunk", type=_positive_int, default=64, metavar="B",
+        help="cases per vmapped MJX rollout (default: %(default)s)",
+    )  # fmt: skip
+    _out(r)
+    _segments(r)
+    _verbosity(r, top=False)
+    r.set_defaults(fn=cmd_robust)
     c = sub.add_parser("scenarios", help="list the scenario names with a one-line description")
     _verbosity(c, top=False)
     c.set_defaults(fn=cmd_scenarios)

@@ -36,14 +36,15 @@ log = logging.getLogger("kdto")
 DEMO_SCENARIOS = ("paper-4.1", "paper-4.1-min-force")
 
 
-def _progress(prefix):
-    def cb(i, n, *_):
-        sys.stdout.write(f"\r{prefix}: {i}/{n}")
-        sys.stdout.flush()
-        if i == n:
-            sys.stdout.write("\n")
+def _progress(desc, total, *, quiet=False):
+    """The CLI's bar over a scenario's cases (tqdm, on stderr; none when `quiet` or for a single
+    case): members planned, reused chunks included."""
+    from tqdm import tqdm
 
-    return cb
+    return tqdm(
+        total=total, desc=desc, unit="case", file=sys.stderr, disable=quiet or total <= 1,
+        dynamic_ncols=True,
+    )  # fmt: skip
 
 
 def solve_scenario(
@@ -90,12 +91,14 @@ def solve_scenario(
         pls = [pl]
     else:
         pls = []
+        bar = _progress(f"  {name}", sc.size, quiet=quiet)
 
         def work(a, b):
             sub = jax.tree_util.tree_map(lambda x: x[a:b], sc.params)
             got = P.plan_batch(
-                sub, sc.config, labels=sc.labels[a:b], num_segments=segments, method=method
-            )
+                sub, sc.config, labels=sc.labels[a:b], num_segments=segments, method=method,
+                progress=lambda i, n, pl: bar.update(a + i - bar.n),
+            )  # fmt: skip
             pls.extend(got)
             return [P.plan_json(pl, name, method) for pl in got]
 
@@ -106,10 +109,13 @@ def solve_scenario(
             "attitude": attitude,
             "n": sc.size,
         }
-        cases, counts = _resume.run_chunked(
-            work, sc.size, chunk, out / ".partial" / f"{name}-{method}-{segments}-{attitude}", meta,
-            progress=None if quiet or sc.size <= chunk else _progress(f"  chunks of {chunk}"),
-        )  # fmt: skip
+        ranges = _resume.chunk_ranges(sc.size, chunk)
+        with bar:
+            cases, counts = _resume.run_chunked(
+                work, sc.size, chunk, out / ".partial" / f"{name}-{method}-{segments}-{attitude}",
+                meta, ranges=ranges,
+                progress=lambda k, n: bar.update(ranges[k - 1][1] - bar.n),  # reused chunks too
+            )  # fmt: skip
         result = {
             "schema_version": P.PLAN_SCHEMA_VERSION,
             "provenance": provenance(),

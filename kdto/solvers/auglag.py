@@ -155,14 +155,14 @@ class AugmentedLagrangian(AbstractSolver):
     def _barrier_min(self):
         return self.inner.barrier_min if self.inner.uses_barrier else 0.0
 
-    def init(self, nlp: AbstractNLP, z0) -> ALState:
+    def init(self, nlp: AbstractNLP, z0, warm: KKTMultipliers | None = None) -> ALState:
         dtype = z0.dtype
         _, otol = self.tolerances(dtype)
         z0 = self.inner.prepare(nlp, z0)
         viol, (f, c, g) = violation(nlp, z0)
         mult = KKTMultipliers(
-            lam=jnp.zeros_like(c),
-            nu=jnp.zeros_like(g),
+            lam=jnp.zeros_like(c) if warm is None else warm.lam,
+            nu=jnp.zeros_like(g) if warm is None else jnp.maximum(warm.nu, 0.0),
             nu_lo=jnp.zeros_like(z0),
             nu_hi=jnp.zeros_like(z0),
         )

@@ -186,8 +186,9 @@ class AbstractSolver(eqx.Module):
     verbose: eqx.AbstractVar[bool]
 
     @abc.abstractmethod
-    def init(self, nlp: AbstractNLP, z0):
-        """The first state from the starting point `z0`."""
+    def init(self, nlp: AbstractNLP, z0, warm: KKTMultipliers | None = None):
+        """The first state from the starting point `z0`; `warm`, the multipliers of an earlier
+        solve of an NLP of the same layout (a warm start), or `None`."""
 
     @abc.abstractmethod
     def step(self, nlp: AbstractNLP, state):

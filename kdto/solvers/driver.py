@@ -32,6 +32,8 @@ def advance(solver: AbstractSolver, nlp: AbstractNLP, state, max_steps: int | No
     return jax.lax.while_loop(cond, body, (state, jnp.zeros((), jnp.int32)))[0]
 
 
-def run(solver: AbstractSolver, nlp: AbstractNLP, z0) -> SolverResult:
-    """Solve `nlp` from `z0`: the `SolverResult` of the final state."""
-    return solver.postprocess(nlp, advance(solver, nlp, solver.init(nlp, z0)))
+def run(solver: AbstractSolver, nlp: AbstractNLP, z0, warm=None) -> SolverResult:
+    """Solve `nlp` from `z0` (and the multipliers `warm`, if given): the `SolverResult` of the
+    final state."""
+    state = solver.init(nlp, z0) if warm is None else solver.init(nlp, z0, warm)
+    return solver.postprocess(nlp, advance(solver, nlp, state))

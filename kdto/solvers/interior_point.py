@@ -138,6 +138,9 @@ class InteriorPoint(AbstractSolver):
     - `time_hold`, `time_release_violation`: for a free final time, hold T at its guess for up
       to `time_hold` steps, until the scaled violation is below `time_release_violation`;
     - `max_linesearch`: backtracking steps of the filter line search;
+    - `warm_barrier`: the barrier weight a warm start (a `Solution` as the guess, whose
+      multipliers are carried over) begins with; near its own optimum a start at
+      `barrier_init` would first pull the iterate away from its active bounds;
     - `linear_solver`: `BlockCholesky()` (default) or `CyclicReduction()`;
     - `verbose`: one line per iteration at INFO on the "kdto" logger (iteration, scaled
       objective, violation, optimality error, barrier weight, step length: negative for a
@@ -154,6 +157,7 @@ class InteriorPoint(AbstractSolver):
     time_hold: int = eqx.field(static=True, default=50)
     time_release_violation: float = eqx.field(static=True, default=1e-3)
     max_linesearch: int = eqx.field(static=True, default=25)
+    warm_barrier: float = eqx.field(static=True, default=1e-6)
     linear_solver: AbstractLinearSolver = eqx.field(static=True, default=BlockCholesky())
     verbose: bool = eqx.field(static=True, default=False)
 
@@ -161,8 +165,9 @@ class InteriorPoint(AbstractSolver):
         self._check_common()
         check_positive(self, "max_steps", "stall_limit", "max_linesearch", integer=True)
         check_positive(
-            self, "barrier_init", "barrier_min", "dual_penalty", "time_release_violation"
-        )
+            self, "barrier_init", "barrier_min", "dual_penalty", "time_release_violation",
+            "warm_barrier",
+        )  # fmt: skip
         check_count(self, "time_hold")
         if not isinstance(self.linear_solver, AbstractLinearSolver):
             raise ValueError(
@@ -177,25 +182,39 @@ class InteriorPoint(AbstractSolver):
         hold = hold.at[: fm.size].set(fm)
         return barrier_masks(nlp.lower, nlp.upper, hold)
 
-    def init(self, nlp: AbstractNLP, z0) -> IPState:
+    def init(self, nlp: AbstractNLP, z0, warm: KKTMultipliers | None = None) -> IPState:
         dtype = z0.dtype
         flo, fhi, hold = self._masks(nlp, z0)
-        z0 = jnp.where(hold, z0, interior_point(z0, nlp.lower, nlp.upper))
+        # A warm start keeps its point nearly where it is (IPOPT's warm_start_bound_push).
+        push = 1e-2 if warm is None else 1e-8
+        z0 = jnp.where(hold, z0, interior_point(z0, nlp.lower, nlp.upper, push))
         viol, (f, c, g) = violation(nlp, z0)
-        beta = jnp.asarray(self.barrier_init, dtype)
+        beta = jnp.asarray(self.barrier_init if warm is None else self.warm_barrier, dtype)
         slo, shi = slacks(z0, nlp.lower, nlp.upper, flo, fhi)
-        # Slacks start at the constraint values, pushed inside (IPOPT's bound push).
-        s0 = jnp.maximum(-g, _SLACK_PUSH * jnp.maximum(1.0, jnp.abs(g)))
-        mult = KKTMultipliers(
-            lam=jnp.zeros_like(c),
-            nu=beta / s0,
-            nu_lo=jnp.where(flo, beta / slo, 0.0),
-            nu_hi=jnp.where(fhi, beta / shi, 0.0),
-        )
         rho = jnp.asarray(self.dual_penalty, dtype)
-        mult = eqx.tree_at(
-            lambda m: m.lam, mult, self._least_squares_multipliers(nlp, z0, mult, rho, hold)
-        )
+        if warm is None:
+            # Slacks start at the constraint values, pushed inside (IPOPT's bound push).
+            s0 = jnp.maximum(-g, _SLACK_PUSH * jnp.maximum(1.0, jnp.abs(g)))
+            mult = KKTMultipliers(
+                lam=jnp.zeros_like(c),
+                nu=beta / s0,
+                nu_lo=jnp.where(flo, beta / slo, 0.0),
+                nu_hi=jnp.where(fhi, beta / shi, 0.0),
+            )
+            mult = eqx.tree_at(
+                lambda m: m.lam, mult, self._least_squares_multipliers(nlp, z0, mult, rho, hold)
+            )
+        else:
+            # The earlier multipliers, each bound pair and slack centred on the barrier weight
+            # (s nu = beta) so that the first step starts on the central path.
+            nu = jnp.maximum(warm.nu, beta)
+            s0 = jnp.maximum(-g, beta / nu)
+            mult = KKTMultipliers(
+                lam=warm.lam,
+                nu=nu,
+                nu_lo=jnp.where(flo, jnp.maximum(warm.nu_lo, beta / slo), 0.0),
+                nu_hi=jnp.where(fhi, jnp.maximum(warm.nu_hi, beta / shi), 0.0),
+            )
         finite = jnp.isfinite(f) & jnp.all(jnp.isfinite(c)) & jnp.all(jnp.isfinite(g))
         zero = jnp.zeros((), jnp.int32)
         theta0 = jnp.maximum(1.0, jnp.sum(jnp.abs(c)) + jnp.sum(jnp.abs(g + s0)))
@@ -203,7 +222,7 @@ class InteriorPoint(AbstractSolver):
             z=z0,
             mult=mult,
             slack=s0,
-            nu_s=beta / s0,
+            nu_s=mult.nu if warm is not None else beta / s0,
             rho=rho,
             barrier=beta,
             delta=jnp.zeros((), dtype),
@@ -223,7 +242,8 @@ class InteriorPoint(AbstractSolver):
             kkt=jnp.asarray(jnp.inf, dtype),
             status=jnp.where(finite, RESULTS.max_iterations, RESULTS.diverged).astype(jnp.int32),
             done=~finite,
-            frozen=jnp.asarray(self.time_hold > 0 and nlp.free_time),
+            # A warm start's final time is already an estimate of the optimum's: not held.
+            frozen=jnp.asarray(self.time_hold > 0 and nlp.free_time and warm is None),
         )
 
     def _least_squares_multipliers(self, nlp, z, mult, rho, hold):
