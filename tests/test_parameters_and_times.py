@@ -202,3 +202,45 @@ def test_a_boundary_inequality_of_the_wrong_shape_is_refused_before_compiling():
     ocp = block(boundary_inequalities=lambda T, x0, xT, p: jnp.zeros((2, 2)))
     with pytest.raises(ValueError, match="'boundary_inequalities' must return .* 1-d array"):
         kdto.solve(ocp, num_segments=N)
+
+
+@pytest.mark.slow
+def test_gradients_and_batches_through_a_boundary_inequality_and_a_free_initial_time():
+    """Envelope theorem: J*(rho) = 12 (|c| - rho)^2 for the ball, dJ*/drho = -24 (|c| - rho);
+    J*(a) with the time term weighted by a has dJ*/da = ((tf - 1)^3 - (t0 - 1)^3) / 3 at the
+    optimum, 2 (1/sqrt 2)^3 / 3 at a = 1.  Each against the closed form and under vmap."""
+    from problems import inside_ball, planar_double_integrator, speed_squared
+
+    ball = OCP(
+        dynamics=planar_double_integrator,
+        running_cost=speed_squared,
+        boundary_inequalities=lambda T, x0, xT, p: (
+            inside_ball(T, x0, xT, p) + BALL_RADIUS**2 - p["radius"] ** 2
+        ),
+        x0=[0.0, 0.0, 0.0, 0.0],
+        xT=[math.nan, math.nan, 0.0, 0.0],
+        time_bounds=(1.0, 1.0),
+        num_controls=2,
+    )
+    g = jax.grad(lambda r: kdto.solve(ball, {"radius": r}, num_segments=N).cost)(3.0)
+    assert abs(float(g) + 24.0 * 2.0) < 1e-5 * 48.0
+    rs = jnp.array([2.0, 3.0, 4.0])
+    batch = kdto.solve_batch(ball, {"radius": rs}, num_segments=N)
+    np.testing.assert_allclose(np.asarray(batch.cost), 12.0 * (5.0 - rs) ** 2, rtol=1e-7)
+
+    weighted = OCP(
+        dynamics=lambda t, x, u, p: u,
+        running_cost=lambda t, x, u, p: u[0] ** 2 + p["a"] * (t - 1.0) ** 2,
+        x0=[0.0],
+        xT=[1.0],
+        time_bounds=(1.0, 3.0),
+        t0_bounds=(0.0, 0.9),
+        num_controls=1,
+    )
+    g = jax.grad(lambda a: kdto.solve(weighted, {"a": a}, num_segments=N).cost)(1.0)
+    assert abs(float(g) - 2 * 2**-1.5 / 3) < 1e-6
+    batch = kdto.solve_batch(weighted, {"a": jnp.array([0.5, 1.0, 2.0])}, num_segments=N)
+    assert np.all(np.asarray(batch.status) == RESULTS.converged)
+    assert abs(float(batch.t0[1]) - FREE_T0_START) < 1e-6
+    # A heavier time term pulls both ends towards t = 1: t0 rises with a.
+    assert float(batch.t0[0]) < float(batch.t0[1]) < float(batch.t0[2])
