@@ -244,16 +244,12 @@ def build_cost(T, x0, xT, p):
     return p["w"] / p["mass"]
 
 
-MASS = OCP(
-    dynamics=massive_double_integrator,
-    running_cost=effort,
-    terminal_cost=build_cost,
-    x0=[0.0, 0.0],
-    xT=[1.0, 0.0],
-    time_bounds=(1.0, 1.0),
-    num_controls=1,
-    decision_parameters={"mass": (0.5, 2.0, 1.5)},
-)
+def mass_block(**overrides):
+    """The block move with a mass `p["mass"]` in its dynamics and a build cost `w / mass`."""
+    return block(dynamics=massive_double_integrator, terminal_cost=build_cost, **overrides)
+
+
+MASS = mass_block(decision_parameters={"mass": (0.5, 2.0, 1.5)})
 MASS_COST = 36.0
 
 

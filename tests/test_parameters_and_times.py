@@ -25,9 +25,7 @@ from problems import (
     MASS_COST,
     SOLVERS,
     block,
-    build_cost,
-    effort,
-    massive_double_integrator,
+    mass_block,
 )
 
 import kdto
@@ -150,16 +148,7 @@ def test_a_batch_of_decision_parameter_problems_equals_the_single_solves_and_war
 
 
 def _mass(**kw):
-    args = dict(
-        dynamics=massive_double_integrator,
-        running_cost=effort,
-        terminal_cost=build_cost,
-        x0=[0.0, 0.0],
-        xT=[1.0, 0.0],
-        time_bounds=(1.0, 1.0),
-        num_controls=1,
-    )
-    return OCP(**{**args, **kw})
+    return mass_block(**kw)
 
 
 @pytest.mark.parametrize(

@@ -37,7 +37,14 @@ from kdto.detumble import rotations as rot
 from kdto.detumble import target as tgt
 from kdto.ocp import OCP
 
-__all__ = ["BaseResponse", "PlanAnalysis", "analyze", "dense_times", "disturbance_metric"]
+__all__ = [
+    "BaseResponse",
+    "PlanAnalysis",
+    "analyze",
+    "dense_times",
+    "disturbance_metric",
+    "target_motion",
+]
 
 
 class BaseResponse(eqx.Module):
@@ -84,7 +91,7 @@ def dense_times(sol: Solution, per_segment: int = 20) -> Float[Array, " K"]:
     return sol.T * jnp.concatenate([taus, mesh[-1:]])
 
 
-def _target_motion(config, p: dt.DetumbleParams, x, u):
+def target_motion(config, p: dt.DetumbleParams, x, u):
     """(p, R, v, omega, a, alpha) of the target from an OCP state and control."""
     pos, R, v, omega, _ = dt.split_state(config, x)
     target = p.robot.target
@@ -278,7 +285,7 @@ def analyze(
     model = p.robot
     ts = dense_times(sol, per_segment)
     X, U = sol.interpolate(ts)
-    pos, R, v, omega, a, alpha = jax.vmap(lambda x, u: _target_motion(config, p, x, u))(X, U)
+    pos, R, v, omega, a, alpha = jax.vmap(lambda x, u: target_motion(config, p, x, u))(X, U)
     P_des, R_des, TW, ACC = jax.vmap(lambda *z: _ee_kinematics(model, *z))(
         pos, R, v, omega, a, alpha
     )

@@ -94,12 +94,7 @@ def robust_params(nominal: dt.DetumbleParams, samples: TargetSamples | None = No
 
 def _motion(config, p: dt.DetumbleParams, x, u):
     """(pos, R, omega, a, alpha) of the nominal centre of mass under u (eq. 22)."""
-    pos, R, _, omega, _ = dt.split_state(config, x)
-    t0 = p.robot.target
-    F_t = tgt.total_wrench(t0, R, u)
-    I0 = tgt.inertia_in_base(t0, R)
-    a = F_t[:3] / t0.mass
-    alpha = jnp.linalg.solve(I0, F_t[3:] - jnp.cross(omega, I0 @ omega))
+    pos, R, _, omega, a, alpha = an.target_motion(config, p, x, u)
     return pos, R, omega, a, alpha
 
 
