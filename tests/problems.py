@@ -257,26 +257,23 @@ def time_penalized_effort(t, x, u, p):
     return u[0] ** 2 + (t - 1.0) ** 2
 
 
-FREE_T0 = OCP(
-    dynamics=integrator,
-    running_cost=time_penalized_effort,
-    x0=[0.0],
-    xT=[1.0],
-    time_bounds=(1.0, 3.0),
-    t0_bounds=(0.0, 0.9),
-    num_controls=1,
-)
+def free_start(time_bounds, t0_bounds):
+    """x' = u from x(t0) = 0 to x(tf) = 1 at least u^2 + (t - 1)^2, t0 free in `t0_bounds`."""
+    return OCP(
+        dynamics=integrator,
+        running_cost=time_penalized_effort,
+        x0=[0.0],
+        xT=[1.0],
+        time_bounds=time_bounds,
+        t0_bounds=t0_bounds,
+        num_controls=1,
+    )
+
+
+FREE_T0 = free_start((1.0, 3.0), (0.0, 0.9))
 FREE_T0_START = 1.0 - 2**-0.5
 FREE_T0_COST = (4.0 / 3.0) * 2**-0.5
-FREE_T0_FIXED = OCP(
-    dynamics=integrator,
-    running_cost=time_penalized_effort,
-    x0=[0.0],
-    xT=[1.0],
-    time_bounds=(2.0, 2.0),
-    t0_bounds=(0.0, 1.8),
-    num_controls=1,
-)
+FREE_T0_FIXED = free_start((2.0, 2.0), (0.0, 1.8))
 _GOLDEN = (1.0 + 5**0.5) / 2
 FREE_T0_FIXED_START = (3.0 - 5**0.5) / 2
 FREE_T0_FIXED_COST = 1.0 / _GOLDEN + (1.0 + _GOLDEN**-3) / 3.0
