@@ -230,6 +230,14 @@ class CollocationNLP(AbstractNLP):
             jnp.concatenate([g.ravel(), b]),
         )
 
+    def linearize(self, z, mult=None):
+        """Values and per-point Jacobians at `z`, with `vjp` / `jvp` products, and with the
+        multipliers `mult` the Lagrangian's stage Hessian blocks (`kdto._linearize`): one pass
+        through the user's functions for all of an iteration's derivatives."""
+        from kdto._linearize import linearize
+
+        return linearize(self, z, mult)
+
     @property
     def num_defect_rows(self):
         return self.tr.num_defects * self.n
@@ -245,6 +253,7 @@ class CollocationNLP(AbstractNLP):
         gauss_newton: bool = False,
         constraints_only: bool = False,
         path_sigma=None,
+        lin=None,
     ) -> NewtonSystem:
         """The stage-structured Hessian of the merit at `z` (with `path_linear` and `mu = 0`: of
         the Lagrangian, the path constraints entering as `nu . g`).  With `gauss_newton` the
@@ -255,7 +264,9 @@ class CollocationNLP(AbstractNLP):
         $G_j^T \\mathrm{diag}(\\sigma_j) G_j$ per point, $G_j$ the path-constraint Jacobian: the
         interior point's eliminated slacks (`kdto.solvers.interior_point`); its last nb entries,
         of the boundary inequalities, add $B^T \\mathrm{diag}(\\sigma_b) B$ to the boundary
-        block."""
+        block.  `lin`, this NLP's `linearize(z[, mult])` at the same `z` (inside the box),
+        supplies the constraint Jacobians, and with `gauss_newton` and `path_linear` its
+        Lagrangian Hessian, instead of new passes through the user's functions."""
         n, m, M = self.n, self.m, self.M
         s = n + m
         zc = _clip(z, self.lower, self.upper)
@@ -296,24 +307,28 @@ class CollocationNLP(AbstractNLP):
             return out
 
         V = jnp.concatenate([Z, jnp.broadcast_to(Tt, (M, 1))], axis=1)
+
+        def point_jacobian(fun):
+            jac = jax.jacfwd(lambda v, tj, mj, fj: fun(v[:s], v[s], tj, mj, fj))
+            return jax.vmap(jac)(V, tau, mask, fixed)
+
+        # The linearization's Hessian is the Lagrangian's, the one asked for with the
+        # multipliers alone weighting the curvature and the path constraints linear.
+        lin_hessian = lin is not None and lin.H is not None and gauss_newton and path_linear
         if constraints_only:
             Hp = jnp.zeros((M, s + 1, s + 1), z.dtype)
+        elif lin_hessian:
+            Hp = lin.H
         else:
             Hp = jax.vmap(jax.hessian(psi))(V, tau, w, mask, fixed, wbar, nu_path, lam_e)
         if ne and gauss_newton:
             # The penalty's Gauss-Newton term mu E_j^T E_j, point by point (block-diagonal).
-            Je = jax.vmap(
-                jax.jacfwd(lambda v, tj, mj, fj: self.point_equality(v[:s], v[s], tj, mj, fj))
-            )(V, tau, mask, fixed)  # (M, ne, s+1)
+            Je = lin.Je if lin is not None else point_jacobian(self.point_equality)  # (M, ne, s+1)
             Hp = Hp + mu * jnp.einsum("mai,maj->mij", Je, Je)
         if ng and path_sigma is not None:
-            Jp = jax.vmap(
-                jax.jacfwd(lambda v, tj, mj, fj: self.point_path(v[:s], v[s], tj, mj, fj))
-            )(V, tau, mask, fixed)  # (M, ng, s+1)
+            Jp = lin.Jg if lin is not None else point_jacobian(self.point_path)  # (M, ng, s+1)
             Hp = Hp + jnp.einsum("mai,ma,maj->mij", Jp, path_sigma[: M * ng].reshape(M, ng), Jp)
-        JG = jax.vmap(jax.jacfwd(lambda v, tj, mj, fj: self.point_G(v[:s], v[s], tj, mj, fj)))(
-            V, tau, mask, fixed
-        )  # (M, n, s+1)
+        JG = lin.JG if lin is not None else point_jacobian(self.point_G)  # (M, n, s+1)
 
         # Segment Jacobians: rows (R, n), columns (P, s) + T.
         Ex = jnp.concatenate(
@@ -374,13 +389,16 @@ class CollocationNLP(AbstractNLP):
                 return out
 
             vB = jnp.concatenate([Xt[0], Xt[-1], jnp.atleast_1d(Tt)])
-            HB = jnp.zeros((2 * n + 1,) * 2, z.dtype) if constraints_only else jax.hessian(psiB)(vB)
+            if constraints_only:
+                HB = jnp.zeros((2 * n + 1,) * 2, z.dtype)
+            else:
+                HB = lin.HB if lin_hessian else jax.hessian(psiB)(vB)
             if gauss_newton and lam_h.size:
-                Jh = jax.jacfwd(hB)(vB)
+                Jh = lin.JB[1 : 1 + nh] if lin is not None else jax.jacfwd(hB)(vB)
                 HB = HB + mu * Jh.T @ Jh
             if nu_b.size and sigma_b is not None:
                 # The interior point's eliminated slacks of b, as for the path constraints.
-                Jb = jax.jacfwd(bB)(vB)
+                Jb = lin.JB[1 + nh :] if lin is not None else jax.jacfwd(bB)(vB)
                 HB = HB + jnp.einsum("ai,a,aj->ij", Jb, sigma_b, Jb)
             Pd = Pd.at[0, :n, :n].add(HB[:n, :n]).at[-1, :n, :n].add(HB[n : 2 * n, n : 2 * n])
             Cd = Cd.at[0, :n].add(HB[:n, 2 * n]).at[-1, :n].add(HB[n : 2 * n, 2 * n])

@@ -80,6 +80,29 @@ class AbstractNLP(eqx.Module):
         """Entries of z held at their start while a solver's time continuation is on."""
         return jnp.zeros(self.lower.shape, bool)
 
+    def linearize(self, z) -> AutodiffLinearization:
+        """Values of `evaluate` at `z` with `vjp(cot)` and `jvp(d)` products (an unstructured
+        NLP: `jax.vjp` / `jax.linearize`; `CollocationNLP` assembles them from per-point
+        Jacobians, `kdto._linearize`)."""
+        values, vjp_fn = jax.vjp(self.evaluate, z)
+        _, jvp_fn = jax.linearize(self.evaluate, z)
+        return AutodiffLinearization(values=values, vjp_fn=vjp_fn, jvp_fn=jvp_fn)
+
+
+class AutodiffLinearization(eqx.Module):
+    """`AbstractNLP.linearize`'s result: `values` (f, c, g), `vjp(cot)` = J^T cot, `jvp(d)` =
+    J d (the interface of `kdto._linearize.Linearization`)."""
+
+    values: tuple
+    vjp_fn: Callable
+    jvp_fn: Callable
+
+    def vjp(self, cot):
+        return self.vjp_fn(cot)[0]
+
+    def jvp(self, d):
+        return self.jvp_fn(d)
+
 
 class FlatNLP(AbstractNLP):
     """An `AbstractNLP` from a function: `FlatNLP(evaluate, lower, upper)` (tests, small

@@ -292,9 +292,15 @@ class InteriorPoint(AbstractSolver):
         # Time continuation: while `frozen`, the final time stays at its guess, so the first
         # steps (taken with rough multipliers) cannot buy a shorter time with infeasibility.
         held = hold | (nlp.continuation_mask() & st.frozen)
-        (f, c, g), vjp = jax.vjp(nlp.evaluate, z)
+        # One linearization serves every derivative of this iteration (`kdto._linearize`): the
+        # values, the Lagrangian's Hessian blocks and the Jacobians behind every J^T w and J d
+        # below, from one forward-over-reverse pass.  (With jax.vjp / jax.jvp of `evaluate`
+        # each product was one more compiled pass through the user's functions: paper-4.1's
+        # step had 18.0k jaxpr equations, now 10.6k, and compiles in ~37 s instead of ~59 s.)
+        lin = nlp.linearize(z, st.mult)
+        (f, c, g), vjp = lin.values, lin.vjp
         rg = g + s
-        (grad_lag,) = vjp((jnp.ones_like(f), lam, y))
+        grad_lag = vjp((jnp.ones_like(f), lam, y))
         grad_lag = jnp.where(hold, 0.0, grad_lag)
 
         # Optimality tests before the step: of the NLP (convergence) and of the barrier problem
@@ -324,13 +330,13 @@ class InteriorPoint(AbstractSolver):
         bgrad = jnp.where(held, 0.0, bgrad)
 
         def kkt_rhs(c_vec, rg_vec):
-            (r,) = vjp((jnp.ones_like(f), lam + rho * c_vec, sig_s * rg_vec + beta / s))
+            r = vjp((jnp.ones_like(f), lam + rho * c_vec, sig_s * rg_vec + beta / s))
             return jnp.where(held, 0.0, r) + bgrad
 
         sig = jnp.where(flo, nu_lo / slo, 0.0) + jnp.where(fhi, nu_hi / shi, 0.0)
         system = nlp.newton_system(
             z, eqx.tree_at(lambda m: m.lam, st.mult, lam), rho, bound_terms=False,
-            gauss_newton=True, path_linear=True, path_sigma=sig_s if s.size else None,
+            gauss_newton=True, path_linear=True, path_sigma=sig_s if s.size else None, lin=lin,
         )  # fmt: skip
         dz, delta, ok_dir, resolve = regularized_step(
             nlp, system, sig, held, kkt_rhs(c, rg), st.delta, return_factor=True
@@ -338,9 +344,9 @@ class InteriorPoint(AbstractSolver):
 
         def duals(d, c_vec, rg_vec):
             """(d_lambda, d_s, d_y) of the primal step `d` (module docstring)."""
-            _, (_, jd, gd) = jax.jvp(nlp.evaluate, (z,), (d,))
-            lin = rg_vec + gd
-            return rho * (c_vec + jd), -lin, sig_s * lin + beta / s - y
+            _, jd, gd = lin.jvp(d)
+            lin_g = rg_vec + gd
+            return rho * (c_vec + jd), -lin_g, sig_s * lin_g + beta / s - y
 
         def slack_step(ds):
             a = jnp.where(ds < 0, -_TAU * s / jnp.where(ds < 0, ds, -1.0), jnp.inf)
@@ -351,7 +357,7 @@ class InteriorPoint(AbstractSolver):
 
         # Filter line search (IPOPT Sec. 2.3) on theta = |c|_1 + |g + s|_1 and phi = barrier
         # objective.
-        (grad_f,) = vjp((jnp.ones_like(f), jnp.zeros_like(c), jnp.zeros_like(g)))
+        grad_f = vjp((jnp.ones_like(f), jnp.zeros_like(c), jnp.zeros_like(g)))
 
         def phi_of(ft, zt, st_):
             return ft + barrier_terms(zt, lo, hi, beta, flo, fhi)[0] - beta * jnp.sum(jnp.log(st_))

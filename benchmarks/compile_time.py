@@ -1,0 +1,124 @@
+"""How long the detumbling solver takes to compile, and what an iteration then costs, per XLA
+flag set (issue 19, goal 5).
+
+Each row comes from a fresh child process with the persistent compilation cache off: one
+`kdto.solve` of paper-4.1 (Hermite-Simpson, 50 segments, the default interior point), JAX's
+compile events summed (tracing, lowering to StableHLO, the XLA compile), then the same solve
+again, compiled, timed (wall seconds, iterations, seconds per iteration).  `--cold-cli` adds
+the wall time of a first `kdto solve paper-4.1 --no-figures` with empty caches.
+
+    python benchmarks/compile_time.py --out benchmarks/results/compile_time.json
+    python benchmarks/compile_time.py --flags "" "--xla_llvm_disable_expensive_passes=false"
+
+`kdto` adds `--xla_llvm_disable_expensive_passes=true` to `XLA_FLAGS` unless it is set either
+way (kdto/config.py); pass the flag with `=false` for XLA's default.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+_CHILD = r"""
+import json, sys, time
+import jax
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_enable_compilation_cache", False)
+import kdto, kdto.detumble
+acc = {"trace": 0.0, "lower": 0.0, "xla": 0.0}
+names = {"/jax/core/compile/jaxpr_trace_duration": "trace",
+         "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
+         "/jax/core/compile/backend_compile_duration": "xla"}
+def listen(event, duration, **kw):
+    if event in names:
+        acc[names[event]] += duration
+jax.monitoring.register_event_duration_secs_listener(listen)
+sc = kdto.detumble.scenarios.get("paper-4.1")
+ocp = kdto.detumble.problem.detumble_ocp(sc.config)
+guess = kdto.detumble.problem.default_guess(sc.params)
+segments = int(sys.argv[1])
+t0 = time.perf_counter()
+sol = kdto.solve(ocp, sc.params, guess=guess, num_segments=segments)
+jax.block_until_ready(sol.T)
+first = time.perf_counter() - t0
+runs = []
+for _ in range(3):
+    t0 = time.perf_counter()
+    sol = kdto.solve(ocp, sc.params, guess=guess, num_segments=segments)
+    jax.block_until_ready(sol.T)
+    runs.append(time.perf_counter() - t0)
+it = int(sol.iterations)
+print(json.dumps({
+    "segments": segments, "first_call_s": round(first, 2),
+    "compile_s": round(acc["trace"] + acc["lower"] + acc["xla"], 2),
+    "trace_s": round(acc["trace"], 2), "lower_s": round(acc["lower"], 2),
+    "xla_s": round(acc["xla"], 2), "solve_s": round(min(runs), 4), "iterations": it,
+    "ms_per_iteration": round(1e3 * min(runs) / max(it, 1), 2), "T": float(sol.T),
+    "status": sol.message(),
+}))
+"""
+
+
+def _row(flags: str, segments: int) -> dict:
+    env = dict(os.environ, XLA_FLAGS=flags)
+    out = subprocess.run(
+        [sys.executable, "-c", _CHILD, str(segments)], env=env, capture_output=True, text=True,
+        check=True, cwd=ROOT,
+    )  # fmt: skip
+    row = json.loads(out.stdout.strip().splitlines()[-1])
+    return {"xla_flags": flags or "(kdto's defaults)", **row}
+
+
+def _cold_cli() -> dict:
+    with tempfile.TemporaryDirectory() as d:
+        env = dict(os.environ, KDTO_CACHE_DIR=str(Path(d) / "cache"))
+        t0 = time.perf_counter()
+        subprocess.run(
+            [sys.executable, "-m", "kdto.detumble.cli", "solve", "paper-4.1", "--no-figures",
+             "--out", str(Path(d) / "out"), "--quiet"],
+            env=env, check=True, cwd=ROOT, capture_output=True,
+        )  # fmt: skip
+        return {"what": "cold `kdto solve paper-4.1 --no-figures`", "wall_s":
+                round(time.perf_counter() - t0, 1)}  # fmt: skip
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--flags", nargs="*", default=["", "--xla_llvm_disable_expensive_passes=false"],
+                    help="XLA_FLAGS of each row ('' = kdto's defaults)")  # fmt: skip
+    ap.add_argument("--segments", type=int, default=50)
+    ap.add_argument("--cold-cli", action="store_true", help="also time a cold `kdto solve`")
+    ap.add_argument("--out", type=Path)
+    args = ap.parse_args(argv)
+    rows = []
+    for flags in args.flags:
+        rows.append(_row(flags, args.segments))
+        print(json.dumps(rows[-1]), flush=True)
+    if args.cold_cli:
+        rows.append(_cold_cli())
+        print(json.dumps(rows[-1]), flush=True)
+    if args.out is not None:
+        from kdto import io
+
+        doc = {
+            "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs",
+            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+            "load_1min": round(os.getloadavg()[0], 2),
+            "command": "python benchmarks/compile_time.py " + " ".join(argv or sys.argv[1:]),
+            "rows": rows,
+        }
+        io.write_json(args.out, doc)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
