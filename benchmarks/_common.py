@@ -79,13 +79,16 @@ def make_solver(
 
 
 def inner_name(solver) -> str:
-    """The short name ("ipm", "newton", "lbfgs") of a kdto solver object (result rows)."""
+    """The short name ("ipm", "newton", "lbfgs", "lbfgsb") of a kdto solver object (result
+    rows)."""
     import kdto
 
     if isinstance(solver, kdto.InteriorPoint):
         return "ipm"
     if isinstance(solver, kdto.AugmentedLagrangian):
-        return "newton" if isinstance(solver.inner, kdto.BarrierNewton) else "lbfgs"
+        if isinstance(solver.inner, kdto.BarrierNewton):
+            return "newton"
+        return "lbfgsb" if isinstance(solver.inner, kdto.LBFGSB) else "lbfgs"
     return type(solver).__name__
 
 

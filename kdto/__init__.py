@@ -6,8 +6,8 @@
   `solve_stream` (a stream of problems through fixed batch slots), `solve_refined` (mesh
   refinement); `Guess`, `Solution` (`Solution.save` / `load`), `RESULTS`.
 - Solvers (`kdto.solvers`, one protocol: `init / step / terminate / postprocess`):
-  `InteriorPoint` (the default), `AugmentedLagrangian` with an `LBFGS` or `BarrierNewton`
-  inner solver; linear solvers `BlockCholesky`, `CyclicReduction`.
+  `InteriorPoint` (the default), `AugmentedLagrangian` with an `LBFGS`, `LBFGSB` or
+  `BarrierNewton` inner solver; linear solvers `BlockCholesky`, `CyclicReduction`.
 - Gradients through the optimum (`jax.grad` of anything computed from a `Solution`), by the
   implicit function theorem; `evaluate_continuous` re-checks a solution between the nodes.
 - `setup()`, `watchdog()` / `beat()`: float64, the compilation cache, a stalled process exits
@@ -37,6 +37,7 @@ from kdto.multiphase import MultiPhaseOCP, MultiPhaseSolution
 from kdto.ocp import OCP
 from kdto.solvers import (
     LBFGS,
+    LBFGSB,
     AbstractSolver,
     AugmentedLagrangian,
     BarrierNewton,

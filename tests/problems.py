@@ -70,6 +70,7 @@ SOLVERS = {
     "ipm": kdto.InteriorPoint(),
     "al-newton": kdto.AugmentedLagrangian(inner=kdto.BarrierNewton()),
     "al-lbfgs": kdto.AugmentedLagrangian(inner=kdto.LBFGS()),
+    "al-lbfgsb": kdto.AugmentedLagrangian(inner=kdto.LBFGSB()),
 }
 
 

@@ -2,9 +2,10 @@
 over solvers and problems), each against the problem's closed-form optimum.
 
 The default solver's row runs in `make test` (tests/test_defaults.py); the full cross compiles
-one solver per pair (~27 compiles) and is marked slow.  Where a solver is known not to reach
-its convergence test on a problem, the pair is a strict xfail: it fails loudly the day it
-starts to converge (benchmarks/catalogue_iterations.py prints the same table)."""
+one solver per pair (48 pairs: four solvers, twelve problems) and is marked slow.  Where a
+solver is known not to reach its convergence test on a problem, the pair is a strict xfail: it
+fails loudly the day it starts to converge (benchmarks/catalogue_iterations.py prints the same
+table)."""
 
 import pytest
 from problems import CATALOGUE, CATALOGUE_RTOL, SOLVERS
@@ -13,8 +14,10 @@ import kdto
 from kdto import RESULTS
 
 #: (solver, problem) pairs that stop short of convergence today (benchmarks/RESULTS.md, the
-#: catalogue table): the augmented Lagrangian with L-BFGS on the minimum-time, path-constrained
-#: and bounded-end problems, and with barrier Newton on the bounded final state.
+#: catalogue table): the augmented Lagrangian with L-BFGS (the bounds in its merit) on the
+#: minimum-time, path-constrained and bounded-end problems, and with barrier Newton on the
+#: bounded final state.  With L-BFGS-B (`al-lbfgsb`, the bounds kept by the inner solver) it
+#: converges on all twelve.
 KNOWN = {
     ("al-lbfgs", "min_time"): "AL + L-BFGS stops at its outer limit (max_iterations)",
     ("al-lbfgs", "block_path"): "AL + L-BFGS stops at its outer limit (max_iterations)",

@@ -1,5 +1,6 @@
-r"""Augmented Lagrangian (PHR), with an L-BFGS (`kdto.solvers.lbfgs`) or barrier-Newton
-(`kdto.solvers.newton`) inner solver, all inside `lax.while_loop`.
+r"""Augmented Lagrangian (PHR), with an L-BFGS (`kdto.solvers.lbfgs`), bound-constrained L-BFGS-B
+(`kdto.solvers.lbfgsb`) or barrier-Newton (`kdto.solvers.newton`) inner solver, all inside
+`lax.while_loop`.
 
 For the NLP
 
@@ -16,7 +17,9 @@ $\nu \leftarrow \max(0, \nu + \mu g)$ and raises $\mu$ when the violation did no
 quarter.  $\bar z = \min(\max(z, l), u)$: the problem functions are only ever evaluated inside the
 box (so e.g. a final time never goes below its lower bound), while the bound terms pull $z$ back
 into it.  With this merit, $\nabla\Phi(z)$ at the old multipliers equals the Lagrangian gradient
-at the updated ones, so the inner residual is the KKT stationarity residual.
+at the updated ones, so the inner residual is the KKT stationarity residual.  An inner solver
+that keeps the iterates in the box itself (barrier Newton, L-BFGS-B) minimizes $\Phi$ without the
+bound terms and returns the bound multipliers.
 
 Each batch element carries its own status (`RESULTS`); `vmap` of the whole loop runs every
 element until all are done, and finished elements are frozen (the batching rule of
@@ -46,6 +49,7 @@ from kdto.solvers.base import (
     violation,
 )
 from kdto.solvers.lbfgs import LBFGS
+from kdto.solvers.lbfgsb import LBFGSB
 from kdto.solvers.newton import BarrierNewton
 
 _bound_gaps = bound_gaps
@@ -84,13 +88,15 @@ class ALState(eqx.Module):
 class AugmentedLagrangian(AbstractSolver):
     """PHR augmented Lagrangian (module docstring), the design card's solver.
 
-    - `inner`: the subproblem solver, `LBFGS()` (default) or `BarrierNewton()` (each with its
-      own options);
+    - `inner`: the subproblem solver, `LBFGSB()` (default: bound-constrained L-BFGS-B, which
+      converges on every problem of the test catalogue), `LBFGS()` (optax's L-BFGS, the bounds
+      in the merit) or `BarrierNewton()` (each with its own options);
     - `constraint_tol`, `optimality_tol`: scaled constraint violation and max-norm of the
       scaled Lagrangian gradient at convergence (`None`: the dtype's default);
     - `max_steps`: outer iterations;
     - `penalty_init`, `penalty_growth`, `penalty_max`: the penalty $\\mu$ schedule in scaled
-      units (`None`: the inner solver's defaults: 10 / 1e8 for L-BFGS, 1e5 / 1e6 for Newton);
+      units (`None`: the inner solver's defaults: 10 / 1e8 for L-BFGS(-B), 1e5 / 1e6 for
+      Newton);
     - `inner_tol_init`: the first subproblem tolerance; it falls tenfold per outer iteration
       down to `optimality_tol`;
     - `time_continuation`: for a free final time, hold T at its guess for up to this many outer
@@ -98,7 +104,7 @@ class AugmentedLagrangian(AbstractSolver):
     - `verbose`: one line per outer iteration at INFO on the "kdto" logger.
     """
 
-    inner: LBFGS | BarrierNewton = eqx.field(static=True, default=LBFGS())
+    inner: LBFGS | LBFGSB | BarrierNewton = eqx.field(static=True, default=LBFGSB())
     constraint_tol: float | None = eqx.field(static=True, default=None)
     optimality_tol: float | None = eqx.field(static=True, default=None)
     max_steps: int = eqx.field(static=True, default=40)
@@ -112,9 +118,10 @@ class AugmentedLagrangian(AbstractSolver):
 
     def __check_init__(self):
         self._check_common()
-        if not isinstance(self.inner, LBFGS | BarrierNewton):
+        if not isinstance(self.inner, LBFGS | LBFGSB | BarrierNewton):
             raise ValueError(
-                "AugmentedLagrangian.inner must be kdto.LBFGS() or kdto.BarrierNewton(); got "
+                "AugmentedLagrangian.inner must be kdto.LBFGS(), kdto.LBFGSB() or "
+                "kdto.BarrierNewton(); got "
                 f"{self.inner!r}"
             )
         check_positive(self, "max_steps", integer=True)
@@ -193,12 +200,14 @@ class AugmentedLagrangian(AbstractSolver):
         # still weak, cannot trade feasibility for a shorter time.
         keep = nlp.continuation_mask() & st.frozen
         newton = self.inner.uses_barrier
-        fun = lambda z: merit(nlp, jnp.where(keep, st.z, z), st.mult, mu, bound_terms=not newton)
+        # Barrier Newton and L-BFGS-B keep the box themselves and return its multipliers.
+        in_box = newton or getattr(self.inner, "keeps_bounds", False)
+        fun = lambda z: merit(nlp, jnp.where(keep, st.z, z), st.mult, mu, bound_terms=not in_box)
         res = self.inner.minimize(nlp, fun, st.z, st.omega, st.mult, mu, st.barrier, keep)
         z = res.z
         viol, (f, c, g) = violation(nlp, z)
         lo, hi = _bound_gaps(nlp, z)
-        if newton:
+        if in_box:
             nu_lo, nu_hi = res.nu
         else:
             nu_lo = jnp.maximum(0.0, st.mult.nu_lo + mu * lo)
