@@ -9,7 +9,9 @@ runs both for `paper-4.1` and `paper-4.1-min-force` and prints a comparison tabl
 nominal, the conservative (largest mass and inertia) and the robust plan (K sampled targets,
 `kdto.detumble.robust`), executes all three in MJX on N fresh sampled targets and writes
 `DIR/SCENARIO.robust.json` (median / p95 / max of residual velocities, base attitude
-disturbance, peak joint torque) and `DIR/figures/SCENARIO_robust.png` (histograms).
+disturbance, peak joint torque) and `DIR/figures/SCENARIO_robust.png` (histograms); with
+`--replan DT` it executes the nominal plan open loop and re-solved every DT s from the state
+measured in MJX instead, on N (default 3) true targets, `DIR/SCENARIO.replan.json`.
 `kdto scenarios` lists the scenario names with a line each; `kdto --version` prints the version;
 `-q/--quiet` keeps only warnings and errors, `-v/--verbose` adds debug messages (all through
 the `kdto` logger).
@@ -134,10 +136,39 @@ def _check_robust(args) -> None:
     for flag, v in (("--seed", args.seed), ("--eval-seed", args.eval_seed)):
         if v < 0:
             raise CLIError(f"{flag} must be >= 0; got {v}")
+    if args.replan is not None and not (0 < args.replan <= 60):
+        raise CLIError(f"--replan must be a replan interval in (0, 60] s; got {args.replan}")
+
+
+def cmd_replan(args):
+    """`kdto robust SCENARIO --replan DT`: open loop vs replanned execution of the nominal plan
+    on `--eval-samples` true targets (default 3), `DIR/SCENARIO.replan.json`."""
+    name = args.scenario
+    out = _prepare_out(args.out, f"{name}.replan.json")
+    _setup_jax()
+    quiet_mjx_import()
+    from kdto import io as _io
+    from kdto.detumble.robust import replan as RP
+
+    doc = RP.compare(
+        name, uncertainty=args.uncertainty, targets=args.eval_samples or 3,
+        seed=args.eval_seed, dt_replan=args.replan, segments=args.segments,
+    )  # fmt: skip
+    for c in ("tracking", "feedforward"):
+        o, r = doc[c]["open_loop"], doc[c]["replanned"]
+        log.info(
+            "  %-11s residual angular velocity max: open loop %.2e, replanned %.2e rad/s; warm "
+            "solve median %.2f s", c, o["residual_angular_velocity"]["max"],
+            r["residual_angular_velocity"]["max"], r["warm_solve_time_s"]["median"] or 0.0,
+        )  # fmt: skip
+    _wrote([_io.write_json(out / f"{name}.replan.json", _io.to_jsonable(doc))])
+    return 0
 
 
 def cmd_robust(args):
     _check_robust(args)
+    if args.replan is not None:
+        return cmd_replan(args)
     name = args.scenario
     out = _prepare_out(args.out, f"{name}.robust.json", f"figures/{name}_robust.png")
     _setup_jax()
@@ -146,7 +177,7 @@ def cmd_robust(args):
 
     doc, extra = St.study(
         name, samples=args.samples, uncertainty=args.uncertainty,
-        eval_samples=args.eval_samples, segments=args.segments, seed=args.seed,
+        eval_samples=args.eval_samples or 256, segments=args.segments, seed=args.seed,
         eval_seed=args.eval_seed, n_records=args.n_records, chunk=args.chunk,
     )  # fmt: skip
     paths = [St.write(doc, out / f"{name}.robust.json")]
@@ -308,8 +339,13 @@ def _parser() -> argparse.ArgumentParser:
         "U/10 m (default: %(default)s)",
     )  # fmt: skip
     r.add_argument(
-        "--eval-samples", type=_positive_int, default=256, metavar="N",
-        help="fresh true targets each plan is executed on in MJX (default: %(default)s)",
+        "--eval-samples", type=_positive_int, default=None, metavar="N",
+        help="fresh true targets each plan is executed on in MJX (default: 256; 3 with --replan)",
+    )  # fmt: skip
+    r.add_argument(
+        "--replan", type=float, default=None, metavar="DT",
+        help="instead: the nominal plan open loop vs re-solved every DT s from the state "
+        "measured in MJX, DIR/SCENARIO.replan.json (kdto.detumble.robust.replan)",
     )  # fmt: skip
     r.add_argument("--seed", type=int, default=0, help="seed of the plan's K samples (default: 0)")
     r.add_argument("--eval-seed", type=int, default=1, help="seed of the true targets (default: 1)")
