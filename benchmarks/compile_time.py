@@ -8,10 +8,12 @@ again, compiled, timed (wall seconds, iterations, seconds per iteration).  `--co
 the wall time of a first `kdto solve paper-4.1 --no-figures` with empty caches.
 
     python benchmarks/compile_time.py --out benchmarks/results/compile_time.json
-    python benchmarks/compile_time.py --flags "" "--xla_llvm_disable_expensive_passes=false"
+    python benchmarks/compile_time.py --flags "" "--xla_llvm_disable_expensive_passes=true"
+    python benchmarks/compile_time.py --kdto-path /tmp/baseline
 
-`kdto` adds `--xla_llvm_disable_expensive_passes=true` to `XLA_FLAGS` unless it is set either
-way (kdto/config.py); pass the flag with `=false` for XLA's default.
+`--flags` gives one row per XLA flag set (e.g. `--xla_llvm_disable_expensive_passes=true`:
+no faster on this CPU, RESULTS.md); `--kdto-path DIR` imports kdto from another checkout (a
+baseline: `git worktree add DIR COMMIT`).
 """
 
 from __future__ import annotations
@@ -56,7 +58,7 @@ for _ in range(3):
     sol = kdto.solve(ocp, sc.params, guess=guess, num_segments=segments)
     jax.block_until_ready(sol.T)
     runs.append(time.perf_counter() - t0)
-it = int(sol.iterations)
+it = int(sol.iterations.outer)
 print(json.dumps({
     "segments": segments, "first_call_s": round(first, 2),
     "compile_s": round(acc["trace"] + acc["lower"] + acc["xla"], 2),
@@ -68,14 +70,17 @@ print(json.dumps({
 """
 
 
-def _row(flags: str, segments: int) -> dict:
+def _row(flags: str, segments: int, kdto_path: Path | None = None) -> dict:
     env = dict(os.environ, XLA_FLAGS=flags)
+    if kdto_path is not None:
+        env["PYTHONPATH"] = str(kdto_path.resolve())
     out = subprocess.run(
         [sys.executable, "-c", _CHILD, str(segments)], env=env, capture_output=True, text=True,
-        check=True, cwd=ROOT,
+        check=True, cwd=kdto_path or ROOT,
     )  # fmt: skip
     row = json.loads(out.stdout.strip().splitlines()[-1])
-    return {"xla_flags": flags or "(kdto's defaults)", **row}
+    where = {"kdto": str(kdto_path)} if kdto_path is not None else {}
+    return {"xla_flags": flags or "(kdto's defaults)", **where, **row}
 
 
 def _cold_cli() -> dict:
@@ -93,15 +98,16 @@ def _cold_cli() -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--flags", nargs="*", default=["", "--xla_llvm_disable_expensive_passes=false"],
+    ap.add_argument("--flags", nargs="*", default=[""],
                     help="XLA_FLAGS of each row ('' = kdto's defaults)")  # fmt: skip
+    ap.add_argument("--kdto-path", type=Path, help="import kdto from this checkout")
     ap.add_argument("--segments", type=int, default=50)
     ap.add_argument("--cold-cli", action="store_true", help="also time a cold `kdto solve`")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args(argv)
     rows = []
     for flags in args.flags:
-        rows.append(_row(flags, args.segments))
+        rows.append(_row(flags, args.segments, args.kdto_path))
         print(json.dumps(rows[-1]), flush=True)
     if args.cold_cli:
         rows.append(_cold_cli())

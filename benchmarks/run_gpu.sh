@@ -8,7 +8,8 @@
 #     what is left of DEADLINE (default 560 s from the start).  BATCH_ARGS: extra flags for the
 #     float64 bench_batch step (e.g. --no-check).
 #
-# Expects the wheels in .whl/ (carried): equinox, optax, jaxtyping, wadler_lindig, mujoco,
+# Expects the wheels in .whl/ (carried): equinox, optax, jaxtyping, wadler_lindig, diffrax,
+# lineax, optimistix, mujoco,
 # mujoco-mjx, trimesh, glfw, PyOpenGL, websockets, etils, absl-py, and casadi-min.tar.xz (the
 # casadi package cut down to IPOPT + MUMPS).  kdto itself is imported from the checkout.
 # Results go to benchmarks/results/ and are copied to $OUT after every step.

@@ -5,9 +5,11 @@ controls are taken from the method's own interpolant $u(t)$ and
 
 $$\dot x = f(t, x, u(t), p), \qquad \dot J_i = \ell_i(t, x, u(t), p)$$
 
-is integrated from $x(0)$ with an adaptive Dormand-Prince 5(4) method, restarting at every mesh
-node (where $u$ has kinks), so each cost integral is computed by adaptive quadrature on the
-re-simulated trajectory.  A grid optimum that exploits the quadrature (chattering controls, a
+is integrated from $x(0)$ with diffrax's adaptive Dormand-Prince 5(4) (`diffrax.Dopri5`,
+`PIDController(rtol, atol)`), the mesh nodes as `jump_ts` (the step control restarts there:
+$u$ has kinks) and as save points, so each cost integral is computed by adaptive quadrature on
+the re-simulated trajectory.  (It replaced a hand-written Dormand-Prince: the same costs to
+1e-10 relative on paper-4.1, compiling no slower; `benchmarks/ode_diffrax.py`.)  A grid optimum that exploits the quadrature (chattering controls, a
 cost below what continuous time allows) shows up as a gap between `cost_grid` and
 `cost_continuous` and as a re-simulated final state away from the collocated one.
 """
@@ -20,7 +22,6 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from kdto import _ode
 from kdto._solution import Solution
 from kdto.ocp import OCP
 
@@ -71,7 +72,7 @@ def evaluate_continuous(
 
     t_nodes, x_nodes_col, _ = sol.nodes
     y0 = jnp.concatenate([sol.x[0], jnp.zeros(1 + len(names), sol.x.dtype)])
-    ys, steps, ok = _ode.integrate_piecewise(rhs, y0, t_nodes, rtol, atol, max_steps)
+    ys, steps, ok = integrate_piecewise(rhs, y0, t_nodes, rtol, atol, max_steps)
     xs = ys[:, :n]
     xT = xs[-1]
     run = ys[-1, n]
@@ -87,6 +88,31 @@ def evaluate_continuous(
         steps=steps,
         success=ok,
     )
+
+
+def integrate_piecewise(f: Callable, y0, breakpoints, rtol=1e-10, atol=1e-12, max_steps=2048):
+    """Integrate `dy/dt = f(t, y)` through consecutive `breakpoints` (the step control restarts
+    at each: the right-hand side may have kinks there), with diffrax's Dopri5.  Returns the
+    states at every breakpoint, the number of steps and whether the integration succeeded
+    (`max_steps` per interval between breakpoints; a failure is a False flag, never an
+    exception, so the call stays jit- and vmap-safe)."""
+    # diffrax is imported here: `import kdto` does not pay for it.
+    import diffrax
+
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(lambda t, y, args: f(t, y)),
+        diffrax.Dopri5(),
+        t0=breakpoints[0],
+        t1=breakpoints[-1],
+        dt0=None,
+        y0=y0,
+        saveat=diffrax.SaveAt(ts=breakpoints),
+        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol, jump_ts=breakpoints),
+        max_steps=max_steps * (breakpoints.shape[0] - 1),
+        throw=False,
+    )
+    ok = (sol.result == diffrax.RESULTS.successful) & jnp.all(jnp.isfinite(sol.ys))
+    return sol.ys, jnp.asarray(sol.stats["num_steps"]), ok
 
 
 evaluate_continuous_jit = eqx.filter_jit(evaluate_continuous)

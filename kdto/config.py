@@ -24,13 +24,6 @@ __all__ = ["setup", "default_cache_dir", "avoid_cpu_pool_deadlock", "cpu_pool_si
 # work that wants both cores should parallelize over processes.
 _EIGEN_FLAG = "--xla_cpu_multi_thread_eigen=false"
 
-# LLVM's expensive passes (the vectorizer & co.) on XLA:CPU's generated kernels: kdto's kernels
-# are many and small (per-point functions of a few dozen scalars, vmapped), so those passes cost
-# compile time and buy nothing; paper-4.1's solver compiles faster and runs no slower without
-# them (benchmarks/compile_time.py, RESULTS.md "How long does compiling take?").  Only CPU
-# code generation reads the flag.
-_LLVM_FLAG = "--xla_llvm_disable_expensive_passes=true"
-
 
 def cpu_pool_size() -> str:
     """What `avoid_cpu_pool_deadlock` sets `NPROC` to: `$KDTO_NPROC` if given (`auto` = leave
@@ -42,15 +35,11 @@ def avoid_cpu_pool_deadlock() -> bool:
     """Size XLA:CPU's thread pools so they cannot wedge (see above): `NPROC=1` unless `NPROC` is
     already set or `$KDTO_NPROC=auto`; and `--xla_cpu_multi_thread_eigen=false` in `XLA_FLAGS`
     unless set either way.  Effective only before JAX's CPU backend starts (the first
-    computation); `import kdto` calls it.  It also adds `--xla_llvm_disable_expensive_passes=true`
-    (faster XLA:CPU compiles, see above) unless that flag is set either way.  Returns False when the backend had already started
+    computation); `import kdto` calls it.  Returns False when the backend had already started
     (then a warning says the pools keep their size)."""
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_cpu_multi_thread_eigen" not in flags:
-        flags = f"{flags} {_EIGEN_FLAG}".strip()
-    if "xla_llvm_disable_expensive_passes" not in flags:
-        flags = f"{flags} {_LLVM_FLAG}".strip()
-    os.environ["XLA_FLAGS"] = flags
+        os.environ["XLA_FLAGS"] = f"{flags} {_EIGEN_FLAG}".strip()
     size = cpu_pool_size()
     if size.lower() == "auto" or "NPROC" in os.environ:
         return True

@@ -307,6 +307,25 @@ def test_quat_derivative_against_finite_differences():
 # ---------------------------------------------------------------- rotation vector
 
 
+def test_quat_integrate_matches_mujoco():
+    """The free-joint update of the MJX engine (kdto/detumble/sim/engine.py) against MuJoCo's
+    own C function `mju_quatIntegrate`, including a zero angular velocity."""
+    import mujoco
+
+    rng = np.random.default_rng(7)
+    for k in range(20):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        v = rng.normal(size=3) * (0.0 if k == 0 else rng.uniform(0.1, 5.0))
+        dt = rng.uniform(1e-3, 0.5)
+        ref = q.copy()
+        mujoco.mju_quatIntegrate(ref, v, dt)
+        np.testing.assert_allclose(rot.quat_integrate(jnp.asarray(q), jnp.asarray(v), dt), ref,
+                                   rtol=0, atol=1e-13)  # fmt: skip
+    g = jax.grad(lambda v: rot.quat_integrate(jnp.asarray(q), v, 0.1)[1])(jnp.zeros(3))
+    assert np.all(np.isfinite(g))
+
+
 def test_rotation_vector_round_trip():
     rng = np.random.default_rng(13)
     vs = []
@@ -421,6 +440,7 @@ CASES = {
     "quat_multiply": (rot.quat_multiply, (_quat, _quat)),
     "quat_conjugate": (rot.quat_conjugate, (_quat,)),
     "quat_derivative": (rot.quat_derivative, (_quat, _vec)),
+    "quat_integrate": (rot.quat_integrate, (_quat, _vec, _angle)),
     "euler_zyx_to_quat": (rot.euler_zyx_to_quat, (_psi,)),
     "rotation_vector": (rot.rotation_vector, (_rotm,)),
     "rotation_vector_to_matrix": (rot.rotation_vector_to_matrix, (_rotvec,)),

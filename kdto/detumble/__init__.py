@@ -29,19 +29,9 @@ from kdto.detumble import (
     scenarios,
     target,
 )
+from kdto.detumble._mjx import quiet_mjx_import as quiet_mjx_import
 from kdto.detumble.robot import RobotModel
 from kdto.detumble.target import TargetParams
-
-
-def quiet_mjx_import():
-    """`mujoco.mjx`, imported with its two 'Failed to import warp' lines kept out of our output
-    (kdto's one MJX import: `kdto.detumble.sim.engine.load_mjx` and the CLI use it)."""
-    import contextlib
-    import io
-
-    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-        from mujoco import mjx
-    return mjx
 
 
 def __getattr__(name):

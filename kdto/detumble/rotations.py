@@ -24,6 +24,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 __all__ = [
+    "quat_integrate",
     "skew",
     "unskew",
     "axis_angle_matrix",
@@ -221,6 +222,20 @@ def quat_multiply(p: Float[Array, "... 4"], q: Float[Array, "... 4"]) -> Float[A
     w = pw * qw - jnp.sum(pv * qv, -1, keepdims=True)
     v = pw * qv + qw * pv + jnp.cross(pv, qv)
     return jnp.concatenate([w, v], -1)
+
+
+def quat_integrate(q: Float[Array, "4"], v: Float[Array, "3"], dt) -> Float[Array, "4"]:
+    r"""MuJoCo's free-joint quaternion update (`mju_quatIntegrate`): $q \otimes (\cosrac{|v|
+    dt}{2}, \hat v \sinrac{|v| dt}{2})$, normalized, with $v$ the angular velocity in the body
+    frame.  The norm is guarded at $v = 0$ (no rotation, finite gradients)."""
+    sq = jnp.sum(v * v)
+    nonzero = sq > 0
+    n = jnp.sqrt(jnp.where(nonzero, sq, 1.0))
+    axis = jnp.where(nonzero, v / n, jnp.zeros_like(v))
+    half = 0.5 * dt * jnp.where(nonzero, n, 0.0)
+    dq = jnp.concatenate([jnp.cos(half)[None], axis * jnp.sin(half)])
+    out = quat_multiply(q, dq)
+    return out / jnp.linalg.norm(out)
 
 
 def quat_conjugate(q: Float[Array, "... 4"]) -> Float[Array, "... 4"]:

@@ -18,7 +18,7 @@ _ARMS = ("left", "right")
 def load_mjx():
     """`mujoco.mjx`, imported lazily (`kdto.detumble.quiet_mjx_import`: its 'Failed to import
     warp' lines kept quiet)."""
-    from kdto.detumble import quiet_mjx_import
+    from kdto.detumble._mjx import quiet_mjx_import
 
     return quiet_mjx_import()
 
@@ -267,21 +267,15 @@ def _evaluate(ix, mx, d, c: Case, vb_prev):
 def _integrate_pos(ix: Index, qpos, qvel, dt):
     """qpos + dt * qvel on the manifold: free joints (position, quaternion with body-frame
     angular velocity, as `mj_integratePos`) and hinges."""
-    mjx_math = _mjx_math()
+    from kdto.detumble import rotations as rot
+
     out = qpos.at[np.array(ix.hinge_qpos)].add(dt * qvel[np.array(ix.hinge_dof)])
     for qa, va in ix.free:
         out = out.at[qa : qa + 3].add(dt * qvel[va : va + 3])
         out = out.at[qa + 3 : qa + 7].set(
-            mjx_math.quat_integrate(qpos[qa + 3 : qa + 7], qvel[va + 3 : va + 6], dt)
+            rot.quat_integrate(qpos[qa + 3 : qa + 7], qvel[va + 3 : va + 6], dt)
         )
     return out
-
-
-def _mjx_math():
-    load_mjx()
-    from mujoco.mjx._src import math as mjx_math
-
-    return mjx_math
 
 
 _RK4 = (np.array([0.5, 0.5, 1.0]), np.array([1 / 3, 1 / 3, 1 / 6]))

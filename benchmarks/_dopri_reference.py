@@ -1,6 +1,8 @@
-r"""An adaptive Dormand-Prince 5(4) integrator in `lax.while_loop` (jit/vmap-safe).
+r"""kdto's former hand-written Dormand-Prince 5(4) integrator in `lax.while_loop` (jit/vmap-safe),
+kept as the reference `benchmarks/ode_diffrax.py` compares diffrax against (kdto now uses
+diffrax, `kdto/_continuous.py`).
 
-Used to re-simulate plans in continuous time (Dormand & Prince 1980; Hairer, Norsett & Wanner,
+It re-simulated plans in continuous time (Dormand & Prince 1980; Hairer, Norsett & Wanner,
 *Solving ODEs I*, II.4-5).  The step size is controlled on the embedded 4th-order error in the
 mixed norm $\mathrm{rms}(e_i / (a_{tol} + r_{tol}\max(|y_i|, |y^{new}_i|)))$.
 """
