@@ -157,7 +157,9 @@ def test_gradient_through_the_optimum_matches_the_analytic_derivative():
     np.testing.assert_allclose(float(g), 24 * xf, rtol=1e-4)
 
 
-@pytest.mark.parametrize("name", ["block", "rich"])
+# The rich problem in the slow suite (~60 s of compilation); the linear solvers themselves are
+# compared on random systems in the fast one.
+@pytest.mark.parametrize("name", ["block", pytest.param("rich", marks=pytest.mark.slow)])
 def test_cyclic_reduction_gives_the_same_solve_as_the_scan(name):
     """The interior point with the KKT matrix factored by cyclic reduction follows the same
     iterates as with the scan (same factor up to rounding): same status, iterations, optimum."""

@@ -94,6 +94,8 @@ def free_runs(free_state, sim):
 # ------------------------------------------------------------------------------ the free system
 
 
+# Slow: the free-motion fixture compiles its own MJX and C-engine runs (~90 s of suite time).
+@pytest.mark.slow
 def test_momentum_is_conserved_with_the_motors_off(free_runs):
     """All motors off, a random velocity of the whole welded system: the total linear and
     angular momentum stay constant up to what the integrator and the soft welds allow.
@@ -124,6 +126,8 @@ def test_momentum_is_conserved_with_the_motors_off(free_runs):
     np.testing.assert_allclose(L0, cpu_runs[0]["momentum"]["angular_N_m_s"][0], atol=1e-10)
 
 
+# Slow: the free-motion fixture compiles its own MJX and C-engine runs (~90 s of suite time).
+@pytest.mark.slow
 def test_mjx_and_the_c_engine_agree_on_the_free_motion(free_runs):
     """MJX and `mj_step` on the same model, state and time step: qpos within 1e-4 over 0.4 s.
     (MJX's welds are softer than the C engine's: ~5e-4 in qpos over 0.2 s was seen with the
