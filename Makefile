@@ -10,7 +10,7 @@ export PYTHONUNBUFFERED := 1
 # XLA:CPU's thread pools are sized to one worker by kdto itself (`import kdto` sets NPROC=1;
 # kdto/config.py, docs/decisions/cpu-thread-pool.md); nothing to do here.
 
-.PHONY: install demo test test-slow lint format bench docs render-deps clean
+.PHONY: install demo test test-slow lint format bench docs notebooks render-deps clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -41,6 +41,10 @@ test-slow: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_batch.py --quick
+
+# Execute the notebooks at full size and store them with their outputs (figures embedded).
+notebooks: $(STAMP)
+	$(BIN)/python notebooks/execute.py
 
 # The API reference from the docstrings (mkdocs + mkdocstrings): the `docs` extra, pinned by
 # constraints.txt, into the same .venv; warnings are errors; the site goes to site/.

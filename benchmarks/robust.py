@@ -74,7 +74,7 @@ def main(argv=None):
     fig = HERE / "figures" / f"{name}_histograms.png"
     title = (f"{a.scenario}: {a.eval_samples} true targets, {a.uncertainty:.0%} uncertainty, "
              f"robust K = {a.samples}")  # fmt: skip
-    print("wrote", St.figure(extra["metrics"], fig, title))
+    print("wrote", St.figure(extra["metrics"], fig, title, series=extra["series"]))
     print(
         f"{'plan':13s} {'T [s]':>7s} {'J_nom':>8s} | residual w: median p95 max [rad/s] | "
         "residual v p95 [m/s] | base att. p95 [rad] | peak torque p95 [N m]"

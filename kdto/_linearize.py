@@ -32,6 +32,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from kdto._transcription import cx_spec
+
 
 class Linearization(eqx.Module):
     """Values and Jacobians of a `CollocationNLP` at one point `z` (`CollocationNLP.linearize`).
@@ -56,6 +58,7 @@ class Linearization(eqx.Module):
     mask: Array
     cx: Array
     cg: Array
+    end: object  # the row of x(T): -1, or on a padded mesh the real final node (an array)
     sp: tuple = eqx.field(static=True)
     n: int = eqx.field(static=True)
     m: int = eqx.field(static=True)
@@ -102,7 +105,8 @@ class Linearization(eqx.Module):
         wd, wh, we, wpath, wb = self._split_rows(wc, wg)
         # Defect cotangents pulled back to the points: through G (c^g) and through x~ (c^x).
         Gbar = jnp.zeros((M, n), self.JF.dtype).at[sp].add(jnp.einsum("krp,krn->kpn", self.cg, wd))
-        Xbar = jnp.zeros((M, n), self.JF.dtype).at[sp].add(jnp.einsum("rp,krn->kpn", self.cx, wd))
+        wx = jnp.einsum(f"{cx_spec(self.cx)},krn->kpn", self.cx, wd)
+        Xbar = jnp.zeros((M, n), self.JF.dtype).at[sp].add(wx)
         wF = jnp.concatenate([jnp.broadcast_to(wf, (M, 1)), Gbar, wpath, we], axis=1)
         gV = jnp.einsum("ma,mai->mi", wF, self.JF)  # (M, s + 1)
         gZ = gV[:, :-1].at[:, :n].add(jnp.where(self.mask, 0.0, Xbar))
@@ -110,7 +114,7 @@ class Linearization(eqx.Module):
         wB = jnp.concatenate([jnp.atleast_1d(wf), wh, wb])
         gB = wB @ self.JB
         gZ = gZ.at[0, :n].add(jnp.where(self.mask[0], 0.0, gB[:n]))
-        gZ = gZ.at[-1, :n].add(jnp.where(self.mask[-1], 0.0, gB[n : 2 * n]))
+        gZ = gZ.at[self.end, :n].add(jnp.where(self.mask[self.end], 0.0, gB[n : 2 * n]))
         gT = gT + gB[2 * n]
         parts = [gZ[:, :n].ravel(), gZ[:, n:].ravel()]
         if self.free_time:
@@ -129,10 +133,10 @@ class Linearization(eqx.Module):
         dL, dG = dF[:, 0], dF[:, 1 : 1 + n]
         dpath, de = dF[:, 1 + n : 1 + n + self.ng], dF[:, 1 + n + self.ng :]
         sp = np.asarray(self.sp)
-        dd = jnp.einsum("rp,kpn->krn", self.cx, dX[sp]) + jnp.einsum(
+        dd = jnp.einsum(f"{cx_spec(self.cx)},kpn->krn", self.cx, dX[sp]) + jnp.einsum(
             "krp,kpn->krn", self.cg, dG[sp]
         )
-        dB = self.JB @ jnp.concatenate([dX[0], dX[-1], jnp.atleast_1d(dT)])
+        dB = self.JB @ jnp.concatenate([dX[0], dX[self.end], jnp.atleast_1d(dT)])
         df = jnp.sum(dL) + dB[0]
         dh, db = dB[1 : 1 + self.nh], dB[1 + self.nh :]
         return (
@@ -171,17 +175,19 @@ def linearize(nlp, z, mult=None) -> Linearization:
     n, m, M = nlp.n, nlp.m, nlp.M
     s = n + m
     Z, Tt = nlp.split(z)
-    tau, w, mask, fixed = nlp._point_data()
+    tau, w, mask, fixed, pad = nlp._point_data(Z)
+    end = nlp.tr.end_point()
     cx, cg, sp = nlp.tr.defect_coefficients()
 
-    def F(v, tj, wj, mj, fj):
+    def F(v, tj, wj, mj, fj, pj):
+        # The NLP's own (pad-masked) point functions, so `evaluate` and this agree.
         zeta, tt = v[:s], v[s]
         return jnp.concatenate(
             [
-                jnp.atleast_1d(nlp.point_cost(zeta, tt, tj, wj, mj, fj)),
-                nlp.point_G(zeta, tt, tj, mj, fj),
-                nlp.point_path(zeta, tt, tj, mj, fj),
-                nlp.point_equality(zeta, tt, tj, mj, fj),
+                jnp.atleast_1d(nlp.point_cost(zeta, tt, tj, wj, mj, fj, pj)),
+                nlp.point_G(zeta, tt, tj, mj, fj, pj),
+                nlp.point_path(zeta, tt, tj, mj, fj, pj),
+                nlp.point_equality(zeta, tt, tj, mj, fj, pj),
             ]
         )
 
@@ -202,36 +208,35 @@ def linearize(nlp, z, mult=None) -> Linearization:
         (val, _), (jac, hess) = value_and_jacobian(both, v)
         return val, jac, hess
 
-    ng = jax.eval_shape(nlp.point_path, Z[0], Tt, tau[0], mask[0], fixed[0]).shape[0]
-    ne = jax.eval_shape(nlp.point_equality, Z[0], Tt, tau[0], mask[0], fixed[0]).shape[0]
+    ng, ne = nlp.num_path, nlp.num_path_equality
     Xt = jnp.where(mask, fixed, Z[:, :n])
-    nh = jax.eval_shape(lambda: nlp.boundary_terms(Xt[0], Xt[-1], Tt)[1]).shape[0]
+    nh = jax.eval_shape(lambda: nlp.boundary_terms(Xt[0], Xt[end], Tt)[1]).shape[0]
     V = jnp.concatenate([Z, jnp.broadcast_to(Tt, (M, 1))], axis=1)
 
     def FB(v):
         x0t = jnp.where(mask[0], fixed[0], v[:n])
-        xTt = jnp.where(mask[-1], fixed[-1], v[n : 2 * n])
+        xTt = jnp.where(mask[end], fixed[end], v[n : 2 * n])
         fB, h = nlp.boundary_terms(x0t, xTt, v[2 * n])
         return jnp.concatenate([jnp.atleast_1d(fB), h, nlp.boundary_inequality(x0t, xTt, v[2 * n])])
 
-    vB = jnp.concatenate([Xt[0], Xt[-1], jnp.atleast_1d(Tt)])
+    vB = jnp.concatenate([Xt[0], Xt[end], jnp.atleast_1d(Tt)])
     if mult is None:
-        Fv, JF = jax.vmap(value_and_jacobian, in_axes=(None, 0, 0, 0, 0, 0))(
-            F, V, tau, w, mask, fixed
+        Fv, JF = jax.vmap(value_and_jacobian, in_axes=(None, 0, 0, 0, 0, 0, 0))(
+            F, V, tau, w, mask, fixed, pad
         )
         FBv, JB = value_and_jacobian(FB, vB)
         H = HB = None
     else:
         yF, yB = lagrangian_weights(nlp, mult, ng, ne, nh)
-        Fv, JF, H = jax.vmap(with_hessian, in_axes=(None, 0, 0, 0, 0, 0, 0))(
-            F, V, yF, tau, w, mask, fixed
+        Fv, JF, H = jax.vmap(with_hessian, in_axes=(None, 0, 0, 0, 0, 0, 0, 0))(
+            F, V, yF, tau, w, mask, fixed, pad
         )
         FBv, JB, HB = with_hessian(FB, vB, yB)
     nb = FBv.shape[0] - 1 - nh
     L, G = Fv[:, 0], Fv[:, 1 : 1 + n]
     gpath, e = Fv[:, 1 + n : 1 + n + ng], Fv[:, 1 + n + ng :]
 
-    d = jnp.einsum("rp,kpn->krn", cx, Xt[sp]) + jnp.einsum("krp,kpn->krn", cg, G[sp])
+    d = jnp.einsum(f"{cx_spec(cx)},kpn->krn", cx, Xt[sp]) + jnp.einsum("krp,kpn->krn", cg, G[sp])
     f = FBv[0] + jnp.sum(L)
     c = jnp.concatenate([d.ravel(), FBv[1 : 1 + nh], e.ravel()])
     g = jnp.concatenate([gpath.ravel(), FBv[1 + nh :]])
@@ -240,6 +245,7 @@ def linearize(nlp, z, mult=None) -> Linearization:
     JF, JB, H, HB = jax.lax.optimization_barrier((JF, JB, H, HB))
     return Linearization(
         f=f, c=c, g=g, JF=JF, JB=JB, H=H, HB=HB, mask=jnp.asarray(mask), cx=cx, cg=cg,
+        end=end if nlp.tr.padded else -1,
         sp=tuple(map(tuple, sp.tolist())), n=n, m=m, ng=ng, ne=ne, nh=nh, nb=nb,
         free_time=nlp.free_time,
     )  # fmt: skip

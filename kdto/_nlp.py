@@ -25,6 +25,22 @@ divided by its guess, defects by their state's scale, and the objective by
 max(1, |objective at the guess|).  Forces of 30 N, positions of 0.1 m and times of 5 s all become
 O(1) numbers.  The
 scaling is computed at the starting point (`_scaling`) and held fixed under differentiation.
+
+A padded transcription (`Transcription.padded`: zero-width segments after the real mesh, so
+that one compiled solver serves several mesh sizes) gives every point a pad flag $\pi_j$.
+Padded points are made inert, so that the real variables' KKT conditions, and their optimum,
+are exactly those of the unpadded NLP:
+
+- their states are eliminated like fixed boundary values (`fixed_mask`: never read, held by
+  the solvers), and the defect rows of padded segments vanish identically (zero coefficients,
+  `Transcription.defect_coefficients`): zero rows, zero multipliers, nothing in the KKT matrix;
+- the per-point functions take $\pi_j$ and return there $\tilde G_j = 0$, path inequality
+  values $-1$ (strictly satisfied; their slack stays at 1, where its log barrier is 0), path
+  equality values $0$, and as running cost $\tfrac12|\tilde u_j|^2$: a decoupled
+  regularization of the padded controls (which start at 0 and stay there) that keeps the
+  KKT matrix nonsingular;
+- padded points have no bounds, and the boundary terms read the real final node
+  (`Transcription.end_point`), where fixed components of $x(T)$ are eliminated.
 """
 
 from __future__ import annotations
@@ -34,7 +50,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from kdto._transcription import Transcription
+from kdto._transcription import Transcription, cx_spec
 from kdto.ocp import OCP, ResolvedOCP
 from kdto.solvers.base import AbstractNLP, KKTMultipliers
 from kdto.solvers.base import bound_gaps as _bound_gaps
@@ -89,13 +105,21 @@ class CollocationNLP(AbstractNLP):
         return jnp.asarray(mask)
 
     def fixed_mask(self):
+        """The eliminated state entries (M, n): fixed components of x(0) in row 0 and of x(T)
+        in the real final node's row (numpy, static; on a padded mesh an array)."""
+        if self.tr.padded:
+            # Padded points' states are eliminated too (module docstring).
+            end = (jnp.arange(self.M) == self.tr.end_point())[:, None]
+            mask = (end & jnp.asarray(self.ocp.xT_fixed)[None]) | self.tr.point_pad()[:, None]
+            return mask.at[0].set(mask[0] | jnp.asarray(self.ocp.x0_fixed))
         mask = np.zeros((self.M, self.n), bool)
         mask[0] = self.ocp.x0_fixed
         mask[-1] |= np.asarray(self.ocp.xT_fixed)
         return mask
 
     def fixed_values(self):
-        """Scaled values of the fixed boundary components (rows 0 and M-1), zero elsewhere."""
+        """Scaled values of the fixed boundary components (row 0 and the real final node's
+        row), zero elsewhere."""
         v = jnp.zeros((self.M, self.n), self.s.x_scale.dtype)
         x0 = jnp.where(
             jnp.asarray(self.ocp.x0_fixed), (self.r.x0 - self.s.x_center) / self.s.x_scale, 0.0
@@ -104,7 +128,8 @@ class CollocationNLP(AbstractNLP):
             jnp.asarray(self.ocp.xT_fixed), (self.r.xT - self.s.x_center) / self.s.x_scale, 0.0
         )
         v = v.at[0].set(x0)
-        return v.at[-1].set(jnp.where(jnp.asarray(self.ocp.xT_fixed), xT, v[-1]))
+        end = self.tr.end_point()
+        return v.at[end].set(jnp.where(jnp.asarray(self.ocp.xT_fixed), xT, v[end]))
 
     def pack(self, X, U, T):
         s = self.s
@@ -131,8 +156,15 @@ class CollocationNLP(AbstractNLP):
     def time(self, Tt):
         return self.s.T_scale * Tt if self.free_time else self.r.T_min
 
-    def _point(self, zeta, Tt, mask, fixed):
+    def _point(self, zeta, Tt, mask, fixed, pad=None):
         n = self.n
+        if pad is not None:
+            # A padded point calls the user's functions at the real final node's (constant)
+            # values, where they are finite: their masked-out outputs (and derivatives, 0 times
+            # a finite number) cannot bring NaN in.
+            flag, safe = pad
+            zeta = jnp.where(flag, safe, zeta)
+            mask = mask & ~flag
         xt = jnp.where(mask, fixed, zeta[:n])
         x = self.s.x_center + self.s.x_scale * xt
         u = self.s.u_center + self.s.u_scale * zeta[n:]
@@ -147,28 +179,40 @@ class CollocationNLP(AbstractNLP):
         return X, U, self.time(Tt)
 
     # -- per-point functions -------------------------------------------------------------------
-    def point_G(self, zeta, Tt, tau, mask, fixed):
-        r"""$\tilde G_j = T f(T\tau_j, x_j, u_j) / x_s$."""
-        _, x, u, T = self._point(zeta, Tt, mask, fixed)
-        return T * self.ocp.dynamics(T * tau, x, u, self.p) / self.s.x_scale
+    # `pad`: the point's pad flag (module docstring), `None` on an unpadded transcription.  The
+    # `where`s select constants at padded points, so their derivatives there are zero too.
+    def point_G(self, zeta, Tt, tau, mask, fixed, pad=None):
+        r"""$\tilde G_j = T f(T\tau_j, x_j, u_j) / x_s$ ($0$ at a padded point)."""
+        _, x, u, T = self._point(zeta, Tt, mask, fixed, pad)
+        G = T * self.ocp.dynamics(T * tau, x, u, self.p) / self.s.x_scale
+        return G if pad is None else jnp.where(pad[0], 0.0, G)
 
-    def point_cost(self, zeta, Tt, tau, weight, mask, fixed):
+    def point_cost(self, zeta, Tt, tau, weight, mask, fixed, pad=None):
+        r"""$w_j T L_j / f_s$; at a padded point $\tfrac12|\tilde u_j|^2$."""
         if self.ocp.running_cost is None:
-            return jnp.zeros((), zeta.dtype)
-        _, x, u, T = self._point(zeta, Tt, mask, fixed)
-        return weight * T * self.ocp.running_cost(T * tau, x, u, self.p) / self.s.f_scale
+            cost = jnp.zeros((), zeta.dtype)
+        else:
+            _, x, u, T = self._point(zeta, Tt, mask, fixed, pad)
+            cost = weight * T * self.ocp.running_cost(T * tau, x, u, self.p) / self.s.f_scale
+        if pad is None:
+            return cost
+        return jnp.where(pad[0], 0.5 * jnp.sum(zeta[self.n :] ** 2), cost)
 
-    def point_path(self, zeta, Tt, tau, mask, fixed):
+    def point_path(self, zeta, Tt, tau, mask, fixed, pad=None):
+        """Path inequality values ($-1$, strictly satisfied, at a padded point)."""
         if self.ocp.path_constraints is None:
             return jnp.zeros((0,), zeta.dtype)
-        _, x, u, T = self._point(zeta, Tt, mask, fixed)
-        return jnp.atleast_1d(self.ocp.path_constraints(T * tau, x, u, self.p))
+        _, x, u, T = self._point(zeta, Tt, mask, fixed, pad)
+        g = jnp.atleast_1d(self.ocp.path_constraints(T * tau, x, u, self.p))
+        return g if pad is None else jnp.where(pad[0], -1.0, g)
 
-    def point_equality(self, zeta, Tt, tau, mask, fixed):
+    def point_equality(self, zeta, Tt, tau, mask, fixed, pad=None):
+        """Path equality values ($0$ at a padded point)."""
         if self.ocp.path_equalities is None:
             return jnp.zeros((0,), zeta.dtype)
-        _, x, u, T = self._point(zeta, Tt, mask, fixed)
-        return jnp.atleast_1d(self.ocp.path_equalities(T * tau, x, u, self.p))
+        _, x, u, T = self._point(zeta, Tt, mask, fixed, pad)
+        e = jnp.atleast_1d(self.ocp.path_equalities(T * tau, x, u, self.p))
+        return e if pad is None else jnp.where(pad[0], 0.0, e)
 
     def boundary_terms(self, x0t, xTt, Tt):
         """(terminal cost / f_scale, boundary constraints h) from scaled boundary states."""
@@ -196,18 +240,27 @@ class CollocationNLP(AbstractNLP):
         xT = self.s.x_center + self.s.x_scale * xTt
         return jnp.atleast_1d(self.ocp.boundary_inequalities(T, x0, xT, self.p))
 
-    def _point_data(self):
-        return (
-            self.tr.point_tau(),
-            self.tr.quadrature_weights(),
-            jnp.asarray(self.fixed_mask()),
-            self.fixed_values(),
-        )
+    def _point_data(self, Z):
+        """Per-point (tau, quadrature weight, fixed mask, fixed values, pad), for the stage
+        matrix `Z`; `pad` is `None` unpadded, else (flag (M,), the real final node's values
+        (M, n + m), held constant): what the per-point functions evaluate a padded point at."""
+        mask, fixed = jnp.asarray(self.fixed_mask()), self.fixed_values()
+        flag = self.tr.point_pad()
+        if flag is None:
+            pad = None
+        else:
+            end = self.tr.end_point()
+            last = jnp.concatenate(
+                [jnp.where(mask[end], fixed[end], Z[end, : self.n]), Z[end, self.n :]]
+            )
+            pad = (flag, jnp.broadcast_to(jax.lax.stop_gradient(last), Z.shape))
+        return self.tr.point_tau(), self.tr.quadrature_weights(), mask, fixed, pad
 
     def _defects(self, Xt, G):
         """Scaled defect rows (N, R, n) from scaled states and G (both (M, n))."""
         cx, cg, sp = self.tr.defect_coefficients()
-        return jnp.einsum("rp,kpn->krn", cx, Xt[sp]) + jnp.einsum("krp,kpn->krn", cg, G[sp])
+        dx = jnp.einsum(f"{cx_spec(cx)},kpn->krn", cx, Xt[sp])
+        return dx + jnp.einsum("krp,kpn->krn", cg, G[sp])
 
     # -- the flat evaluation ---------------------------------------------------------------------
     def evaluate(self, z):
@@ -215,14 +268,16 @@ class CollocationNLP(AbstractNLP):
         constraints h, then the path equalities e point by point), inequality rows (the path
         constraints point by point, then the boundary inequalities b)."""
         Z, Tt = self.split(z)
-        tau, w, mask, fixed = self._point_data()
+        tau, w, mask, fixed, pad = self._point_data(Z)
         Xt = jnp.where(mask, fixed, Z[:, : self.n])
-        G = jax.vmap(self.point_G, in_axes=(0, None, 0, 0, 0))(Z, Tt, tau, mask, fixed)
-        L = jax.vmap(self.point_cost, in_axes=(0, None, 0, 0, 0, 0))(Z, Tt, tau, w, mask, fixed)
-        g = jax.vmap(self.point_path, in_axes=(0, None, 0, 0, 0))(Z, Tt, tau, mask, fixed)
-        e = jax.vmap(self.point_equality, in_axes=(0, None, 0, 0, 0))(Z, Tt, tau, mask, fixed)
-        fB, h = self.boundary_terms(Xt[0], Xt[-1], Tt)
-        b = self.boundary_inequality(Xt[0], Xt[-1], Tt)
+        per = (0, None, 0, 0, 0, 0)
+        G = jax.vmap(self.point_G, in_axes=per)(Z, Tt, tau, mask, fixed, pad)
+        L = jax.vmap(self.point_cost, in_axes=(*per, 0))(Z, Tt, tau, w, mask, fixed, pad)
+        g = jax.vmap(self.point_path, in_axes=per)(Z, Tt, tau, mask, fixed, pad)
+        e = jax.vmap(self.point_equality, in_axes=per)(Z, Tt, tau, mask, fixed, pad)
+        xT = Xt[self.tr.end_point()]
+        fB, h = self.boundary_terms(Xt[0], xT, Tt)
+        b = self.boundary_inequality(Xt[0], xT, Tt)
         d = self._defects(Xt, G)
         return (
             fB + jnp.sum(L),
@@ -241,6 +296,22 @@ class CollocationNLP(AbstractNLP):
     @property
     def num_defect_rows(self):
         return self.tr.num_defects * self.n
+
+    def _point_rows(self, fun):
+        """Output size of a per-point function (by its shape at the first point)."""
+        z = jnp.zeros(self.n + self.m, self.s.x_scale.dtype)
+        t, b = jnp.zeros((), z.dtype), jnp.zeros(self.n, bool)
+        return jax.eval_shape(fun, z, t, t, b, z[: self.n]).shape[0]
+
+    @property
+    def num_path(self):
+        """Path inequality rows per point."""
+        return self._point_rows(self.point_path)
+
+    @property
+    def num_path_equality(self):
+        """Path equality rows per point."""
+        return self._point_rows(self.point_equality)
 
     # -- the Newton system -----------------------------------------------------------------------
     def newton_system(
@@ -271,46 +342,47 @@ class CollocationNLP(AbstractNLP):
         s = n + m
         zc = _clip(z, self.lower, self.upper)
         Z, Tt = self.split(zc)
-        tau, w, mask, fixed = self._point_data()
+        tau, w, mask, fixed, pad = self._point_data(Z)
+        end = self.tr.end_point()
         cx, cg, sp = self.tr.defect_coefficients()
         N, R, P = cg.shape
         nd = self.num_defect_rows
 
         Xt = jnp.where(mask, fixed, Z[:, :n])
-        G = jax.vmap(self.point_G, in_axes=(0, None, 0, 0, 0))(Z, Tt, tau, mask, fixed)
+        G = jax.vmap(self.point_G, in_axes=(0, None, 0, 0, 0, 0))(Z, Tt, tau, mask, fixed, pad)
         d = self._defects(Xt, G)
         ybar = mult.lam[:nd].reshape(N, R, n) + (0.0 if gauss_newton else mu * d)
         # Pull the defect multipliers back to the points: wbar_j = sum cg[k,r,p] ybar[k,r].
         contrib = jnp.einsum("krp,krn->kpn", cg, ybar)
         wbar = jnp.zeros((M, n), z.dtype).at[sp].add(contrib)
-        ng = jax.eval_shape(self.point_path, Z[0], Tt, tau[0], mask[0], fixed[0]).shape[0]
+        ng = self.num_path
         nu_path = mult.nu[: M * ng].reshape(M, ng) if ng else jnp.zeros((M, 0), z.dtype)
         # Boundary inequalities: the last rows of g (`evaluate`), with their multipliers.
         nu_b = mult.nu[M * ng :]
         sigma_b = path_sigma[M * ng :] if path_sigma is not None else None
         # Path equalities: their multipliers are the last rows of lam (`evaluate`).
-        ne = jax.eval_shape(self.point_equality, Z[0], Tt, tau[0], mask[0], fixed[0]).shape[0]
+        ne = self.num_path_equality
         nh = mult.lam.size - nd - M * ne
         lam_e = mult.lam[nd + nh :].reshape(M, ne) if ne else jnp.zeros((M, 0), z.dtype)
 
-        def psi(v, tj, wj, mj, fj, wbj, nuj, lej):
+        def psi(v, tj, wj, mj, fj, wbj, nuj, lej, pj):
             zeta, tt = v[:s], v[s]
-            out = self.point_cost(zeta, tt, tj, wj, mj, fj) + jnp.dot(
-                wbj, self.point_G(zeta, tt, tj, mj, fj)
+            out = self.point_cost(zeta, tt, tj, wj, mj, fj, pj) + jnp.dot(
+                wbj, self.point_G(zeta, tt, tj, mj, fj, pj)
             )
             if ng:
-                gj = self.point_path(zeta, tt, tj, mj, fj)
+                gj = self.point_path(zeta, tt, tj, mj, fj, pj)
                 out = out + (jnp.dot(nuj, gj) if path_linear else _phr_inequality(nuj, gj, mu))
             if ne:
-                ej = self.point_equality(zeta, tt, tj, mj, fj)
+                ej = self.point_equality(zeta, tt, tj, mj, fj, pj)
                 out = out + jnp.dot(lej, ej) + (0.0 if gauss_newton else 0.5 * mu * ej @ ej)
             return out
 
         V = jnp.concatenate([Z, jnp.broadcast_to(Tt, (M, 1))], axis=1)
 
         def point_jacobian(fun):
-            jac = jax.jacfwd(lambda v, tj, mj, fj: fun(v[:s], v[s], tj, mj, fj))
-            return jax.vmap(jac)(V, tau, mask, fixed)
+            jac = jax.jacfwd(lambda v, tj, mj, fj, pj: fun(v[:s], v[s], tj, mj, fj, pj))
+            return jax.vmap(jac)(V, tau, mask, fixed, pad)
 
         # The linearization's Hessian is the Lagrangian's, the one asked for with the
         # multipliers alone weighting the curvature and the path constraints linear.
@@ -320,7 +392,7 @@ class CollocationNLP(AbstractNLP):
         elif lin_hessian:
             Hp = lin.H
         else:
-            Hp = jax.vmap(jax.hessian(psi))(V, tau, w, mask, fixed, wbar, nu_path, lam_e)
+            Hp = jax.vmap(jax.hessian(psi))(V, tau, w, mask, fixed, wbar, nu_path, lam_e, pad)
         if ne and gauss_newton:
             # The penalty's Gauss-Newton term mu E_j^T E_j, point by point (block-diagonal).
             Je = lin.Je if lin is not None else point_jacobian(self.point_equality)  # (M, ne, s+1)
@@ -337,7 +409,7 @@ class CollocationNLP(AbstractNLP):
         JGs = JG[sp]  # (N, P, n, s+1)
         Exs = Ex[sp]  # (N, P, n, s)
         Jz = (
-            cx[None, :, :, None, None] * Exs[:, None]
+            jnp.broadcast_to(cx, cg.shape)[:, :, :, None, None] * Exs[:, None]
             + cg[:, :, :, None, None] * JGs[:, None, :, :, :s]
         )
         JT = jnp.einsum("krp,kpn->krn", cg, JGs[..., s])  # (N, R, n)
@@ -371,7 +443,7 @@ class CollocationNLP(AbstractNLP):
             def fixB(v):
                 x0t, xTt, tt = v[:n], v[n : 2 * n], v[2 * n]
                 x0t = jnp.where(mask[0], fixed[0], x0t)
-                xTt = jnp.where(mask[-1], fixed[-1], xTt)
+                xTt = jnp.where(mask[end], fixed[end], xTt)
                 return x0t, xTt, tt
 
             def hB(v):
@@ -388,7 +460,7 @@ class CollocationNLP(AbstractNLP):
                     out = out + (jnp.dot(nu_b, b) if path_linear else _phr_inequality(nu_b, b, mu))
                 return out
 
-            vB = jnp.concatenate([Xt[0], Xt[-1], jnp.atleast_1d(Tt)])
+            vB = jnp.concatenate([Xt[0], Xt[end], jnp.atleast_1d(Tt)])
             if constraints_only:
                 HB = jnp.zeros((2 * n + 1,) * 2, z.dtype)
             else:
@@ -400,8 +472,8 @@ class CollocationNLP(AbstractNLP):
                 # The interior point's eliminated slacks of b, as for the path constraints.
                 Jb = lin.JB[1 + nh :] if lin is not None else jax.jacfwd(bB)(vB)
                 HB = HB + jnp.einsum("ai,a,aj->ij", Jb, sigma_b, Jb)
-            Pd = Pd.at[0, :n, :n].add(HB[:n, :n]).at[-1, :n, :n].add(HB[n : 2 * n, n : 2 * n])
-            Cd = Cd.at[0, :n].add(HB[:n, 2 * n]).at[-1, :n].add(HB[n : 2 * n, 2 * n])
+            Pd = Pd.at[0, :n, :n].add(HB[:n, :n]).at[end, :n, :n].add(HB[n : 2 * n, n : 2 * n])
+            Cd = Cd.at[0, :n].add(HB[:n, 2 * n]).at[end, :n].add(HB[n : 2 * n, 2 * n])
             Dd = Dd + HB[2 * n, 2 * n]
 
         if bound_terms:
@@ -569,37 +641,58 @@ def _finite_abs(a):
     return jnp.where(jnp.isfinite(a), jnp.abs(a), 0.0)
 
 
+def _unpadded(tr: Transcription, values, fill):
+    """`values` (M, ...) with `fill` at a padded transcription's padded points."""
+    pad = tr.point_pad()
+    if pad is None:
+        return values
+    return jnp.where(pad.reshape(pad.shape + (1,) * (values.ndim - 1)), fill, values)
+
+
 def _evaluate_points(ocp: OCP, tr: Transcription, X, U, T, p):
+    """Unscaled point values (t, dynamics F, cost, path g, boundary h, path equalities e); on a
+    padded transcription padded points give F = 0, g = -1, e = 0 (the NLP's neutral values)
+    and the boundary terms read the real final node."""
     t = T * tr.point_tau()
+    end = tr.end_point()
+    xT = X[end]
+    if tr.padded:
+        # Padded points are evaluated at the real final node (finite values, masked below).
+        pad = tr.point_pad()[:, None]
+        X, U = jnp.where(pad, X[end], X), jnp.where(pad, U[end], U)
     F = jax.vmap(lambda ti, xi, ui: ocp.dynamics(ti, xi, ui, p))(t, X, U)
+    F = _unpadded(tr, F, 0.0)
     if ocp.running_cost is not None:
         L = jax.vmap(lambda ti, xi, ui: ocp.running_cost(ti, xi, ui, p))(t, X, U)
-        running = T * jnp.dot(tr.quadrature_weights(), L)
+        # Padded weights are zero; the `where` also keeps a non-finite value there out.
+        running = T * jnp.dot(tr.quadrature_weights(), _unpadded(tr, L, 0.0))
     else:
         running = jnp.zeros((), X.dtype)
-    terminal = ocp.terminal_cost(T, X[0], X[-1], p) if ocp.terminal_cost is not None else 0.0
+    terminal = ocp.terminal_cost(T, X[0], xT, p) if ocp.terminal_cost is not None else 0.0
     if ocp.path_constraints is not None:
         g = jax.vmap(lambda ti, xi, ui: jnp.atleast_1d(ocp.path_constraints(ti, xi, ui, p)))(
             t, X, U
         )
+        g = _unpadded(tr, g, -1.0)
     else:
         g = jnp.zeros((tr.num_points, 0), X.dtype)
     if ocp.path_equalities is not None:
         e = jax.vmap(lambda ti, xi, ui: jnp.atleast_1d(ocp.path_equalities(ti, xi, ui, p)))(t, X, U)
+        e = _unpadded(tr, e, 0.0)
     else:
         e = jnp.zeros((tr.num_points, 0), X.dtype)
     if ocp.boundary_constraints is not None:
-        h = jnp.atleast_1d(ocp.boundary_constraints(T, X[0], X[-1], p))
+        h = jnp.atleast_1d(ocp.boundary_constraints(T, X[0], xT, p))
     else:
         h = jnp.zeros((0,), X.dtype)
     return t, F, terminal + running, g, h, e
 
 
-def _boundary_inequality_values(ocp: OCP, X, T, p):
-    """b(T, x(0), x(T), p), or an empty array."""
+def _boundary_inequality_values(ocp: OCP, X, T, p, end=-1):
+    """b(T, x(0), x(T), p), or an empty array (`end`: the row of x(T) in X)."""
     if ocp.boundary_inequalities is None:
         return jnp.zeros((0,), X.dtype)
-    return jnp.atleast_1d(ocp.boundary_inequalities(T, X[0], X[-1], p))
+    return jnp.atleast_1d(ocp.boundary_inequalities(T, X[0], X[end], p))
 
 
 def _scaling(ocp: OCP, r, tr: Transcription, X0, U0, T0, p, setup) -> Scaling:
@@ -640,15 +733,20 @@ def _build_nlp(
 def _bounds(nlp: CollocationNLP):
     s, r = nlp.s, nlp.r
     free = ~jnp.asarray(nlp.fixed_mask())
+    end = nlp.tr.end_point()
     # State bounds at every point; the first and last points also meet x0_bounds / xT_bounds.
     lo = jnp.broadcast_to(r.state_lo, (nlp.M, nlp.n))
     hi = jnp.broadcast_to(r.state_hi, (nlp.M, nlp.n))
-    lo = lo.at[0].max(r.x0_lo).at[-1].max(r.xT_lo)
-    hi = hi.at[0].min(r.x0_hi).at[-1].min(r.xT_hi)
+    lo = lo.at[0].max(r.x0_lo).at[end].max(r.xT_lo)
+    hi = hi.at[0].min(r.x0_hi).at[end].min(r.xT_hi)
     xl = jnp.where(free, (lo - s.x_center) / s.x_scale, -jnp.inf)
     xh = jnp.where(free, (hi - s.x_center) / s.x_scale, jnp.inf)
     ul = jnp.broadcast_to((r.control_lo - s.u_center) / s.u_scale, (nlp.M, nlp.m))
     uh = jnp.broadcast_to((r.control_hi - s.u_center) / s.u_scale, (nlp.M, nlp.m))
+    # Padded points are free: their states copy the final node through the padded defects, and
+    # a bound there would duplicate the final node's (a degenerate active set).
+    xl, xh = _unpadded(nlp.tr, xl, -jnp.inf), _unpadded(nlp.tr, xh, jnp.inf)
+    ul, uh = _unpadded(nlp.tr, ul, -jnp.inf), _unpadded(nlp.tr, uh, jnp.inf)
     lo = [xl.ravel(), ul.ravel()]
     hi = [xh.ravel(), uh.ravel()]
     if nlp.free_time:

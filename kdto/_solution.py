@@ -16,7 +16,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from kdto import _io
 from kdto._serialize import SCHEMA_VERSION, provenance
-from kdto._transcription import Transcription
+from kdto._transcription import Transcription, pad_mesh
 
 
 class RESULTS(enum.IntEnum):
@@ -255,3 +255,106 @@ def load_solution(path: str | os.PathLike):
             raise ValueError(f"{path}: missing array {fld.name!r}")
         kw[fld.name] = jnp.asarray(data[fld.name])
     return Solution(**kw, iterations=its, multipliers=mult, transcription=tr)
+
+
+# -- padded meshes (`kdto.solve(pad_to=...)`; the layout is `kdto._transcription`'s) --------
+
+
+def _z_rows(z, rows: int, num_points: int, n: int, m: int):
+    """The entries of a z-shaped vector (X (M, n), U (M, m), then T if free) at the first
+    `rows` points: X and U rows are cut, a trailing T is kept."""
+    M = num_points
+    return jnp.concatenate([z[: rows * n], z[M * n : M * n + rows * m], z[M * (n + m) :]])
+
+
+def _z_pad(z, rows: int, num_points: int, n: int, m: int):
+    """A z-shaped vector on `num_points` points from one on `rows` points: zero X and U rows
+    appended, a trailing T kept."""
+    pad = num_points - rows
+    X, U = z[: rows * n].reshape(rows, n), z[rows * n : rows * (n + m)].reshape(rows, m)
+    X = jnp.concatenate([X, jnp.zeros((pad, n), z.dtype)])
+    U = jnp.concatenate([U, jnp.zeros((pad, m), z.dtype)])
+    return jnp.concatenate([X.ravel(), U.ravel(), z[rows * (n + m) :]])
+
+
+def strip_padding(sol: Solution, num_segments: int, num_states: int) -> Solution:
+    """The `Solution` of a padded solve cut back to its real mesh of `num_segments` segments
+    (its first points, defect rows and segments; `num_states`: the solved (core) problem's
+    states, of `z`'s layout)."""
+    tr = sol.transcription
+    stride = tr.node_stride
+    M, D = num_segments * stride + 1, num_segments * stride
+    Mb = tr.num_points
+    n, m = num_states, sol.u.shape[-1]
+    mult = sol.multipliers
+    mult = dataclasses.replace(
+        mult,
+        defects=mult.defects[:D],
+        path=mult.path[:M],
+        path_equality=mult.path_equality[:M],
+        lower=_z_rows(mult.lower, M, Mb, n, m),
+        upper=_z_rows(mult.upper, M, Mb, n, m),
+    )
+    real = Transcription(
+        method=tr.method, num_segments=num_segments, mesh=tr.mesh[: num_segments + 1]
+    )
+    return dataclasses.replace(
+        sol,
+        t=sol.t[:M],
+        x=sol.x[:M],
+        u=sol.u[:M],
+        xdot=sol.xdot[:M],
+        multipliers=mult,
+        z=_z_rows(sol.z, M, Mb, n, m),
+        segment_error=sol.segment_error[:num_segments],
+        transcription=real,
+    )
+
+
+def pad_solution(sol: Solution, num_segments: int) -> Solution:
+    """An (unbatched, unpadded) `Solution` in the layout of its mesh padded to `num_segments`
+    segments, as a warm start of a padded solve: padded points copy the final point (t, x; u
+    and xdot zero), multipliers, z's padded entries and segment errors are zero."""
+    tr = sol.transcription
+    stride = tr.node_stride
+    M = tr.num_points
+    Mb, Db = num_segments * stride + 1, num_segments * stride
+    m = sol.u.shape[-1]
+    # z = (X (M, ns), U (M, m)[, T]): ns, the core problem's states, from its size.
+    ns = (sol.z.shape[0] - sol.z.shape[0] % M) // M - m
+
+    def rows(a, total, fill=None):
+        extra = total - a.shape[0]
+        tail = (
+            jnp.zeros((extra,) + a.shape[1:], a.dtype)
+            if fill is None
+            else (jnp.broadcast_to(fill, (extra,) + a.shape[1:]))
+        )
+        return jnp.concatenate([a, tail])
+
+    mult = sol.multipliers
+    mult = dataclasses.replace(
+        mult,
+        defects=rows(mult.defects, Db),
+        path=rows(mult.path, Mb),
+        path_equality=rows(mult.path_equality, Mb),
+        lower=_z_pad(mult.lower, M, Mb, ns, m),
+        upper=_z_pad(mult.upper, M, Mb, ns, m),
+    )
+    padded = Transcription(
+        method=tr.method,
+        num_segments=num_segments,
+        mesh=jnp.asarray(pad_mesh(np.asarray(tr.mesh), num_segments), tr.mesh.dtype),
+        padded=True,
+    )
+    return dataclasses.replace(
+        sol,
+        t=rows(sol.t, Mb, sol.t[-1]),
+        x=rows(sol.x, Mb, sol.x[-1]),
+        u=rows(sol.u, Mb),
+        xdot=rows(sol.xdot, Mb),
+        multipliers=mult,
+        z=_z_pad(sol.z, M, Mb, ns, m),
+        segment_error=rows(sol.segment_error, num_segments),
+        transcription=padded,
+    )

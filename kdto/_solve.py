@@ -34,8 +34,17 @@ from kdto._nlp import (  # noqa: F401 (re-exported for tests and benchmarks)
     _evaluate_points,
     _scaling,
 )
-from kdto._solution import FLOAT32_REACH, RESULTS, Iterations, Multipliers, Solution, status_code
-from kdto._transcription import Transcription, refine_mesh, uniform_mesh
+from kdto._solution import (
+    FLOAT32_REACH,
+    RESULTS,
+    Iterations,
+    Multipliers,
+    Solution,
+    pad_solution,
+    status_code,
+    strip_padding,
+)
+from kdto._transcription import Transcription, pad_mesh, refine_mesh, uniform_mesh
 from kdto.multiphase import MultiPhaseOCP
 from kdto.ocp import OCP, validate_parameters
 from kdto.solvers import driver
@@ -53,6 +62,9 @@ class _Setup(eqx.Module):
     solver: AbstractSolver = eqx.field(static=True)
     state_scale: tuple | None = eqx.field(static=True, default=None)
     control_scale: tuple | None = eqx.field(static=True, default=None)
+    #: whether a `Solution` guess of the NLP's layout passes its multipliers (a padded guess of
+    #: another real size has the layout, not the rows: `solve`'s `pad_to`)
+    warm_multipliers: bool = eqx.field(static=True, default=True)
 
 
 def _dtype(dtype: str):
@@ -96,6 +108,13 @@ def _optimize_fwd(perturbed, p, ocp, tr, setup, scaling, start):
 def _optimize_bwd(st: SolverResult, grad_obj, perturbed, p, ocp, tr, setup, scaling, start):
     from kdto._implicit import kkt_vjp
 
+    if tr.padded:
+        # The implicit function theorem's KKT system is built on the static layout of the
+        # eliminated entries; a padded mesh's are data (`kdto._nlp`).
+        raise ValueError(
+            "gradients through a padded solve (pad_to, or solve_refined's buckets) are not "
+            "supported: solve the final mesh again without pad_to to differentiate"
+        )
     zbar = grad_obj.z if grad_obj.z is not None else jnp.zeros_like(st.z)
     tol = jnp.maximum(1e-7, 1e3 * st.barrier)
     pbar = kkt_vjp(
@@ -156,13 +175,26 @@ def _prepare(ocp: OCP, p, guess, tr: Transcription, setup: _Setup):
     T0 = jnp.clip(T0, r0.T_min, r0.T_max)
     scaling = _scaling(ocp, r0, tr, X0, U0, T0, jax.lax.stop_gradient(p), setup)
     nlp0 = _build_nlp(ocp, tr, jax.lax.stop_gradient(p), scaling)
-    z0 = jax.lax.stop_gradient(nlp0.pack(X0, U0, T0))
+    z0 = jax.lax.stop_gradient(_pad_start(nlp0, nlp0.pack(X0, U0, T0)))
     return scaling, z0
 
 
-def _warm_multipliers(ocp: OCP, guess, scaling: Scaling, z0):
+def _pad_start(nlp: CollocationNLP, z0):
+    """On a padded mesh, the start with zero padded controls: at the minimum of their
+    regularization, where they stay (`kdto._nlp`).  (Padded states are never read.)"""
+    pad = nlp.tr.point_pad()
+    if pad is None:
+        return z0
+    Z, Tt = nlp.split(z0)
+    Z = Z.at[:, nlp.n :].set(jnp.where(pad[:, None], 0.0, Z[:, nlp.n :]))
+    return nlp.join(Z, Tt)
+
+
+def _warm_multipliers(ocp: OCP, guess, scaling: Scaling, z0, nlp):
     """The scaled multipliers of a `Solution` used as the guess, when its NLP has this one's
-    layout (same mesh size, method and problem); else `None` (a primal warm start).
+    layout (the same numbers of variables, equality and inequality rows: same mesh size,
+    method and constraints); else `None` (a primal warm start: a `Solution` of another problem
+    on the same mesh, e.g. one with more path constraints, still gives its trajectory).
 
     `Solution.multipliers` are those of the NLP's scaled constraints times the objective
     scale; the constraint scales (state scales from the starting point) may differ a little
@@ -172,19 +204,22 @@ def _warm_multipliers(ocp: OCP, guess, scaling: Scaling, z0):
     m = guess.multipliers
     if m.lower.shape != z0.shape:
         return None
+    lam = jnp.concatenate([m.defects.ravel(), m.boundary, m.path_equality.ravel()])
+    nu = jnp.concatenate([m.path.ravel(), m.boundary_inequality])
+    _, c, g = jax.eval_shape(nlp.evaluate, z0)  # shapes only: nothing enters the solve
+    if lam.shape != c.shape or nu.shape != g.shape:
+        return None
     f = scaling.f_scale
-    warm = KKTMultipliers(
-        lam=jnp.concatenate([m.defects.ravel(), m.boundary, m.path_equality.ravel()]) / f,
-        nu=jnp.concatenate([m.path.ravel(), m.boundary_inequality]) / f,
-        nu_lo=m.lower / f,
-        nu_hi=m.upper / f,
-    )
+    warm = KKTMultipliers(lam=lam / f, nu=nu / f, nu_lo=m.lower / f, nu_hi=m.upper / f)
     return jax.lax.stop_gradient(warm)
 
 
 def _solve_impl(ocp: OCP, p, guess, tr: Transcription, setup: _Setup) -> Solution:
     scaling, z0 = _prepare(ocp, p, guess, tr, setup)
-    warm = _warm_multipliers(ocp, guess, scaling, z0)
+    warm = None
+    if setup.warm_multipliers:
+        nlp0 = _build_nlp(ocp, tr, jax.lax.stop_gradient(p), scaling)
+        warm = _warm_multipliers(ocp, guess, scaling, z0, nlp0)
     st = _optimize(p, ocp, tr, setup, scaling, (z0, warm))
     return _finish(ocp, p, tr, scaling, st)
 
@@ -209,8 +244,11 @@ def _finish(ocp: OCP, p, tr: Transcription, scaling: Scaling, st: SolverResult) 
     zc = _clip(st.z, lo, hi)
     X, U, T = nlp.unpack(zc)
     t, F, cost, g, h, e = _evaluate_points(ocp, tr, X, U, T, p)
-    b = _boundary_inequality_values(ocp, X, T, p)
+    b = _boundary_inequality_values(ocp, X, T, p, tr.end_point())
     d = tr.defects(X, F, T) / xs
+    seg_pad = tr.segment_pad()
+    # Padded defect rows (x_{k+1} - x_k, zero at a solution) stay out of max_defect.
+    d_real = d if seg_pad is None else jnp.where(jnp.repeat(seg_pad, tr.node_stride)[:, None], 0, d)
     nd = d.size
     lam = st.multipliers.lam
     nh = h.size
@@ -234,7 +272,7 @@ def _finish(ocp: OCP, p, tr: Transcription, scaling: Scaling, st: SolverResult) 
         cost=cost,
         status=status_code(status),
         converged=status == RESULTS.converged,
-        max_defect=jnp.max(jnp.abs(d), initial=zero),
+        max_defect=jnp.max(jnp.abs(d_real), initial=zero),
         max_bound_violation=st.violation.bounds,
         max_path_violation=jnp.max(jnp.maximum(g, 0.0), initial=zero),
         max_boundary_violation=jnp.max(jnp.abs(h), initial=zero),
@@ -310,7 +348,27 @@ def _check_segments(num_segments: int, method: str, ocp: OCP | None, dtype) -> N
         )
 
 
-def _transcription(num_segments, method, mesh, dtype, ocp: OCP | None = None) -> Transcription:
+def _transcription(
+    num_segments, method, mesh, dtype, ocp: OCP | None = None, pad_to: int | None = None
+) -> Transcription:
+    """The checked `Transcription` of a solve; with `pad_to`, its mesh padded with zero-width
+    segments to `pad_to` segments (`kdto._transcription`)."""
+    tr = _real_transcription(num_segments, method, mesh, dtype, ocp)
+    if pad_to is None:
+        return tr
+    if isinstance(pad_to, bool) or not isinstance(pad_to, int | np.integer):
+        raise ValueError(f"pad_to must be None or an integer; got {pad_to!r}")
+    if pad_to < tr.num_segments:
+        raise ValueError(
+            f"pad_to = {pad_to} is smaller than the mesh ({tr.num_segments} segments): it must "
+            "be at least the number of segments"
+        )
+    _check_segments(int(pad_to), method, ocp, dtype)
+    padded = jnp.asarray(pad_mesh(np.asarray(tr.mesh), int(pad_to)), dtype)
+    return Transcription(method=method, num_segments=int(pad_to), mesh=padded, padded=True)
+
+
+def _real_transcription(num_segments, method, mesh, dtype, ocp: OCP | None = None):
     if mesh is not None:
         mesh = np.asarray(mesh, dtype=np.float64)
         if (
@@ -375,6 +433,7 @@ def solve(
     state_scale=None,
     control_scale=None,
     throw: bool = False,
+    pad_to: int | None = None,
     **unknown,
 ) -> Solution:
     """Solve an `OCP` by direct collocation (by default with the primal-dual interior point,
@@ -397,6 +456,11 @@ def solve(
       a solve that does not converge raises (`equinox.EquinoxRuntimeError`, from inside the
       compiled solve via `eqx.branched_error_if`, so also under an outer `jit`; under `vmap`
       any member raises), naming the status.
+    - `pad_to`: solve on the mesh padded with zero-width segments to `pad_to` segments (at
+      least the mesh's), so that every mesh of up to `pad_to` segments shares one compiled
+      solver (`solve_refined`'s `buckets`).  The padded points are neutral (`kdto._nlp`): the
+      optimum is the unpadded one, and the `Solution` is on the real mesh.  Gradients through
+      a padded solve are not supported.
 
     **Returns:** a `Solution`; check `status` / `converged`.
 
@@ -418,7 +482,7 @@ def solve(
     if isinstance(ocp, MultiPhaseOCP):
         kw = dict(num_segments=num_segments, method=method, guess=guess, mesh=mesh)
         kw.update(solver=solver, dtype=dtype, state_scale=state_scale)
-        kw.update(control_scale=control_scale, throw=throw)
+        kw.update(control_scale=control_scale, throw=throw, pad_to=pad_to)
         return ocp.split(solve(ocp.ocp, p, **kw))
     _check_ocp(ocp)
     setup = _make_setup(ocp, solver, state_scale, control_scale)
@@ -427,11 +491,28 @@ def solve(
     p = {} if p is None else p
     validate_parameters(ocp, p, dtype=dtype)
     guess = _check_guess(ocp, guess)
-    tr = _transcription(num_segments, method, mesh, dtype, ocp)
+    tr = _transcription(num_segments, method, mesh, dtype, ocp, pad_to)
     ocp, guess, setup = _lowered(ocp, guess, setup, dtype)
+    real = int(tr.num_real_segments())
+    if (
+        tr.padded
+        and isinstance(guess, Solution)
+        and guess.T.ndim == 0
+        and not guess.transcription.padded
+        and guess.num_segments <= tr.num_segments
+    ):
+        # The guess padded to the same size, so that every solve of a bucket has one signature
+        # (the guess's shapes are part of it); its multipliers pass only from a mesh of the
+        # same real size, as they would unpadded (`_warm_multipliers` compares the sizes).
+        setup = dataclasses.replace(setup, warm_multipliers=guess.num_segments == real)
+        guess = pad_solution(guess, tr.num_segments)
     args = (_cast(ocp, dtype), _cast(p, dtype), _cast(guess, dtype), tr, setup, bool(throw))
-    with _closure_hint(ocp), _compile_log(f"kdto.solve, {tr.num_segments} segments", setup):
-        return _solve_jit(*args)
+    what = f"kdto.solve, {real} segments" + (f" padded to {tr.num_segments}" if tr.padded else "")
+    with _closure_hint(ocp), _compile_log(what, setup):
+        sol = _solve_jit(*args)
+    if tr.padded:
+        sol = strip_padding(sol, real, ocp.num_states)
+    return sol
 
 
 _COMPILE_EVENTS = {
@@ -656,6 +737,30 @@ def _batch_inputs(
     return _cast(ocp, dtype), _cast(p_batch, dtype), _cast(guess, dtype), tr, setup
 
 
+#: `solve_refined`'s default mesh-size buckets: none below `max_segments`, so every solve pads
+#: to `max_segments` (`_bucket_ladder`).  Measured (benchmarks/results/buckets.json, 8 -> 64
+#: segments on 2 CPU cores): 2 compiled solvers and 87 s cold, against 4 and 128 s unpadded
+#: and 3 and 134 s for the ladder (16, 64, 256, 1024); a compile costs tens of seconds, the
+#: padded points milliseconds per iteration.
+DEFAULT_BUCKETS = ()
+
+
+def _bucket_ladder(buckets, max_segments: int) -> tuple[int, ...]:
+    """The sizes the refinement pads to: `buckets` below `max_segments`, then `max_segments`
+    itself (no mesh grows past it, so a larger bucket would only pad more); `()` for `None`."""
+    if buckets is None:
+        return ()
+    sizes = sorted({int(b) for b in buckets})
+    if any(b < 1 for b in sizes) or any(isinstance(b, bool) for b in buckets):
+        raise ValueError(f"buckets must be positive integers (or None); got {buckets!r}")
+    return tuple(b for b in sizes if b < max_segments) + (int(max_segments),)
+
+
+def _bucket(num_segments: int, ladder: tuple[int, ...]) -> int | None:
+    """The smallest size of `ladder` that holds `num_segments`, or `None` (no padding)."""
+    return next((b for b in ladder if b >= num_segments), None)
+
+
 def solve_refined(
     ocp: OCP,
     p=None,
@@ -666,15 +771,34 @@ def solve_refined(
     max_rounds: int = 4,
     max_segments: int = 400,
     guess=None,
+    buckets=DEFAULT_BUCKETS,
     **solve_kwargs,
 ) -> tuple[Solution, list[Solution]]:
     """Solve, then bisect every segment whose error estimate (`Solution.segment_error`, in
     scaled units) exceeds `error_tol` and re-solve warm-started, up to `max_rounds` times.
 
-    Returns the last solution and the history.  Each new mesh size compiles anew.
-    `solve_kwargs` (`solver`, `dtype`, ...) go to every `solve`.
+    Returns the last solution and the history.  `solve_kwargs` (`solver`, `dtype`, ...) go to
+    every `solve`.
+
+    **Compiles.** A solver is compiled per mesh size (and guess layout); to share them, every
+    solve pads its mesh (`solve(..., pad_to=...)`: zero-width segments that leave the optimum
+    unchanged) to the smallest of `buckets` that holds it, the ladder being `buckets` below
+    `max_segments` and then `max_segments` itself, and pads its `Solution` guess to the same
+    size.  The default, `()`, pads every solve to `max_segments`: two compiled solvers (the
+    first solve from no guess, then every warm-started one) however many rounds, for up to
+    `max_segments / num_segments` times the points per iteration.  A ladder such as
+    `(64, 256, 1024)` bounds that factor (by 4 above 64 segments) for a compile per bucket;
+    `buckets=None` solves each mesh at its own size (each new size compiles anew).
+    Gradients through a padded solve are not supported (`solve`'s `pad_to`).
     """
-    sol = solve(ocp, p, num_segments=num_segments, method=method, guess=guess, **solve_kwargs)
+    ladder = _bucket_ladder(buckets, max_segments)
+
+    def run(**kw):
+        mesh = kw.get("mesh", solve_kwargs.get("mesh"))
+        size = num_segments if mesh is None else np.size(mesh) - 1
+        return solve(ocp, p, method=method, pad_to=_bucket(size, ladder), **kw, **solve_kwargs)
+
+    sol = run(num_segments=num_segments, guess=guess)
     history = [sol]
     for _ in range(max_rounds):
         err = np.asarray(jnp.max(sol.segment_error, axis=1))
@@ -683,6 +807,6 @@ def solve_refined(
         mesh = refine_mesh(np.asarray(sol.transcription.mesh), err, error_tol, max_segments)
         if mesh.size - 1 == sol.num_segments:
             break
-        sol = solve(ocp, p, method=method, guess=sol, mesh=mesh, **solve_kwargs)
+        sol = run(guess=sol, mesh=mesh)
         history.append(sol)
     return sol, history

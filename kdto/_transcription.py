@@ -13,6 +13,14 @@ Defects (both are zero at a solution):
 - Hermite-Simpson: $x_{k+1/2} - \tfrac12(x_k + x_{k+1}) - \tfrac{h_k}{8}(f_k - f_{k+1})$ and
   $x_{k+1} - x_k - \tfrac{h_k}{6}(f_k + 4 f_{k+1/2} + f_{k+1})$.
 
+Padding (`pad_mesh`, `padded=True`): a mesh of $N$ segments is carried as one of $N_b \ge N$,
+the real breakpoints followed by zero-width segments $[\dots, \tau_N = 1, 1, \dots, 1]$, so one
+compiled solver serves every $N \le N_b$ (`num_segments` is static, the mesh is data).  With
+$h_k = 0$ the quadrature weights of the padded points vanish, `defect_coefficients` drops the
+padded segments' rows, and `end_point` (the real final node, read by the boundary terms) is
+data too; the NLP makes the padded points inert (`kdto._nlp`), and
+`kdto._solution.strip_padding` cuts a padded `Solution` back to the real mesh.
+
 The running cost uses the matching quadrature (trapezoid / Simpson).  Interpolants, as each
 method defines them: trapezoidal, linear controls and quadratic states; Hermite-Simpson,
 quadratic controls through $u_k, u_{k+1/2}, u_{k+1}$ and cubic Hermite states through
@@ -31,11 +39,13 @@ METHODS = ("trapezoidal", "hermite_simpson")
 
 
 class Transcription(eqx.Module):
-    """A collocation scheme on a mesh (static: method and size; the mesh is an array)."""
+    """A collocation scheme on a mesh (static: method and size; the mesh is an array).  With
+    `padded`, trailing zero-width segments of the mesh are padding (module docstring)."""
 
     method: str = eqx.field(static=True)
     num_segments: int = eqx.field(static=True)
     mesh: Float[Array, " N+1"]
+    padded: bool = eqx.field(static=True, default=False)
 
     def __check_init__(self):
         if self.method not in METHODS:
@@ -53,6 +63,34 @@ class Transcription(eqx.Module):
     @property
     def node_stride(self) -> int:
         return 1 if self.method == "trapezoidal" else 2
+
+    # -- padding (module docstring) ------------------------------------------------------------
+    def segment_pad(self):
+        """Which segments are padding, (N,) bool (`None` on an unpadded transcription)."""
+        if not self.padded:
+            return None
+        return jnp.diff(self.mesh) <= 0
+
+    def point_pad(self):
+        """Which collocation points are padding, (M,) bool (`None` unpadded): every point of a
+        zero-width segment but its first node (the last real node, or a copy of it)."""
+        seg = self.segment_pad()
+        if seg is None:
+            return None
+        per = jnp.repeat(seg, self.node_stride)
+        return jnp.concatenate([jnp.zeros((1,), bool), per])
+
+    def num_real_segments(self):
+        """The segments of positive width: `num_segments` unpadded (an int), else an array."""
+        if not self.padded:
+            return self.num_segments
+        return jnp.sum(~self.segment_pad())
+
+    def end_point(self):
+        """Index of the real final node: `num_points - 1` unpadded (an int), else an array."""
+        if not self.padded:
+            return self.num_points - 1
+        return self.node_stride * self.num_real_segments()
 
     def point_tau(self) -> Float[Array, " M"]:
         """Normalised times of the collocation points."""
@@ -89,22 +127,32 @@ class Transcription(eqx.Module):
         $\tilde G = T f / x_s$ and $j(k, p)$ the segment's points.
 
         Returns `cx` (R, P), `cg` (N, R, P) and the point indices `sp` (N, P) (numpy, static).
+        On a padded mesh `cx` is (N, R, P), zero for padded segments: their rows vanish
+        identically (the padded states are eliminated, `kdto._nlp`), so they get no
+        multipliers and add nothing to the KKT system.
         """
         d = jnp.diff(self.mesh)
         k = np.arange(self.num_segments)
         if self.method == "trapezoidal":
             cx = jnp.asarray([[-1.0, 1.0]], d.dtype)
             cg = -0.5 * d[:, None, None] * jnp.ones((1, 1, 2), d.dtype)
-            return cx, cg, np.stack([k, k + 1], 1)
-        cx = jnp.asarray([[-0.5, 1.0, -0.5], [-1.0, 0.0, 1.0]], d.dtype)
-        base = jnp.asarray([[-1 / 8, 0.0, 1 / 8], [-1 / 6, -4 / 6, -1 / 6]], d.dtype)
-        return cx, d[:, None, None] * base[None], np.stack([2 * k, 2 * k + 1, 2 * k + 2], 1)
+            sp = np.stack([k, k + 1], 1)
+        else:
+            cx = jnp.asarray([[-0.5, 1.0, -0.5], [-1.0, 0.0, 1.0]], d.dtype)
+            base = jnp.asarray([[-1 / 8, 0.0, 1 / 8], [-1 / 6, -4 / 6, -1 / 6]], d.dtype)
+            cg = d[:, None, None] * base[None]
+            sp = np.stack([2 * k, 2 * k + 1, 2 * k + 2], 1)
+        if self.padded:
+            cx = jnp.where(self.segment_pad()[:, None, None], 0.0, cx[None])
+        return cx, cg, sp
 
     # -- interpolation -----------------------------------------------------------------------
     def _locate(self, tau):
-        k = jnp.clip(jnp.searchsorted(self.mesh, tau, side="right") - 1, 0, self.num_segments - 1)
+        # On a padded mesh tau = 1 would land on a zero-width segment: clip to the real ones.
+        last = self.num_real_segments() - 1
+        k = jnp.clip(jnp.searchsorted(self.mesh, tau, side="right") - 1, 0, last)
         d = self.mesh[k + 1] - self.mesh[k]
-        return k, (tau - self.mesh[k]) / d, d
+        return k, (tau - self.mesh[k]) / jnp.where(d > 0, d, 1.0), d
 
     def interpolate(self, X, U, F, T, t) -> tuple[Array, Array]:
         """States and controls at times `t` (scalar or array), the way the method defines them."""
@@ -166,6 +214,18 @@ class Transcription(eqx.Module):
             return T * d[k] * jnp.sum(gw[:, None] * jnp.abs(xd - f), axis=0)
 
         return jax.vmap(seg)(jnp.arange(self.num_segments))
+
+
+def cx_spec(cx) -> str:
+    """The einsum subscripts of `defect_coefficients`' `cx`: "rp" (shared by the segments) or,
+    on a padded mesh, "krp" (per segment)."""
+    return "krp" if cx.ndim == 3 else "rp"
+
+
+def pad_mesh(mesh, size: int):
+    """`mesh` (N + 1 breakpoints) followed by `size - N` zero-width segments at 1."""
+    mesh = np.asarray(mesh, dtype=np.float64)
+    return np.concatenate([mesh, np.ones(size + 1 - mesh.size)])
 
 
 def uniform_mesh(num_segments: int, dtype) -> Array:

@@ -99,7 +99,7 @@ def test_bad_values_are_one_line_exit_2(argv, words, capsys, stub_solve):
 def test_every_flag_has_help():
     ap = cli._parser()
     subs = [a for a in ap._actions if isinstance(a, argparse._SubParsersAction)][0]
-    assert set(subs.choices) == {"solve", "simulate", "demo", "scenarios", "robust"}
+    assert set(subs.choices) == {"solve", "simulate", "demo", "scenarios", "robust", "warmup"}
     for name, p in [("kdto", ap), *subs.choices.items()]:
         for a in p._actions:
             if isinstance(a, argparse._SubParsersAction):
@@ -134,6 +134,28 @@ def test_quiet_and_verbose(argv, shown, hidden, tmp_path, capsys, stub_solve):
         if "WARNING-LINE" in shown:
             assert "WARNING-LINE" in cap.err and "WARNING-LINE" not in cap.out
     assert stub_solve[0][1]["quiet"] is (argv == ["-q"])
+
+
+def test_warmup_runs_each_scenario_and_size_into_a_temporary_folder(
+    tmp_path, capsys, monkeypatch, stub_solve
+):
+    """`kdto warmup A B --segments 20 30` plans every (scenario, size) once, figures off, into a
+    temporary folder that is gone afterwards, and names the cache; an unknown name fails in
+    one line before anything runs."""
+    monkeypatch.setattr(cli, "_setup_jax", lambda: tmp_path / "cache")
+    argv = ["warmup", "paper-4.1", "paper-4.1-min-force", "--segments", "20", "30"]
+    assert cli.main(argv) == 0
+    got = [(name, kw["segments"], kw["figures"]) for name, kw in stub_solve]
+    assert got == [
+        ("paper-4.1", 20, False), ("paper-4.1", 30, False),
+        ("paper-4.1-min-force", 20, False), ("paper-4.1-min-force", 30, False),
+    ]  # fmt: skip
+    outs = {kw["out"] for _, kw in stub_solve}
+    assert len(outs) == 4 and not any(Path(o).exists() for o in outs)
+    assert str(tmp_path / "cache") in capsys.readouterr().out
+    stub_solve.clear()
+    assert cli.main(["warmup", "paper-4.1", "nope"]) == 2
+    assert "nope" in _one_line(capsys.readouterr().err) and stub_solve == []
 
 
 def test_the_cli_is_thin_and_the_simulator_does_not_import_it():

@@ -209,6 +209,44 @@ def test_factor_reuse_solves_the_same_system():
     np.testing.assert_allclose(np.asarray(resolve(g1)), np.asarray(d1), rtol=1e-12, atol=1e-14)
 
 
+def test_inertia_correction_tries_no_shift_first():
+    """`regularized_step(try_zero=...)` follows IPOPT's inertia correction: where the matrix is
+    already positive definite no shift is used even after a large earlier one (the old schedule
+    starts from a third of it); an indefinite matrix gets 1e-4 times a power of 100 when there
+    was no earlier shift; `try_zero` false keeps the old schedule."""
+    ocp = RICH
+    setup = _solve._Setup(IPM)
+    tr = _solve._transcription(10, "hermite_simpson", None, jnp.float64)
+    r = ocp.resolve({}, jnp.float64)
+    X0, U0, T0 = _solve._initial_guess(ocp, r, tr, None)
+    T0 = jnp.clip(T0, r.T_min, r.T_max)
+    nlp = _solve._build_nlp(ocp, tr, {}, _solve._scaling(ocp, r, tr, X0, U0, T0, {}, setup))
+    z = barrier.interior_point(nlp.pack(X0, U0, T0), nlp.lower, nlp.upper)
+    mult = KKTMultipliers(
+        lam=jnp.zeros(nlp.evaluate(z)[1].size),
+        nu=jnp.zeros(0),
+        nu_lo=jnp.zeros_like(z),
+        nu_hi=jnp.zeros_like(z),
+    )
+    system = nlp.newton_system(z, mult, 1e3, bound_terms=False, gauss_newton=True)
+    hold = jnp.zeros(z.shape, bool)
+    g = jnp.cos(jnp.arange(z.size, dtype=z.dtype))
+    step = functools.partial(barrier.regularized_step, nlp, system, hold=hold, g=g)
+    pd = jnp.full(z.shape, 1.0)
+    d_new, delta_new, ok_new = step(pd, delta_prev=1.0, try_zero=jnp.bool_(True))
+    d_ref, delta_ref, _ = step(pd, delta_prev=0.0)
+    _, delta_old, _ = step(pd, delta_prev=1.0)
+    _, delta_forced, _ = step(pd, delta_prev=1.0, try_zero=jnp.bool_(False))
+    assert bool(ok_new) and float(delta_new) == 0.0 == float(delta_ref)
+    np.testing.assert_allclose(np.asarray(d_new), np.asarray(d_ref), rtol=1e-12, atol=1e-14)
+    assert float(delta_old) == pytest.approx(1.0 / 3.0) == float(delta_forced)
+    # Indefinite: a shift is needed; without an earlier one IPOPT's 1e-4, 1e-2, 1, ... .
+    neg = jnp.full(z.shape, -3.0)
+    _, delta_ind, ok_ind = step(neg, delta_prev=0.0, try_zero=jnp.bool_(True))
+    k = np.log(float(delta_ind) / 1e-4) / np.log(100.0)
+    assert bool(ok_ind) and float(delta_ind) > 0 and k == pytest.approx(round(k), abs=1e-9)
+
+
 def test_path_inequality_gives_the_optimum_of_the_same_limit_as_a_state_bound():
     """v <= 1.2 as a path inequality (slacks) and as a state bound are the same discrete problem:
     same optimum and trajectory, the closed-form cost 15.36 (the kinks t = 1/4, 3/4 are mesh

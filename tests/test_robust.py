@@ -198,6 +198,27 @@ def test_cli_robust_rejects_bad_values(tmp_path, capsys):
     assert "batch" in capsys.readouterr().err
 
 
+def test_figure_draws_histograms_and_attitude_envelopes(tmp_path):
+    """The study's figure from `evaluate`-shaped metrics and series (no solve): three histograms
+    and, with the series, the base-attitude envelope panel."""
+    from kdto.detumble.robust import study
+
+    rng = np.random.default_rng(0)
+    metrics = {k: {m: rng.random(8) for m in study.ev.METRICS} for k in study.PLANS}
+    t = np.linspace(0.0, 5.0, 11)
+    series = {
+        k: {"t_s": t, "base_rotation_angle_rad": np.outer(1 + rng.random(8), t / 30)}
+        for k in study.PLANS
+    }
+    a = study.figure(metrics, tmp_path / "a.png", "t")
+    b = study.figure(metrics, tmp_path / "b.png", "t", series=series)
+    import imageio.v3 as iio
+
+    wa, wb = iio.imread(a).shape[1], iio.imread(b).shape[1]
+    assert wb > 1.25 * wa  # the fourth panel
+    assert iio.imread(b).std() > 5
+
+
 # -- slow: solves ----------------------------------------------------------------------------
 
 

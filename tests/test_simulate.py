@@ -250,15 +250,20 @@ def test_mjx_and_the_c_engine_agree_on_the_plan(executed, executed_cpu):
     assert b["engine"] == "mujoco" and a["engine"] == "mjx"
 
 
-def test_batch_members_are_independent_and_masses_are_per_case(plans, executed, sim):
+def test_batch_members_are_independent_and_masses_are_per_case(plans, executed, sim, capsys):
     """The batch vmaps over the model's mass fields: the same plan on the nominal and on a 20 %
     heavier target in one batch; the nominal member reproduces the earlier batch (vmap ==
-    loop), the heavier one moves the base differently (the feedback carries the extra load)."""
+    loop), the heavier one moves the base differently (the feedback carries the extra load).
+    This run also shows the progress bar, which counts every record and changes nothing."""
     plan = plans["paper-4.1"]
     nominal = S.mass_properties(plan)
     assert nominal == plan.mass_properties and nominal["target_mass"] == float(plan.target_mass)
     heavy = dict(nominal, target_mass=120.0, target_inertia=[24.0, 24.0, 24.0])
-    a, b = S.simulate([plan, plan], mass_properties=[nominal, heavy], simulator=sim)
+    capsys.readouterr()
+    a, b = S.simulate([plan, plan], mass_properties=[nominal, heavy], simulator=sim, progress=True)
+    n = sim.n_records + 1
+    last = capsys.readouterr().err.replace("\r", "\n").strip().splitlines()[-1]
+    assert "MJX rollout, 2 case(s)" in last and f"{n}/{n}" in last, last
     np.testing.assert_allclose(a["qpos"], executed[0]["qpos"], rtol=0, atol=1e-12)
     assert b["mass_properties"]["target_mass"] == 120.0
     assert np.abs(np.asarray(b["base_position_m"]) - a["base_position_m"]).max() > 1e-4

@@ -105,3 +105,16 @@ def test_a_warm_start_carries_the_multipliers_and_restarts_at_the_optimum():
     np.testing.assert_allclose(
         np.asarray(warm.multipliers.path), np.asarray(cold.multipliers.path), atol=1e-3
     )
+
+
+def test_a_solution_of_another_problem_on_the_same_mesh_is_a_primal_warm_start():
+    """The guess's multipliers go to the solver only when their rows are this problem's: the
+    block move without the speed limit, on the same 8 segments, starts the speed-limited one
+    from its trajectory alone (it used to hand over multipliers of the wrong size, a
+    broadcasting error inside the solve) and reaches the same optimum as a cold start."""
+    from problems import BLOCK, BLOCK_PATH, BLOCK_PATH_COST
+
+    free = kdto.solve(BLOCK, num_segments=8)
+    warm = kdto.solve(BLOCK_PATH, num_segments=8, guess=free)
+    assert int(warm.status) == RESULTS.converged
+    assert abs(float(warm.cost) - BLOCK_PATH_COST) < 1e-6 * BLOCK_PATH_COST

@@ -12,7 +12,9 @@ nominal, the conservative (largest mass and inertia) and the robust plan (K samp
 disturbance, peak joint torque) and `DIR/figures/SCENARIO_robust.png` (histograms); with
 `--replan DT` it executes the nominal plan open loop and re-solved every DT s from the state
 measured in MJX instead, on N (default 3) true targets, `DIR/SCENARIO.replan.json`.
-`kdto scenarios` lists the scenario names with a line each; `kdto --version` prints the version;
+`kdto warmup SCENARIO... [--segments N...] [--simulate]` runs each scenario once into a
+temporary folder so its compiles land in the persistent cache (a later run of the same shapes
+reads them); `kdto scenarios` lists the scenario names with a line each; `kdto --version` prints the version;
 `-q/--quiet` keeps only warnings and errors, `-v/--verbose` adds debug messages (all through
 the `kdto` logger).
 
@@ -55,7 +57,7 @@ class CLIError(Exception):
 def _setup_jax():
     from kdto.config import setup
 
-    setup()
+    return setup()
 
 
 def _check_scenario(name: str) -> None:
@@ -112,7 +114,9 @@ def cmd_simulate(args):
     from kdto.detumble import sim as sim
 
     try:
-        paths = sim.simulate_scenario(args.scenario, out=args.out, segments=args.segments)
+        paths = sim.simulate_scenario(
+            args.scenario, out=args.out, segments=args.segments, progress=not args.quiet
+        )
     except _io.FileFormatError as e:
         raise CLIError(f"bad plan file: {e}") from None
     _wrote(paths)
@@ -183,7 +187,8 @@ def cmd_robust(args):
     paths = [St.write(doc, out / f"{name}.robust.json")]
     try:
         title = f"{name}: {args.eval_samples} targets, {args.uncertainty:.0%}, K = {args.samples}"
-        paths.append(St.figure(extra["metrics"], out / "figures" / f"{name}_robust.png", title))
+        fig = out / "figures" / f"{name}_robust.png"
+        paths.append(St.figure(extra["metrics"], fig, title, series=extra["series"]))
     except Exception as e:  # a figure must never lose the JSON
         log.warning("kdto: robust figure failed: %s", e)
     for k in St.PLANS:
@@ -194,6 +199,36 @@ def cmd_robust(args):
             w["p95"], w["max"],
         )  # fmt: skip
     _wrote(paths)
+    return 0
+
+
+def cmd_warmup(args):
+    """Run each named scenario once per segment count into a temporary folder (plan, checks,
+    JSON; with `--simulate` the MJX execution too), so that every compile of those shapes lands
+    in the persistent compilation cache and a later `kdto solve` / `kdto simulate` reads it."""
+    import tempfile
+    import time
+
+    for name in args.scenarios:
+        _check_scenario(name)
+    cache = _setup_jax()
+    if cache is None:
+        raise CLIError("warmup: the persistent compilation cache could not be created")
+    say = (lambda *a: None) if args.quiet else log.info
+    for name in args.scenarios:
+        for n in args.segments:
+            t0 = time.perf_counter()
+            with tempfile.TemporaryDirectory(prefix="kdto-warmup-") as tmp:
+                solve_scenario(name, segments=n, out=tmp, figures=False, quiet=args.quiet)
+                if args.simulate:
+                    quiet_mjx_import()
+                    from kdto.detumble import sim as sim
+
+                    sim.simulate_scenario(
+                        name, out=tmp, segments=n, render=False, progress=not args.quiet
+                    )
+            say(f"kdto warmup: {name}, {n} segments in {time.perf_counter() - t0:.1f} s")
+    print(f"kdto warmup: compiled code cached in {cache}")
     return 0
 
 
@@ -226,7 +261,9 @@ def cmd_demo(args):
             from kdto.detumble import sim as sim
 
             for name in pipeline.DEMO_SCENARIOS:
-                written += sim.simulate_scenario(name, out=out, segments=args.segments)
+                written += sim.simulate_scenario(
+                    name, out=out, segments=args.segments, progress=not args.quiet
+                )
         except ImportError as e:
             log.warning("kdto: simulation skipped (%s)", e)
     print()
@@ -361,6 +398,19 @@ def _parser() -> argparse.ArgumentParser:
     _segments(r)
     _verbosity(r, top=False)
     r.set_defaults(fn=cmd_robust)
+    w = sub.add_parser(
+        "warmup", help="compile the named scenarios' shapes into the persistent cache, ahead of use"
+    )
+    w.add_argument("scenarios", nargs="+", metavar="SCENARIO", help=f"scenario names ({names})")
+    w.add_argument(
+        "--segments", type=_positive_int, nargs="+", default=[50], metavar="N",
+        help="segment counts to compile for (default: 50)",
+    )  # fmt: skip
+    w.add_argument(
+        "--simulate", action="store_true", help="also compile the MJX execution (`kdto simulate`)"
+    )
+    _verbosity(w, top=False)
+    w.set_defaults(fn=cmd_warmup)
     c = sub.add_parser("scenarios", help="list the scenario names with a one-line description")
     _verbosity(c, top=False)
     c.set_defaults(fn=cmd_scenarios)

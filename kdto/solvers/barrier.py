@@ -17,6 +17,9 @@ import jax.numpy as jnp
 _DELTA_MIN = 1e-10
 _TRIES = 20
 _TAU = 0.995
+# IPOPT's first shift without an earlier one (delta_w^0) and its growth then (kappa_w^+bar).
+_DELTA_W0 = 1e-4
+_KAPPA_W_BIG = 100.0
 
 
 def barrier_masks(lo, hi, hold):
@@ -99,12 +102,18 @@ def multiplier_step(slo, shi, d, nu_lo, nu_hi, beta, flo, fhi):
     return dnu_lo, dnu_hi, jnp.minimum(1.0, jnp.minimum(cap(nu_lo, dnu_lo), cap(nu_hi, dnu_hi)))
 
 
-def regularized_step(nlp, system, sigma, hold, g, delta_prev, return_factor=False):
+def regularized_step(nlp, system, sigma, hold, g, delta_prev, return_factor=False, try_zero=None):
     r"""Solve $(H + \Sigma + \delta I) d = -g$ on the stage-structured `system` with the smallest
     shift $\delta$ (tried upwards eightfold from a third of `delta_prev`) for which the factor is
     finite and $d$ a descent direction; `hold` marks variables kept fixed ($d = 0$ there).
     Returns (d, delta, ok); with `ok` false, d is the steepest-descent direction $-g$.  With
-    `return_factor`, also a function solving the same regularized system for another vector."""
+    `return_factor`, also a function solving the same regularized system for another vector.
+
+    `try_zero` (a boolean scalar; `None`: off) follows IPOPT's inertia correction (Sec. 3.1,
+    IC-1 to IC-5) instead: where true, $\delta = 0$ is tried first; then $\delta_{last}/3$
+    ($\delta_{last}$ = `delta_prev`, the last nonzero shift), or $10^{-4}$ when there is none;
+    then eightfold increases (hundredfold without a $\delta_{last}$).  Where false, the
+    schedule above (a failed line search's forced shift)."""
     bZ, bT = nlp.split(sigma)
     hZ, hT = nlp.split(hold)
     system = eqx.tree_at(
@@ -124,9 +133,18 @@ def regularized_step(nlp, system, sigma, hold, g, delta_prev, return_factor=Fals
         dZ, dT = fac.solve(-gZ, -gT)
         d = jnp.where(hold, 0.0, nlp.join(dZ, dT))
         ok = jnp.all(jnp.isfinite(d)) & (jnp.dot(g, d) < 0)
-        return jnp.where(ok, delta, jnp.maximum(8.0 * delta, _DELTA_MIN)), d, ok, k + 1, fac
+        if try_zero is None:
+            nxt = jnp.maximum(8.0 * delta, _DELTA_MIN)
+        else:
+            has_last = delta_prev > _DELTA_MIN
+            first = jnp.where(has_last, jnp.maximum(delta_prev / 3.0, _DELTA_MIN), _DELTA_W0)
+            grow = jnp.where(try_zero & ~has_last, _KAPPA_W_BIG, 8.0) * delta
+            nxt = jnp.where(delta == 0, first, jnp.maximum(grow, _DELTA_MIN))
+        return jnp.where(ok, delta, nxt), d, ok, k + 1, fac
 
     delta0 = jnp.where(delta_prev > _DELTA_MIN, delta_prev / 3.0, 0.0)
+    if try_zero is not None:
+        delta0 = jnp.where(try_zero, 0.0, delta0)
     fac0 = jax.tree_util.tree_map(
         lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(system.factor, delta0)
     )

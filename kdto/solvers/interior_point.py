@@ -30,15 +30,18 @@ d_v = \beta/s - v - \Sigma_s d_s,$$
 
 where $W$ now includes $y^T\nabla^2 g$; $G^T\Sigma_s G$ adds to the point blocks only.  The KKT matrix has the correct
 inertia exactly when this matrix is positive definite (Sylvester), so IPOPT's inertia correction
-becomes: raise $\delta$ until the Cholesky factor is finite.  Unlike the augmented-Lagrangian
+becomes: raise $\delta$ until the Cholesky factor is finite.  As in IPOPT (Sec. 3.1, IC-1 to
+IC-5), each step first tries $\delta = 0$, then $\delta_{last}/3$ (the last nonzero shift) or
+$10^{-4}$ without one, then raises it eightfold (hundredfold without a $\delta_{last}$); an
+exact Newton step wherever the matrix allows it (`inertia_zero_first`).  Unlike the augmented-Lagrangian
 loop, the multipliers move at every iteration and the penalty curvature $\rho\,c\,\nabla^2 c$
 never enters the matrix, so no inner subproblem is solved to completion.
 
 Globalization: IPOPT's filter line search (Sec. 2.3) on $\theta = |c|_1 + |g + s|_1$ and the
 barrier objective $\varphi_\beta$ (its barrier includes $-\beta\sum\log s$), with one second-order correction (Sec. 2.4) when the full step is
 rejected for its infeasibility (same factor, constraint term $\alpha_{max} c(z) + c(z +
-\alpha_{max} d_z)$); a failed line search raises the regularization $\delta$ of the next step
-(there is no restoration phase).  The step is first cut
+\alpha_{max} d_z)$); a failed line search raises the regularization $\delta$ of the next step,
+which then does not try $\delta = 0$ (there is no restoration phase).  The step is first cut
 by the fraction-to-boundary rule ($\tau = 0.995$).  The bound multipliers take
 their own primal-dual step (IPOPT eq. 11) and safeguard (eq. 16).  The barrier weight falls
 superlinearly, $\beta \leftarrow \max(\beta_{min}, \min(0.2\beta, \beta^{1.5}))$, once the barrier
@@ -141,10 +144,14 @@ class InteriorPoint(AbstractSolver):
     - `warm_barrier`: the barrier weight a warm start (a `Solution` as the guess, whose
       multipliers are carried over) begins with; near its own optimum a start at
       `barrier_init` would first pull the iterate away from its active bounds;
+    - `inertia_zero_first`: each step first tries no inertia-correction shift ($\\delta = 0$,
+      IPOPT's IC-1; module docstring); `False`: the step starts from a third of the last
+      step's shift, so a shift once needed decays over several iterations;
     - `linear_solver`: `BlockCholesky()` (default) or `CyclicReduction()`;
     - `verbose`: one line per iteration at INFO on the "kdto" logger (iteration, scaled
       objective, violation, optimality error, barrier weight, step length: negative for a
-      second-order correction, 0 for a rejected step).
+      second-order correction, 0 for a rejected step; then the fraction-to-boundary step
+      length, the bound multipliers' step length and the inertia-correction shift $\\delta$).
     """
 
     constraint_tol: float | None = eqx.field(static=True, default=None)
@@ -158,6 +165,7 @@ class InteriorPoint(AbstractSolver):
     time_release_violation: float = eqx.field(static=True, default=1e-3)
     max_linesearch: int = eqx.field(static=True, default=25)
     warm_barrier: float = eqx.field(static=True, default=1e-6)
+    inertia_zero_first: bool = eqx.field(static=True, default=True)
     linear_solver: AbstractLinearSolver = eqx.field(static=True, default=BlockCholesky())
     verbose: bool = eqx.field(static=True, default=False)
 
@@ -338,9 +346,13 @@ class InteriorPoint(AbstractSolver):
             z, eqx.tree_at(lambda m: m.lam, st.mult, lam), rho, bound_terms=False,
             gauss_newton=True, path_linear=True, path_sigma=sig_s if s.size else None, lin=lin,
         )  # fmt: skip
+        # IPOPT's inertia correction tries delta = 0 first (`regularized_step`); after a failed
+        # line search the next step starts from the raised shift instead.
+        try_zero = (st.fails == 0) if self.inertia_zero_first else None
         dz, delta, ok_dir, resolve = regularized_step(
-            nlp, system, sig, held, kkt_rhs(c, rg), st.delta, return_factor=True
-        )
+            nlp, system, sig, held, kkt_rhs(c, rg), st.delta, return_factor=True,
+            try_zero=try_zero,
+        )  # fmt: skip
 
         def duals(d, c_vec, rg_vec):
             """(d_lambda, d_s, d_y) of the primal step `d` (module docstring)."""
@@ -442,7 +454,9 @@ class InteriorPoint(AbstractSolver):
         stall = jnp.where(improved | (v <= ctol), 0, st.stall + 1)
         fails = jnp.where(ok | converged, 0, st.fails + 1)
         # A failed line search regularizes the next step towards steepest descent.
-        delta1 = jnp.where(ok | converged, delta, jnp.maximum(1e2 * delta, 1e-4))
+        # With `inertia_zero_first` the state keeps the last nonzero shift (IPOPT's delta_w^last).
+        delta_used = jnp.where((delta > 0) | ~self.inertia_zero_first, delta, st.delta)
+        delta1 = jnp.where(ok | converged, delta_used, jnp.maximum(1e2 * delta, 1e-4))
         outer = st.outer + jnp.where(converged, 0, 1)
         # Infeasible: stuck far from feasibility (no 10 % decrease of the violation for
         # `stall_limit` iterations, or five failed line searches, and never below 1e-3).  An
@@ -467,9 +481,10 @@ class InteriorPoint(AbstractSolver):
             # optimality error, the barrier weight of this step and its length (negative: a
             # second-order correction; 0: rejected, or converged).
             log_iteration(
-                "kdto ipm %4d  f %+.8e  viol %.2e  opt %.2e  barrier %.1e  step %+.2e",
+                "kdto ipm %4d  f %+.8e  viol %.2e  opt %.2e  barrier %.1e  step %+.2e  "
+                "max %.2e  dual %.2e  reg %.1e",
                 st.done, st.outer, f, e_p, jnp.maximum(e_d, e_c), beta,
-                jnp.where(ok, jnp.where(use_soc, -alpha, alpha), 0.0),
+                jnp.where(ok, jnp.where(use_soc, -alpha, alpha), 0.0), amax, a_nu, delta,
             )  # fmt: skip
         new = IPState(
             z=z1,

@@ -141,8 +141,10 @@ def evaluate(
     `kdto.detumble.sim.Gains()`), `chunk` (cases per vmapped rollout; the last chunk is
     padded so that one compiled rollout serves all).
 
-    **Returns:** `{name: {metric: (n,) array}}` for the `METRICS`, plus `"wall_time_s"` and
-    `"steps"` (simulated steps per case, per plan).
+    **Returns:** `{"plans": {name: {metric: (n,) array}}}` for the `METRICS`, `"series"`
+    (per plan the record times `t_s` and the base's rotation angle `base_rotation_angle_rad`,
+    (n, records), for the attitude envelopes), `"wall_time_s"` and `"steps"` (simulated steps
+    per case, per plan).
     """
     from kdto.detumble import sim as S
 
@@ -155,6 +157,7 @@ def evaluate(
     gains = gains or S.Gains()
     jobs = [(name, i) for name in records for i in range(n)]
     out = {name: {k: np.zeros(n) for k in METRICS} for name in records}
+    series = {name: {"t_s": None, "base_rotation_angle_rad": [None] * n} for name in records}
     steps = {}
     t0 = time.perf_counter()
     size = min(chunk, len(jobs))
@@ -173,11 +176,15 @@ def evaluate(
             o["base_attitude_disturbance"][i] = a["M_d_attitude"]
             o["peak_joint_torque"][i] = float(np.abs(a["joints"]["torque_N_m"]).max())
             steps[nm] = a["steps"]
+            series[nm]["t_s"] = np.asarray(a["t_s"], dtype=float)
+            series[nm]["base_rotation_angle_rad"][i] = np.asarray(a["base_rotation_angle_rad"])
         if progress is not None:
             progress(min(start + size, len(jobs)), len(jobs))
         log.info("  MJX: %d of %d cases, %.0f s", min(start + size, len(jobs)), len(jobs),
                  time.perf_counter() - t0)  # fmt: skip
-    return {"plans": out, "wall_time_s": time.perf_counter() - t0, "steps": steps}
+    for v in series.values():
+        v["base_rotation_angle_rad"] = np.stack(v["base_rotation_angle_rad"])
+    return {"plans": out, "series": series, "wall_time_s": time.perf_counter() - t0, "steps": steps}
 
 
 def summarize(values) -> dict:

@@ -62,8 +62,12 @@ def study(
     timestep: float = 0.0025,
     chunk: int = 64,
     simulator=None,
+    refine: bool = True,
 ) -> tuple[dict, dict]:
     """Plan (nominal, conservative, robust) and evaluate them in MJX (module docstring).
+    `refine=False` keeps the nominal and conservative plans on `segments` even when a check
+    fails (toy sizes: each refinement compiles the solver again; failed checks are reported in
+    `checks_failed`).
 
     **Returns:** `(doc, extra)`: `doc` the JSON-ready summary (`uncertainty`,
     `samples_evaluated`, one object per plan with `residual_angular_velocity`,
@@ -89,11 +93,12 @@ def study(
     target = p.robot.target
     t_all = time.perf_counter()
     log.info("planning the nominal target (%d segments)", segments)
-    nom = pl.plan(p, config, label="nominal", num_segments=segments, measure_compile=False)
+    kw = dict(num_segments=segments, measure_compile=False, refine=refine)
+    nom = pl.plan(p, config, label="nominal", **kw)
     ct = conservative_target(target, u)
     p_c = eqx.tree_at(lambda q: q.robot, p, p.robot.with_target(ct.mass, ct.inertia))
     log.info("planning the conservative target (%.1f kg)", float(ct.mass))
-    con = pl.plan(p_c, config, label="conservative", num_segments=segments, measure_compile=False)
+    con = pl.plan(p_c, config, label="conservative", **kw)
     S = sample_targets(target, samples, u, seed)
     log.info("planning against %d sampled targets", samples)
     rob = plan_robust(p, S, config, num_segments=segments, guess=nom.solution)
@@ -139,24 +144,28 @@ def study(
         "controller": "kdto.detumble.sim Gains() (5 Hz, zeta 1); feedforward from each plan's "
         "model (robust: the sample-mean wrench), feedback inertia from the simulated target",
     }  # fmt: skip
-    return doc, {"metrics": res["plans"], "plans": plans, "robust": rob, "records": records}
+    extra = {"metrics": res["plans"], "series": res["series"], "plans": plans, "robust": rob}
+    return doc, {**extra, "records": records}
 
 
 def write(doc: dict, path) -> Path:
     return _io.write_json(path, _io.to_jsonable(doc))
 
 
-def figure(metrics: dict, path, title: str = "") -> Path:
+def figure(metrics: dict, path, title: str = "", series: dict | None = None) -> Path:
     """Histograms of residual angular and linear velocity and of the base attitude
-    disturbance, one colour per plan."""
+    disturbance, one colour per plan; with `series` (`evaluate`'s) a fourth panel, the base
+    attitude envelopes: the rotation angle of the base over time, median and 5-95 % band over
+    the true targets, per plan."""
     from kdto.detumble.plotting import _plt, _save
 
     plt = _plt()
     keys = (("residual_angular_velocity", "residual target angular velocity [rad/s]"),
             ("residual_linear_velocity", "residual target linear velocity [m/s]"),
             ("base_attitude_disturbance", "base attitude disturbance |psi_b(T)| [rad]"))  # fmt: skip
-    fig, axes = plt.subplots(1, 3, figsize=(14, 3.8))
-    for ax, (k, label) in zip(axes, keys, strict=True):
+    panels = 3 + (series is not None)
+    fig, axes = plt.subplots(1, panels, figsize=(4.7 * panels, 3.8))
+    for ax, (k, label) in zip(axes, keys, strict=False):
         allv = np.concatenate([np.asarray(metrics[p][k]) for p in metrics])
         bins = np.linspace(0.0, float(allv.max()) * 1.02 + 1e-12, 30)
         for pname in metrics:
@@ -164,6 +173,17 @@ def figure(metrics: dict, path, title: str = "") -> Path:
             ax.hist(v, bins=bins, alpha=0.45, label=f"{pname} (p95 {np.percentile(v, 95):.2e})")
         ax.set_xlabel(label)
         ax.set_ylabel("true targets")
+        ax.legend(fontsize=7)
+    if series is not None:
+        ax = axes[3]
+        for pname, sr in series.items():
+            t, a = np.asarray(sr["t_s"]), np.asarray(sr["base_rotation_angle_rad"])
+            lo, med, hi = np.percentile(a, [5, 50, 95], axis=0)
+            (line,) = ax.plot(t, med, label=f"{pname} (median)")
+            ax.fill_between(t, lo, hi, color=line.get_color(), alpha=0.25, lw=0)
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel("base rotation angle [rad]")
+        ax.set_title("base attitude envelopes (5-95 %)", fontsize=9)
         ax.legend(fontsize=7)
     if title:
         fig.suptitle(title)

@@ -67,6 +67,7 @@ Units are SI; run JAX in float64 (the CLI and the tests enable it).
 
 from __future__ import annotations
 
+import logging
 import math
 import sys
 import time
@@ -85,6 +86,8 @@ from kdto.detumble.record import PlanRecord, load_plan
 from kdto.detumble.sim import engine as E
 from kdto.detumble.sim import figures as F
 from kdto.detumble.sim.engine import OFF, Gains, momentum
+
+log = logging.getLogger("kdto")
 
 __all__ = [
     "Gains",
@@ -138,9 +141,15 @@ class Simulator:
         self.ix = E.index(self.mj_model)
         self.n_records = int(n_records)
         self._mx = self._d0 = None
-        self._fn = jax.jit(
+        self._sizes: set[int] = set()
+        # A rollout runs in `_RUNS` calls of one compiled function (progress between them).
+        self._start = jax.jit(jax.vmap(lambda d0, c: E.rollout_start(self.ix, d0, c), (None, 0)))
+        self._records = jax.jit(
             jax.vmap(
-                lambda mx, d0, c: E.rollout(self.ix, self.n_records, mx, d0, c), (None, None, 0)
+                lambda mx, carry, c, js: E.rollout_records(
+                    self.ix, self.n_records, mx, carry, c, js
+                ),
+                (None, 0, 0, None),
             )
         )
 
@@ -172,17 +181,63 @@ class Simulator:
         mujoco.mj_setConst(m, mujoco.MjData(m))
         return m
 
-    def rollout(self, cases: list[E.Case]):
-        """Run a batch of prepared cases in MJX; returns the stacked records (numpy)."""
+    def rollout(self, cases: list[E.Case], progress: bool = False):
+        """Run a batch of prepared cases in MJX; returns the stacked records (numpy).  With
+        `progress`, a tqdm bar on stderr counts the records as the rollout makes them (the
+        compile before them is logged on the "kdto" logger)."""
         mx, d0 = self.mjx_model()
         batch = jax.tree_util.tree_map(lambda *a: jnp.stack([jnp.asarray(x) for x in a]), *cases)
-        out = self._fn(mx, d0, batch)
-        return jax.tree_util.tree_map(np.asarray, jax.block_until_ready(out))
+        if len(cases) not in self._sizes:
+            self._sizes.add(len(cases))
+            log.info(
+                "kdto: MJX rollout of %d case(s): compiling (first call for this batch size; "
+                "about 30 s on 2 cores, kept by the persistent compilation cache)", len(cases),
+            )  # fmt: skip
+        total = self.n_records + 1
+        length = -(-total // _RUNS)
+        carry, runs = self._start(d0, batch), []
+        with _rollout_bar(progress, total, len(cases)) as report:
+            for a in range(0, total, length):
+                carry, recs = self._records(mx, carry, batch, jnp.arange(a, a + length))
+                runs.append(jax.block_until_ready(recs))
+                report(min(a + length, total))
+        return jax.tree_util.tree_map(
+            lambda *r: np.concatenate([np.asarray(x) for x in r], axis=1)[:, :total], *runs
+        )
 
     def lower(self, cases: list[E.Case]):
+        """The lowered run of `rollout` (its compiled function, for inspection)."""
         mx, d0 = self.mjx_model()
         batch = jax.tree_util.tree_map(lambda *a: jnp.stack([jnp.asarray(x) for x in a]), *cases)
-        return self._fn.lower(mx, d0, batch)
+        length = -(-(self.n_records + 1) // _RUNS)
+        return self._records.lower(mx, self._start(d0, batch), batch, jnp.arange(length))
+
+
+#: Calls a rollout is split into, for its progress bar (each about 1/10 of the records).
+_RUNS = 10
+
+
+class _rollout_bar:
+    """`Simulator.rollout`'s progress: a tqdm bar of records when on; the context's value is
+    the `report(done)` to call after each run (a no-op when off)."""
+
+    def __init__(self, on: bool, total: int, cases: int):
+        self.on, self.total, self.cases = bool(on), total, cases
+
+    def __enter__(self):
+        if not self.on:
+            return lambda done: None
+        from tqdm import tqdm
+
+        self.bar = tqdm(
+            total=self.total, desc=f"  MJX rollout, {self.cases} case(s)", unit="record",
+            file=sys.stderr, dynamic_ncols=True,
+        )  # fmt: skip
+        return lambda done: self.bar.update(done - self.bar.n)
+
+    def __exit__(self, *exc):
+        if self.on:
+            self.bar.close()
 
 
 _DEFAULT: dict = {}
@@ -428,6 +483,7 @@ def simulate(
     n_records: int = 200,
     mass_properties: list[dict] | None = None,
     simulator: Simulator | None = None,
+    progress: bool = False,
 ):
     """Execute planned detumbling manoeuvres on the full free-floating system.
 
@@ -446,6 +502,7 @@ def simulate(
     - `mass_properties`: per case, override base/target mass and inertia (see
       `mass_properties`); default each plan's own.
     - `simulator`: a `Simulator` to reuse (default: a shared one).
+    - `progress`: `True` shows a tqdm bar of the MJX records on stderr (default `False`).
 
     **Returns:** the `analyze` dictionary of each case (a list for a list or batch input).
     """
@@ -459,7 +516,7 @@ def simulate(
     props = mass_properties or [c.mass_properties for c in cases]
     prepared = [_prepare(sim, c, p, gains, dt, K) for c, p in zip(cases, props, strict=True)]
     if engine == "mjx":
-        recs = sim.rollout([c for c, _ in prepared])
+        recs = sim.rollout([c for c, _ in prepared], progress=progress)
         recs = [jax.tree_util.tree_map(lambda a, i=i: a[i], recs) for i in range(len(cases))]
     else:
         recs = [E.cpu_rollout(sim.ix, sim.n_records, c, m) for c, m in prepared]
@@ -514,7 +571,7 @@ def _cpu_reference(mjx_r: dict, cpu_r: dict) -> dict:
 
 
 def simulate_scenario(
-    name: str, out="results", segments: int = 50, render: bool = True
+    name: str, out="results", segments: int = 50, render: bool = True, progress: bool = False
 ) -> list[Path]:
     """Simulate every case of a planned scenario and write `out/NAME.sim.json` and figures.
 
@@ -524,7 +581,7 @@ def simulate_scenario(
     and for `paper-table4` also the nominal plan on the 0 / 10 / 20 % heavier targets
     (`replay_nominal`, the paper's Fig. 9).  Figures (mirroring the paper's Figs. 6, 9, 15) go to
     `out/figures/`, with snapshots (Fig. 4) and a GIF when a headless GL backend works.
-    Returns the written paths.
+    `progress` shows the MJX rollouts' bars (`simulate`).  Returns the written paths.
     """
     out = Path(out)
     src = out / f"{name}.json"
@@ -532,14 +589,14 @@ def simulate_scenario(
         pipeline.solve_scenario(name, segments=segments, out=out)
     cases, batched = load_plan(src)
     t0 = time.perf_counter()
-    results = simulate(cases)
+    results = simulate(cases, progress=progress)
     wall = time.perf_counter() - t0
     results[0]["cpu_reference"] = _cpu_reference(results[0], simulate(cases[0], engine="mujoco"))
     doc = {"scenario": name, "engine": "mjx", "wall_time_s": wall}
     if name == "paper-table4" and batched:
         # The nominal plan executed with each case's masses.
         props = [c.mass_properties for c in cases]
-        rep = simulate([cases[0]] * len(cases), mass_properties=props)
+        rep = simulate([cases[0]] * len(cases), mass_properties=props, progress=progress)
         doc["replay_nominal"] = [
             {"label": c.label, **_summary(r), "t_s": r["t_s"],
              "base_disturbance_wrench": r["base_disturbance_wrench"]}

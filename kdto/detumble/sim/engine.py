@@ -307,9 +307,20 @@ def _rk4(ix: Index, mx, d):
     )  # fmt: skip
 
 
-def rollout(ix: Index, n_records: int, mx, d0, c: Case):
-    """One case: records at steps 0, e, 2e, ..., n e (e = `record_every`), n = `n_records`;
-    each record is taken at the state before that step, from the evaluation that drives it."""
+def rollout_start(ix: Index, d0, c: Case):
+    """The carry of `rollout_records` before the first step: the case's initial data and the
+    base velocity."""
+    d = d0.replace(qpos=c.qpos0, qvel=c.qvel0)
+    return d, c.qvel0[np.array(ix.base_dof)]
+
+
+def rollout_records(ix: Index, n_records: int, mx, carry, c: Case, js):
+    """Records `js` of one case (a run of consecutive record indices), from `carry` (of
+    `rollout_start` or the previous run); returns the new carry and the records.  Record j is
+    taken at step j e (e = `record_every`), at the state before that step, from the evaluation
+    that drives it; indices past `n_records` step nothing and return zeros.  A rollout in
+    several runs lets the caller report progress between them (a host callback inside would
+    keep the executable out of JAX's persistent compilation cache)."""
     mjx = load_mjx()
     mx = mx.replace(opt=mx.opt.replace(timestep=c.timestep), **c.fields)
     rk4 = int(mx.opt.integrator) == 1
@@ -325,11 +336,12 @@ def rollout(ix: Index, n_records: int, mx, d0, c: Case):
 
     def chunk(carry, j):
         d, vb = carry
-        n = jnp.where(j == n_records, 1, c.record_every)  # the last chunk only records
+        # the last record only records; padding past it does nothing
+        n = jnp.where(j == n_records, 1, jnp.where(j > n_records, 0, c.record_every))
         d, vb, rec = jax.lax.fori_loop(0, n, step, (d, vb, rec0))
         return (d, vb), rec
 
-    d = d0.replace(qpos=c.qpos0, qvel=c.qvel0)
+    d = carry[0]
     z = lambda *shape: jnp.zeros(shape, d.qpos.dtype)
     nq, nv, nu = d.qpos.shape[0], d.qvel.shape[0], d.ctrl.shape[0]
     rec0 = {
@@ -337,7 +349,13 @@ def rollout(ix: Index, n_records: int, mx, d0, c: Case):
         "qdot_des": z(14), "efc_pos": z(12), "efc_force": z(12), "target_wrench": z(2, 6),
         "momentum": z(6),
     }  # fmt: skip
-    _, recs = jax.lax.scan(chunk, (d, c.qvel0[base_dof]), jnp.arange(n_records + 1))
+    return jax.lax.scan(chunk, carry, js)
+
+
+def rollout(ix: Index, n_records: int, mx, d0, c: Case):
+    """One case in one run: records 0, ..., `n_records` (`rollout_records`)."""
+    carry = rollout_start(ix, d0, c)
+    _, recs = rollout_records(ix, n_records, mx, carry, c, jnp.arange(n_records + 1))
     return recs
 
 
