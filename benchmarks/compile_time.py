@@ -5,7 +5,9 @@ Each row comes from a fresh child process with the persistent compilation cache 
 `kdto.solve` of paper-4.1 (Hermite-Simpson, 50 segments, the default interior point), JAX's
 compile events summed (tracing, lowering to StableHLO, the XLA compile), then the same solve
 again, compiled, timed (wall seconds, iterations, seconds per iteration).  `--cold-cli` adds
-the wall time of a first `kdto solve paper-4.1 --no-figures` with empty caches.
+the wall time of a first `kdto solve paper-4.1 --no-figures` with empty caches; `--warm-cli`
+(alone: `--flags` with no value skips the solver rows) times `kdto warmup paper-4.1` on an
+empty cache and then that `kdto solve` reading it.
 
     python benchmarks/compile_time.py --out benchmarks/results/compile_time.json
     python benchmarks/compile_time.py --flags "" "--xla_llvm_disable_expensive_passes=true"
@@ -96,6 +98,23 @@ def _cold_cli() -> dict:
                 round(time.perf_counter() - t0, 1)}  # fmt: skip
 
 
+def _warm_cli() -> dict:
+    with tempfile.TemporaryDirectory() as d:
+        env = dict(os.environ, KDTO_CACHE_DIR=str(Path(d) / "cache"))
+        cli = [sys.executable, "-m", "kdto.detumble.cli"]
+        t0 = time.perf_counter()
+        subprocess.run(cli + ["warmup", "paper-4.1", "--quiet"], env=env, check=True, cwd=ROOT,
+                       capture_output=True)  # fmt: skip
+        t1 = time.perf_counter()
+        subprocess.run(
+            cli + ["solve", "paper-4.1", "--no-figures", "--out", str(Path(d) / "out"), "--quiet"],
+            env=env, check=True, cwd=ROOT, capture_output=True,
+        )  # fmt: skip
+        return {"what": "`kdto warmup paper-4.1` on an empty cache, then `kdto solve paper-4.1 "
+                "--no-figures`", "warmup_s": round(t1 - t0, 1),
+                "solve_after_warmup_s": round(time.perf_counter() - t1, 1)}  # fmt: skip
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--flags", nargs="*", default=[""],
@@ -103,6 +122,8 @@ def main(argv=None) -> int:
     ap.add_argument("--kdto-path", type=Path, help="import kdto from this checkout")
     ap.add_argument("--segments", type=int, default=50)
     ap.add_argument("--cold-cli", action="store_true", help="also time a cold `kdto solve`")
+    ap.add_argument("--warm-cli", action="store_true",
+                    help="also time `kdto warmup` and the `kdto solve` after it")  # fmt: skip
     ap.add_argument("--out", type=Path)
     args = ap.parse_args(argv)
     rows = []
@@ -111,6 +132,9 @@ def main(argv=None) -> int:
         print(json.dumps(rows[-1]), flush=True)
     if args.cold_cli:
         rows.append(_cold_cli())
+        print(json.dumps(rows[-1]), flush=True)
+    if args.warm_cli:
+        rows.append(_warm_cli())
         print(json.dumps(rows[-1]), flush=True)
     if args.out is not None:
         from kdto import io

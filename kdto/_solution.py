@@ -236,9 +236,11 @@ def load_solution(path: str | os.PathLike):
             kw[fld.name] = jnp.asarray(data.pop(key))
         return cls(**kw, **static)
 
+    # A returned Solution is never padded (`strip_padding`), so neither is a saved one.
     tr = part(
-        Transcription, "transcription", method=meta["method"], num_segments=meta["num_segments"]
-    )
+        Transcription, "transcription", method=meta["method"],
+        num_segments=meta["num_segments"], padded=False,
+    )  # fmt: skip
     its = part(Iterations, "iterations")
     mult = part(Multipliers, "multipliers")
     kw = {}
