@@ -180,9 +180,9 @@ def test_cyclic_reduction_gives_the_same_solve_as_the_scan(name):
         kdto.BarrierNewton(linear_solver="cyclic")
 
 
-def test_factor_reuse_solves_the_same_system():
-    """The second-order correction reuses the factor of the Newton step (`regularized_step`'s
-    `resolve`): its answer equals a fresh solve of the same regularized matrix."""
+def _rich_newton_system(lam_of):
+    """The interior point's Newton system of `RICH` (10 segments) at its starting point, with
+    equality multipliers `lam_of(rows)`: (nlp, system, z)."""
     ocp = RICH
     setup = _solve._Setup(IPM)
     tr = _solve._transcription(10, "hermite_simpson", None, jnp.float64)
@@ -192,12 +192,19 @@ def test_factor_reuse_solves_the_same_system():
     nlp = _solve._build_nlp(ocp, tr, {}, _solve._scaling(ocp, r, tr, X0, U0, T0, {}, setup))
     z = barrier.interior_point(nlp.pack(X0, U0, T0), nlp.lower, nlp.upper)
     mult = KKTMultipliers(
-        lam=jnp.linspace(-1, 1, nlp.evaluate(z)[1].size),
+        lam=lam_of(nlp.evaluate(z)[1].size),
         nu=jnp.zeros(0),
         nu_lo=jnp.zeros_like(z),
         nu_hi=jnp.zeros_like(z),
     )
     system = nlp.newton_system(z, mult, 1e3, bound_terms=False, gauss_newton=True)
+    return nlp, system, z
+
+
+def test_factor_reuse_solves_the_same_system():
+    """The second-order correction reuses the factor of the Newton step (`regularized_step`'s
+    `resolve`): its answer equals a fresh solve of the same regularized matrix."""
+    nlp, system, z = _rich_newton_system(lambda k: jnp.linspace(-1, 1, k))
     hold = jnp.zeros(z.shape, bool)
     sigma = jnp.full(z.shape, 0.5)
     g1 = jnp.cos(jnp.arange(z.size, dtype=z.dtype))
@@ -214,21 +221,7 @@ def test_inertia_correction_tries_no_shift_first():
     already positive definite no shift is used even after a large earlier one (the old schedule
     starts from a third of it); an indefinite matrix gets 1e-4 times a power of 100 when there
     was no earlier shift; `try_zero` false keeps the old schedule."""
-    ocp = RICH
-    setup = _solve._Setup(IPM)
-    tr = _solve._transcription(10, "hermite_simpson", None, jnp.float64)
-    r = ocp.resolve({}, jnp.float64)
-    X0, U0, T0 = _solve._initial_guess(ocp, r, tr, None)
-    T0 = jnp.clip(T0, r.T_min, r.T_max)
-    nlp = _solve._build_nlp(ocp, tr, {}, _solve._scaling(ocp, r, tr, X0, U0, T0, {}, setup))
-    z = barrier.interior_point(nlp.pack(X0, U0, T0), nlp.lower, nlp.upper)
-    mult = KKTMultipliers(
-        lam=jnp.zeros(nlp.evaluate(z)[1].size),
-        nu=jnp.zeros(0),
-        nu_lo=jnp.zeros_like(z),
-        nu_hi=jnp.zeros_like(z),
-    )
-    system = nlp.newton_system(z, mult, 1e3, bound_terms=False, gauss_newton=True)
+    nlp, system, z = _rich_newton_system(jnp.zeros)
     hold = jnp.zeros(z.shape, bool)
     g = jnp.cos(jnp.arange(z.size, dtype=z.dtype))
     step = functools.partial(barrier.regularized_step, nlp, system, hold=hold, g=g)
