@@ -231,16 +231,46 @@ def nominal_plan(sc):
 
 @pytest.mark.slow
 def test_k1_reproduces_the_nominal_plan(sc, nominal_target, nominal_plan):
-    r = R.plan_robust(
-        sc.params, R.sample_targets(nominal_target, 1), sc.config, num_segments=SEGMENTS
-    )
-    a, b = r.plan.solution, nominal_plan.solution
+    """K = 1 (the nominal model as the only sample) is the nominal NLP: the same scaling, start,
+    bounds, cost, defects and path constraints, up to rounding (the robust OCP reaches them
+    through a `vmap` over one sample and a mean over it), and the same optimum.  Iteration
+    counts are not compared: rounding-level differences change the path of a 100-iteration
+    solve by a few iterations, never its optimum."""
+    import equinox as eqx
+
+    from kdto._solve import _build_nlp, _make_setup, _prepare, _transcription
+
+    p, cfg = sc.params, sc.config
+    samples = R.sample_targets(nominal_target, 1)
+    rp = R.robust_params(p, samples)
+    tr = _transcription(SEGMENTS, "hermite_simpson", None, jnp.float64, dt.detumble_ocp(cfg))
+    guess = dt.default_guess(p)
+    r_plan = R.plan_robust(p, samples, cfg, num_segments=SEGMENTS)
+    sols = {"nominal": nominal_plan.solution, "robust": r_plan.plan.solution}
+    values = {}
+    for name, ocp, pp in (("nominal", dt.detumble_ocp(cfg), p), ("robust", R.robust_ocp(cfg), rp)):
+        scaling, z0 = _prepare(ocp, pp, guess, tr, _make_setup(ocp, None, None, None))
+        nlp = _build_nlp(ocp, tr, pp, scaling)
+        z1 = z0 + 0.01 * jax.random.normal(jax.random.PRNGKey(0), z0.shape, z0.dtype)
+        ev = eqx.filter_jit(lambda n, z: n.evaluate(z))
+        values[name] = (jax.tree_util.tree_leaves(scaling), [nlp.lower, nlp.upper, z0],
+                        [ev(nlp, z) for z in (z0, z1)])  # fmt: skip
+    (sn, bn, en), (sr, br, er) = values["nominal"], values["robust"]
+    for x, y in zip(sn + bn, sr + br, strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    for fn, fr in zip(en, er, strict=True):
+        for x, y in zip(fn, fr, strict=True):
+            assert x.shape == y.shape
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=0, atol=1e-14)
+    a, b = sols["robust"], sols["nominal"]
     assert int(a.status) == int(b.status) == 0
-    assert int(a.iterations.outer) == int(b.iterations.outer)
-    assert float(a.cost) == pytest.approx(float(b.cost), rel=1e-12)
-    np.testing.assert_allclose(np.asarray(a.x), np.asarray(b.x), rtol=0, atol=1e-10)
-    np.testing.assert_allclose(np.asarray(a.u), np.asarray(b.u), rtol=0, atol=1e-10)
-    assert r.nominal_cost == pytest.approx(r.expected_cost, rel=1e-12)
+    assert float(a.cost) == pytest.approx(float(b.cost), rel=1e-8)
+    assert float(a.T) == pytest.approx(float(b.T), rel=1e-7)
+    xs = np.maximum(1.0, np.max(np.abs(np.asarray(b.x)), axis=0))
+    us = np.maximum(1.0, np.max(np.abs(np.asarray(b.u)), axis=0))
+    np.testing.assert_allclose(np.asarray(a.x) / xs, np.asarray(b.x) / xs, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(a.u) / us, np.asarray(b.u) / us, rtol=0, atol=1e-6)
+    assert r_plan.nominal_cost == pytest.approx(r_plan.expected_cost, rel=1e-12)
 
 
 @pytest.mark.slow
