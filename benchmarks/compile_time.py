@@ -7,15 +7,17 @@ compile events summed (tracing, lowering to StableHLO, the XLA compile), then th
 again, compiled, timed (wall seconds, iterations, seconds per iteration).  `--cold-cli` adds
 the wall time of a first `kdto solve paper-4.1 --no-figures` with empty caches; `--warm-cli`
 (alone: `--flags` with no value skips the solver rows) times `kdto warmup paper-4.1` on an
-empty cache and then that `kdto solve` reading it.
+empty cache and then that `kdto solve` reading it.  `--ipopt` adds IPOPT's solve of the same
+NLP (`casadi_baseline.py`, its default options, median of 5; a child process of its own), so
+the single-solve comparison of issue 19's goal 2 comes from one run on one machine state.
 
     python benchmarks/compile_time.py --out benchmarks/results/compile_time.json
     python benchmarks/compile_time.py --flags "" "--xla_llvm_disable_expensive_passes=true"
     python benchmarks/compile_time.py --kdto-path /tmp/baseline
 
 `--flags` gives one row per XLA flag set (e.g. `--xla_llvm_disable_expensive_passes=true`:
-no faster on this CPU, RESULTS.md); `--kdto-path DIR` imports kdto from another checkout (a
-baseline: `git worktree add DIR COMMIT`).
+no faster on this CPU, RESULTS.md); `--kdto-path DIR...` imports kdto from other checkouts, a row each (a
+baseline: `git worktree add DIR COMMIT`; `.` is this one).
 """
 
 from __future__ import annotations
@@ -81,7 +83,12 @@ def _row(flags: str, segments: int, kdto_path: Path | None = None) -> dict:
         check=True, cwd=kdto_path or ROOT,
     )  # fmt: skip
     row = json.loads(out.stdout.strip().splitlines()[-1])
-    where = {"kdto": str(kdto_path)} if kdto_path is not None else {}
+    src = kdto_path or ROOT
+    commit = subprocess.run(["git", "-C", str(src), "rev-parse", "--short", "HEAD"],
+                            capture_output=True, text=True).stdout.strip()  # fmt: skip
+    dirty = subprocess.run(["git", "-C", str(src), "status", "--porcelain", "--untracked-files=no"],
+                           capture_output=True, text=True).stdout.strip()  # fmt: skip
+    where = {"kdto": commit + (" + uncommitted changes" if dirty else "")}
     return {"xla_flags": flags or "(kdto's defaults)", **where, **row}
 
 
@@ -115,20 +122,43 @@ def _warm_cli() -> dict:
                 "solve_after_warmup_s": round(time.perf_counter() - t1, 1)}  # fmt: skip
 
 
+_IPOPT_CHILD = r"""
+import json, sys
+sys.path.insert(0, "benchmarks")
+import casadi_baseline as cb
+prob, s = cb._run("paper-4.1", int(sys.argv[1]), "hermite_simpson", 5, "adaptive")
+print(json.dumps({"what": "IPOPT (casadi_baseline.py, mu_strategy adaptive, tol 1e-8)",
+                  "segments": int(sys.argv[1]), "solve_s": round(s["median_solve_time_s"], 4),
+                  "iterations": s["iterations"], "T": s["T"], "status": s["status"]}))
+"""
+
+
+def _ipopt(segments: int) -> dict:
+    out = subprocess.run([sys.executable, "-c", _IPOPT_CHILD, str(segments)], cwd=ROOT,
+                         capture_output=True, text=True, check=True)  # fmt: skip
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--flags", nargs="*", default=[""],
                     help="XLA_FLAGS of each row ('' = kdto's defaults)")  # fmt: skip
-    ap.add_argument("--kdto-path", type=Path, help="import kdto from this checkout")
+    ap.add_argument("--kdto-path", type=Path, nargs="+", default=[None],
+                    help="import kdto from these checkouts (a row each; '.' = this one)")  # fmt: skip
     ap.add_argument("--segments", type=int, default=50)
     ap.add_argument("--cold-cli", action="store_true", help="also time a cold `kdto solve`")
     ap.add_argument("--warm-cli", action="store_true",
                     help="also time `kdto warmup` and the `kdto solve` after it")  # fmt: skip
+    ap.add_argument("--ipopt", action="store_true", help="also time IPOPT on the same NLP")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args(argv)
     rows = []
-    for flags in args.flags:
-        rows.append(_row(flags, args.segments, args.kdto_path))
+    for path in args.kdto_path:
+        for flags in args.flags:
+            rows.append(_row(flags, args.segments, path))
+            print(json.dumps(rows[-1]), flush=True)
+    if args.ipopt:
+        rows.append(_ipopt(args.segments))
         print(json.dumps(rows[-1]), flush=True)
     if args.cold_cli:
         rows.append(_cold_cli())

@@ -13,6 +13,28 @@ if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
         os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false"
     ).strip()
 
+
+def _pin_xdist_worker() -> None:
+    """Pin each pytest-xdist worker to a core of its own (when there are as many cores as
+    workers; `KDTO_TEST_PIN=0` turns it off).  Two unpinned kdto processes on two cores slow
+    each other's solves ~4x: XLA:CPU hands every thunk between the calling thread and its
+    one-worker pool, and a handoff to a thread whose core the other process holds waits for
+    the scheduler (`benchmarks/contention.py`, RESULTS.md).  Set before JAX starts, so every
+    thread of the worker inherits it, and so do its subprocesses."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "")
+    if not worker.startswith("gw") or os.environ.get("KDTO_TEST_PIN", "1") == "0":
+        return
+    if not hasattr(os, "sched_setaffinity"):
+        return
+    cores = sorted(os.sched_getaffinity(0))
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0") or 0)
+    if not 1 < workers <= len(cores):
+        return
+    os.sched_setaffinity(0, {cores[int(worker[2:]) % len(cores)]})
+
+
+_pin_xdist_worker()
+
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
