@@ -15,14 +15,14 @@ if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
 
 
 def _pin_xdist_worker() -> None:
-    """Pin each pytest-xdist worker to a core of its own (when there are as many cores as
-    workers; `KDTO_TEST_PIN=0` turns it off).  Two unpinned kdto processes on two cores slow
-    each other's solves ~4x: XLA:CPU hands every thunk between the calling thread and its
-    one-worker pool, and a handoff to a thread whose core the other process holds waits for
-    the scheduler (`benchmarks/contention.py`, RESULTS.md).  Set before JAX starts, so every
-    thread of the worker inherits it, and so do its subprocesses."""
+    """With `KDTO_TEST_PIN=1`, pin each pytest-xdist worker to a core of its own (when there are
+    as many cores as workers).  Two unpinned kdto processes on two cores slow each other's
+    solves ~4x (`benchmarks/contention.py`, RESULTS.md), but XLA then compiles on one core
+    only, and the suite is compile-bound: a fresh clone's `make test` took 27m10s pinned
+    against 19m23s unpinned (at 1f613eb), so pinning is off by default.  Set before JAX
+    starts, so every thread of the worker inherits it, and so do its subprocesses."""
     worker = os.environ.get("PYTEST_XDIST_WORKER", "")
-    if not worker.startswith("gw") or os.environ.get("KDTO_TEST_PIN", "1") == "0":
+    if not worker.startswith("gw") or os.environ.get("KDTO_TEST_PIN", "0") != "1":
         return
     if not hasattr(os, "sched_setaffinity"):
         return
