@@ -18,8 +18,8 @@ def _pin_xdist_worker() -> None:
     """With `KDTO_TEST_PIN=1`, pin each pytest-xdist worker to a core of its own (when there are
     as many cores as workers).  Two unpinned kdto processes on two cores slow each other's
     solves ~4x (`benchmarks/contention.py`, RESULTS.md), but XLA then compiles on one core
-    only, and the suite is compile-bound: a fresh clone's `make test` took 27m10s pinned
-    against 19m23s unpinned (at 1f613eb), so pinning is off by default.  Set before JAX
+    only, and the suite is compile-bound: a fresh clone's pytest took 27m10s pinned against
+    25m19s unpinned (2026-12-18, the same machine and day), so pinning is off by default.  Set before JAX
     starts, so every thread of the worker inherits it, and so do its subprocesses."""
     worker = os.environ.get("PYTEST_XDIST_WORKER", "")
     if not worker.startswith("gw") or os.environ.get("KDTO_TEST_PIN", "0") != "1":
