@@ -34,9 +34,15 @@ def cpu_pool_size() -> str:
 def avoid_cpu_pool_deadlock() -> bool:
     """Size XLA:CPU's thread pools so they cannot wedge (see above): `NPROC=1` unless `NPROC` is
     already set or `$KDTO_NPROC=auto`; and `--xla_cpu_multi_thread_eigen=false` in `XLA_FLAGS`
-    unless set either way.  Effective only before JAX's CPU backend starts (the first
+    unless set either way; and `OPENBLAS_NUM_THREADS=1` unless set.  Effective only before JAX's CPU backend starts (the first
     computation); `import kdto` calls it.  Returns False when the backend had already started
     (then a warning says the pools keep their size)."""
+    # One OpenBLAS thread (unless set): jaxlib's CPU LAPACK kernels (the factorizations of every
+    # solver step) run on scipy's OpenBLAS, whose worker threads spin while they wait.  Two kdto
+    # processes on 2 cores then slowed each other ~4x (paper-4.1: 0.74 s alone, 3.3 s side by
+    # side; 0.75 s with one thread; benchmarks/contention.py).  Read when OpenBLAS loads: an
+    # `import scipy.linalg` before `import kdto` keeps OpenBLAS's default.
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_cpu_multi_thread_eigen" not in flags:
         os.environ["XLA_FLAGS"] = f"{flags} {_EIGEN_FLAG}".strip()
