@@ -6,7 +6,8 @@ guess) are dealt round-robin to `--processes` child processes; each solves its m
 time with `kdto.solve` (one compiled solver, from a persistent cache that a first child fills).
 Every child compiles, waits until all have, then solves its share; the throughput is N over the
 slowest child's wall time.  `--unpinned` lets the children run on any core (two unpinned kdto
-processes slow each other ~4x: `benchmarks/contention.py`).  IPOPT (`ipopt_bench.serial`: the
+processes slowed each other ~4x until `import kdto` set `OPENBLAS_NUM_THREADS=1`:
+`benchmarks/contention.py`).  IPOPT (`ipopt_bench.serial`: the
 same NLP and guess, one process) solves the same N problems in the same run.
 
     .venv/bin/python benchmarks/process_pool.py --n 64 --out benchmarks/results/process_pool.json

@@ -16,10 +16,11 @@ if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
 
 def _pin_xdist_worker() -> None:
     """With `KDTO_TEST_PIN=1`, pin each pytest-xdist worker to a core of its own (when there are
-    as many cores as workers).  Two unpinned kdto processes on two cores slow each other's
-    solves ~4x (`benchmarks/contention.py`, RESULTS.md), but XLA then compiles on one core
-    only, and the suite is compile-bound: a fresh clone's pytest took 27m10s pinned against
-    25m19s unpinned (2026-12-18, the same machine and day), so pinning is off by default.  Set before JAX
+    as many cores as workers).  Pinning once spared two kdto processes on two cores a ~4x
+    slowdown, now removed at its cause (OpenBLAS's spinning threads: `kdto/config.py`,
+    `benchmarks/contention.py`); it makes XLA compile on one core only, and the suite is
+    compile-bound: a fresh clone's pytest took 27m10s pinned against 25m19s unpinned
+    (2026-12-18, both before the OpenBLAS fix), so pinning is off by default.  Set before JAX
     starts, so every thread of the worker inherits it, and so do its subprocesses."""
     worker = os.environ.get("PYTEST_XDIST_WORKER", "")
     if not worker.startswith("gw") or os.environ.get("KDTO_TEST_PIN", "0") != "1":
