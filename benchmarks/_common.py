@@ -275,3 +275,17 @@ def fmt(x, spec=".3g"):
         return format(x, spec)
     except (TypeError, ValueError):
         return str(x)
+
+
+def write_doc(out, script: str, argv, rows: list, **extra) -> None:
+    """Write a results file (atomically): the machine, the date, `extra` (e.g. the load before
+    the run), the command that made it and its rows."""
+    from kdto import io
+
+    io.write_json(out, {
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs",
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        **extra,
+        "command": f"python benchmarks/{script} " + " ".join(argv or sys.argv[1:]),
+        "rows": rows,
+    })  # fmt: skip

@@ -20,11 +20,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -111,15 +109,9 @@ def main(argv=None) -> int:
             rows.append(_row(what, code, cores, cache, args.repeat))
             print(json.dumps(rows[-1]), flush=True)
     if args.out is not None:
-        from kdto import io
+        import _common
 
-        io.write_json(args.out, {
-            "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs",
-            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-            "load_1min_before": load,
-            "command": "python benchmarks/contention.py " + " ".join(argv or sys.argv[1:]),
-            "rows": rows,
-        })  # fmt: skip
+        _common.write_doc(args.out, "contention.py", argv, rows, load_1min_before=load)
     return 0
 
 

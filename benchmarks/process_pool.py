@@ -18,11 +18,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -131,15 +129,9 @@ def main(argv=None) -> int:
         r["ratio_vs_ipopt_one_core"] = round(r["converged_solves_per_s"] / ipopt, 3)
         print(f"{r['what']}: {r['ratio_vs_ipopt_one_core']}x IPOPT's one-core throughput")
     if args.out is not None:
-        from kdto import io
+        import _common
 
-        io.write_json(args.out, {
-            "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs",
-            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-            "load_1min_before": load,
-            "command": "python benchmarks/process_pool.py " + " ".join(argv or sys.argv[1:]),
-            "rows": rows,
-        })  # fmt: skip
+        _common.write_doc(args.out, "process_pool.py", argv, rows, load_1min_before=load)
     return 0
 
 
