@@ -289,3 +289,22 @@ def write_doc(out, script: str, argv, rows: list, **extra) -> None:
         "command": f"python benchmarks/{script} " + " ".join(argv or sys.argv[1:]),
         "rows": rows,
     })  # fmt: skip
+
+
+def interior_point_start(ocp, p, guess, segments: int):
+    """The collocation NLP of `ocp` at parameters `p` (Hermite-Simpson, `segments`, float64,
+    the scaling `kdto.solve` computes from `guess`), the default `InteriorPoint` and its first
+    state: the pieces `kdto.solve` builds internally, for benchmarks that inspect one iteration.
+    The one place the benchmarks reach into kdto's private modules."""
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    from kdto import _solve as S
+    from kdto._nlp import _build_nlp
+
+    tr = S._transcription(segments, "hermite_simpson", None, jnp.float64, ocp)
+    setup = S._make_setup(ocp, None, None, None)
+    scaling, z0 = jax.jit(lambda p: S._prepare(ocp, p, guess, tr, setup))(p)
+    nlp = _build_nlp(ocp, tr, p, scaling)
+    return nlp, setup.solver, eqx.filter_jit(setup.solver.init)(nlp, z0)

@@ -43,8 +43,6 @@ def main(argv=None):
 
     import kdto
     import kdto.detumble
-    from kdto import _solve as S
-    from kdto._nlp import _build_nlp
     from kdto.solvers.barrier import regularized_step
 
     dt = kdto.detumble.problem
@@ -52,12 +50,7 @@ def main(argv=None):
     ocp = dt.detumble_ocp(sc.config)
     p = sc.params
     guess = dt.default_guess(p)
-    tr = S._transcription(a.segments, "hermite_simpson", None, jnp.float64, ocp)
-    setup = S._make_setup(ocp, None, None, None)
-    solver = setup.solver
-    scaling, z0 = jax.jit(lambda p: S._prepare(ocp, p, guess, tr, setup))(p)
-    nlp = _build_nlp(ocp, tr, p, scaling)
-    st = eqx.filter_jit(solver.init)(nlp, z0)
+    nlp, solver, st = C.interior_point_start(ocp, p, guess, a.segments)
 
     def system(nlp, st):
         sig_s = st.nu_s / st.slack if st.slack.size else None

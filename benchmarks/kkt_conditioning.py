@@ -42,20 +42,13 @@ def main(argv=None):
 
     import kdto
     import kdto.detumble
-    from kdto import _solve as S
-    from kdto._nlp import _build_nlp
     from kdto.solvers.barrier import safeguard, slacks
 
     sc = kdto.detumble.scenarios.get(a.family)
     ocp = kdto.detumble.problem.detumble_ocp(sc.config)
     p = jax.tree_util.tree_map(lambda v: v[a.member], sc.params)
     guess = kdto.detumble.problem.default_guess(p)
-    tr = S._transcription(a.segments, "hermite_simpson", None, jnp.float64, ocp)
-    setup = S._make_setup(ocp, None, None, None)
-    solver = setup.solver
-    scaling, z0 = jax.jit(lambda p: S._prepare(ocp, p, guess, tr, setup))(p)
-    nlp = _build_nlp(ocp, tr, p, scaling)
-    st = eqx.filter_jit(solver.init)(nlp, z0)
+    nlp, solver, st = C.interior_point_start(ocp, p, guess, a.segments)
     step = eqx.filter_jit(solver.step)
 
     @eqx.filter_jit
