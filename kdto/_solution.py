@@ -279,6 +279,10 @@ def _z_pad(z, rows: int, num_points: int, n: int, m: int):
     return jnp.concatenate([X.ravel(), U.ravel(), z[rows * (n + m) :]])
 
 
+# One compiled program per real size instead of ~40 eager slices and concatenations, each a
+# compile of its own the first time: eagerly, stripping and padding added ~1.2 s to a padded
+# solve of every new real size (paper-4.1, 21 of 24 segments: 0.9 s for the solve itself).
+@eqx.filter_jit
 def strip_padding(sol: Solution, num_segments: int, num_states: int) -> Solution:
     """The `Solution` of a padded solve cut back to its real mesh of `num_segments` segments
     (its first points, defect rows and segments; `num_states`: the solved (core) problem's
@@ -318,6 +322,21 @@ def pad_solution(sol: Solution, num_segments: int) -> Solution:
     segments, as a warm start of a padded solve: padded points copy the final point (t, x; u
     and xdot zero), multipliers, z's padded entries and segment errors are zero."""
     tr = sol.transcription
+    # The padded mesh from the concrete one (numpy), outside the compiled part.
+    padded = Transcription(
+        method=tr.method,
+        num_segments=num_segments,
+        mesh=jnp.asarray(pad_mesh(np.asarray(tr.mesh), num_segments), tr.mesh.dtype),
+        padded=True,
+    )
+    return _pad_arrays(sol, padded)
+
+
+@eqx.filter_jit
+def _pad_arrays(sol: Solution, padded: Transcription) -> Solution:
+    """`pad_solution`'s arrays, compiled once per pair of sizes (as `strip_padding`)."""
+    tr = sol.transcription
+    num_segments = padded.num_segments
     stride = tr.node_stride
     M = tr.num_points
     Mb, Db = num_segments * stride + 1, num_segments * stride
@@ -342,12 +361,6 @@ def pad_solution(sol: Solution, num_segments: int) -> Solution:
         path_equality=rows(mult.path_equality, Mb),
         lower=_z_pad(mult.lower, M, Mb, ns, m),
         upper=_z_pad(mult.upper, M, Mb, ns, m),
-    )
-    padded = Transcription(
-        method=tr.method,
-        num_segments=num_segments,
-        mesh=jnp.asarray(pad_mesh(np.asarray(tr.mesh), num_segments), tr.mesh.dtype),
-        padded=True,
     )
     return dataclasses.replace(
         sol,

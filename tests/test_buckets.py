@@ -84,6 +84,30 @@ def test_one_compiled_solver_serves_a_bucket():
     assert _compiled_solvers() == before + 1
 
 
+def test_a_new_real_size_compiles_little_beside_the_shared_solver():
+    """With the padded solver compiled, a solve of another real size compiles only the small
+    programs that cut its `Solution` to the real mesh (and pad a warm start), not one XLA
+    program per slice (eagerly, ~40 each; `benchmarks/buckets.py`)."""
+    ocp, p, _, _ = CATALOGUE["block_path"]
+    first = kdto.solve(ocp, p, num_segments=8, pad_to=16)
+    kdto.solve(ocp, p, num_segments=8, pad_to=16, guess=first)  # the warm-start solver
+    compiles = []
+
+    def listen(event, duration, **kwargs):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(duration)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        a = kdto.solve(ocp, p, num_segments=11, pad_to=16)
+        b = kdto.solve(ocp, p, num_segments=11, pad_to=16, guess=first)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert a.num_segments == b.num_segments == 11
+    assert int(a.status) == int(b.status) == kdto.RESULTS.converged
+    assert len(compiles) <= 6, f"{len(compiles)} XLA compiles for a new real size"
+
+
 def test_pad_to_smaller_than_the_mesh_raises():
     ocp, p, _, _ = CATALOGUE["block"]
     with pytest.raises(ValueError, match="pad_to"):
