@@ -33,6 +33,7 @@ nav:
       - decisions/README.md
       - decisions/interior-point.md
       - decisions/float64.md
+      - decisions/kkt-factorization.md
       - decisions/cpu-thread-pool.md
       - decisions/reach-limit.md
       - decisions/manip-scale.md

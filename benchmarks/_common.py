@@ -42,8 +42,10 @@ def setup_jax(dtype: str = "float64"):
 #: The solvers a benchmark's `--inner` picks, by the short names its result rows carry under
 #: "inner": the interior point, the augmented Lagrangian with barrier Newton or L-BFGS.
 INNER = ("ipm", "newton", "lbfgs")
-#: `--linear-solver`: the KKT factorization, block Cholesky (a scan) or cyclic reduction.
-LINEAR_SOLVERS = ("scan", "cyclic")
+#: `--linear-solver`: the KKT factorization, block Cholesky (a scan) or cyclic reduction of
+#: the condensed matrix, or the stage-wise factorization of the augmented one (`Riccati`, one
+#: refinement step; interior point only).
+LINEAR_SOLVERS = ("scan", "cyclic", "riccati")
 
 
 def make_solver(
@@ -66,7 +68,12 @@ def make_solver(
     if linear_solver not in LINEAR_SOLVERS:
         raise ValueError(f"linear_solver must be one of {LINEAR_SOLVERS}; got {linear_solver!r}")
     # The default (BlockCholesky) is left to the solver, so that its repr stays short.
-    lin = {"linear_solver": kdto.CyclicReduction()} if linear_solver == "cyclic" else {}
+    lin = {
+        "cyclic": {"linear_solver": kdto.CyclicReduction()},
+        "riccati": {"linear_solver": kdto.Riccati(refinement_steps=1)},
+    }.get(linear_solver, {})
+    if linear_solver == "riccati" and inner != "ipm":
+        raise ValueError("--linear-solver riccati is an interior-point option (--inner ipm)")
     tols = {k: v for k, v in (("constraint_tol", constraint_tol),
                               ("optimality_tol", optimality_tol)) if v is not None}  # fmt: skip
     barrier = {} if barrier_min is None else {"barrier_min": barrier_min}
@@ -93,10 +100,12 @@ def inner_name(solver) -> str:
 
 
 def linear_solver_name(solver) -> str:
-    """ "scan" (`BlockCholesky`) or "cyclic" (`CyclicReduction`): the factorization the solver's
-    Newton systems use (result rows)."""
+    """ "scan" (`BlockCholesky`), "cyclic" (`CyclicReduction`) or "riccati" (`Riccati`): the
+    factorization the solver's Newton systems use (result rows)."""
     import kdto
 
+    if isinstance(solver.linear_solver, kdto.Riccati):
+        return "riccati"
     return "cyclic" if isinstance(solver.linear_solver, kdto.CyclicReduction) else "scan"
 
 

@@ -54,6 +54,8 @@ def main(argv=None):
     kw = {}
     if a.linear_solver == "cyclic":
         kw["linear_solver"] = kdto.CyclicReduction()  # (the default: kdto.BlockCholesky())
+    if a.linear_solver == "riccati":
+        kw["linear_solver"] = kdto.Riccati(refinement_steps=1)
     if a.max_iterations:
         kw["max_steps"] = a.max_iterations
     solver = dataclasses.replace(kdto.detumble.plan.DEFAULT_SOLVER, **kw)

@@ -52,19 +52,22 @@ sc = kdto.detumble.scenarios.get("paper-4.1")
 ocp = kdto.detumble.problem.detumble_ocp(sc.config)
 guess = kdto.detumble.problem.default_guess(sc.params)
 segments = int(sys.argv[1])
+lin = (kdto.CyclicReduction() if sys.argv[2] == "cyclic" else
+       kdto.Riccati(refinement_steps=1) if sys.argv[2] == "riccati" else kdto.BlockCholesky())
+solver = kdto.InteriorPoint(linear_solver=lin)
 t0 = time.perf_counter()
-sol = kdto.solve(ocp, sc.params, guess=guess, num_segments=segments)
+sol = kdto.solve(ocp, sc.params, guess=guess, num_segments=segments, solver=solver)
 jax.block_until_ready(sol.T)
 first = time.perf_counter() - t0
 runs = []
 for _ in range(3):
     t0 = time.perf_counter()
-    sol = kdto.solve(ocp, sc.params, guess=guess, num_segments=segments)
+    sol = kdto.solve(ocp, sc.params, guess=guess, num_segments=segments, solver=solver)
     jax.block_until_ready(sol.T)
     runs.append(time.perf_counter() - t0)
 it = int(sol.iterations.outer)
 print(json.dumps({
-    "segments": segments, "first_call_s": round(first, 2),
+    "segments": segments, "linear_solver": sys.argv[2], "first_call_s": round(first, 2),
     "compile_s": round(acc["trace"] + acc["lower"] + acc["xla"], 2),
     "trace_s": round(acc["trace"], 2), "lower_s": round(acc["lower"], 2),
     "xla_s": round(acc["xla"], 2), "solve_s": round(min(runs), 4), "iterations": it,
@@ -74,12 +77,12 @@ print(json.dumps({
 """
 
 
-def _row(flags: str, segments: int, kdto_path: Path | None = None) -> dict:
+def _row(flags: str, segments: int, kdto_path: Path | None = None, linear_solver="scan") -> dict:
     env = dict(os.environ, XLA_FLAGS=flags)
     if kdto_path is not None:
         env["PYTHONPATH"] = str(kdto_path.resolve())
     out = subprocess.run(
-        [sys.executable, "-c", _CHILD, str(segments)], env=env, capture_output=True, text=True,
+        [sys.executable, "-c", _CHILD, str(segments), linear_solver], env=env, capture_output=True, text=True,
         check=True, cwd=kdto_path or ROOT,
     )  # fmt: skip
     row = json.loads(out.stdout.strip().splitlines()[-1])
@@ -146,6 +149,10 @@ def main(argv=None) -> int:
     ap.add_argument("--kdto-path", type=Path, nargs="+", default=[None],
                     help="import kdto from these checkouts (a row each; '.' = this one)")  # fmt: skip
     ap.add_argument("--segments", type=int, default=50)
+    ap.add_argument("--linear-solver", nargs="+", default=["scan"],
+                    choices=("scan", "cyclic", "riccati"),
+                    help="the interior point's KKT factorization of each row (default scan: "
+                         "BlockCholesky; riccati: Riccati(refinement_steps=1))")  # fmt: skip
     ap.add_argument("--cold-cli", action="store_true", help="also time a cold `kdto solve`")
     ap.add_argument("--warm-cli", action="store_true",
                     help="also time `kdto warmup` and the `kdto solve` after it")  # fmt: skip
@@ -155,7 +162,8 @@ def main(argv=None) -> int:
     rows = []
     for path in args.kdto_path:
         for flags in args.flags:
-            rows.append(_row(flags, args.segments, path))
+            for lin in args.linear_solver:
+                rows.append(_row(flags, args.segments, path, lin))
             print(json.dumps(rows[-1]), flush=True)
     if args.ipopt:
         rows.append(_ipopt(args.segments))

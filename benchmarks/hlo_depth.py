@@ -142,7 +142,9 @@ def _step_program(segments: int, linear_solver: str, dtype: str):
     sc = kdto.detumble.scenarios.get("paper-4.1")
     ocp = kdto.detumble.problem.detumble_ocp(sc.config)
     params = sc.params
-    lin = kdto.CyclicReduction() if linear_solver == "cyclic" else kdto.BlockCholesky()
+    lin = {"cyclic": kdto.CyclicReduction(), "riccati": kdto.Riccati(refinement_steps=1)}.get(
+        linear_solver, kdto.BlockCholesky()
+    )
     solver = kdto.InteriorPoint(linear_solver=lin)
     jdt = jnp.float64 if dtype == "float64" else jnp.float32
     tr = S._transcription(segments, "hermite_simpson", None, jdt, ocp)
@@ -165,7 +167,7 @@ def _step_program(segments: int, linear_solver: str, dtype: str):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--segments", type=int, default=50)
-    ap.add_argument("--linear-solver", choices=["scan", "cyclic"], default="scan")
+    ap.add_argument("--linear-solver", choices=["scan", "cyclic", "riccati"], default="scan")
     ap.add_argument("--dtype", choices=["float64", "float32"], default="float64")
     ap.add_argument("--out", type=Path, help="write the row to this JSON file (a list of rows)")
     args = ap.parse_args(argv)

@@ -3,7 +3,7 @@
 
     .venv/bin/python benchmarks/iterations.py [--n 64] [--segments 50] [--label after]
         [--baseline] [--kdto-options '{"max_steps": 500}'] [--members k] [--no-ipopt]
-        [--ipopt-monotone]
+        [--ipopt-monotone] [--linear-solver riccati] [--dtype float32]
 
 Solves the members of `random-<n>` one at a time with `kdto.solve` (one compile, then one call
 per member, each from `detumble.default_guess`) and, on the same NLP from the same guess, with
@@ -47,18 +47,22 @@ def summary(its, limit=None, ok=None) -> dict:
     return out
 
 
-def run_kdto(jax, kdto, sc, n, segments, options) -> dict:
+def run_kdto(jax, kdto, sc, n, segments, options, linear_solver="scan", dtype="float64") -> dict:
     import kdto.detumble
     from kdto.detumble import problem as dt
 
-    solver = kdto.InteriorPoint(**options)
+    lin = {"riccati": kdto.Riccati(), "cyclic": kdto.CyclicReduction(),
+           "riccati1": kdto.Riccati(refinement_steps=1),
+           "riccati2": kdto.Riccati(refinement_steps=2)}.get(linear_solver)  # fmt: skip
+    solver = kdto.InteriorPoint(**options, **({} if lin is None else {"linear_solver": lin}))
     ocp = dt.detumble_ocp(sc.config)
     rows = []
     t_all = time.perf_counter()
     for i in range(n):
         p = jax.tree_util.tree_map(lambda x: jax.numpy.asarray(x)[i], sc.params)
         t0 = time.perf_counter()
-        sol = kdto.solve(ocp, p, num_segments=segments, solver=solver, guess=dt.default_guess(p))
+        sol = kdto.solve(ocp, p, num_segments=segments, solver=solver, guess=dt.default_guess(p),
+                         dtype=dtype)  # fmt: skip
         it = int(sol.iterations.outer)
         rows.append(
             dict(
@@ -78,11 +82,13 @@ def run_kdto(jax, kdto, sc, n, segments, options) -> dict:
     sp = kdto.detumble.scenarios.get("paper-4.1")
     ocp41 = dt.detumble_ocp(sp.config)
     s41 = kdto.solve(ocp41, sp.params, num_segments=segments, solver=solver,
-                     guess=dt.default_guess(sp.params))  # fmt: skip
+                     guess=dt.default_guess(sp.params), dtype=dtype)  # fmt: skip
     its = [r["iterations"] for r in rows]
     return {
         "solver": repr(solver),
         "options": options,
+        "linear_solver": linear_solver,
+        "dtype": dtype,
         "wall_s": wall,
         "members": rows,
         "summary": summary(its, solver.max_steps, [r["converged"] for r in rows]),
@@ -153,6 +159,12 @@ def main(argv=None):
     ap.add_argument("--kdto-options", default="{}", help="InteriorPoint(**options), JSON")
     ap.add_argument("--baseline", action="store_true",
                     help="the solver before issue 19's change (inertia_zero_first=False)")  # fmt: skip
+    ap.add_argument("--linear-solver", choices=("scan", "cyclic", "riccati", "riccati1", "riccati2"), default="scan",
+                    help="the KKT factorization: BlockCholesky (default), CyclicReduction, "
+                         "Riccati (the augmented system, defects exact; riccati1/2: with 1/2 "
+                         "refinement steps)")  # fmt: skip
+    ap.add_argument("--dtype", choices=("float64", "float32"), default="float64",
+                    help="kdto's dtype (float32: the float32 tolerances)")  # fmt: skip
     ap.add_argument("--no-kdto", action="store_true")
     ap.add_argument("--no-ipopt", action="store_true")
     ap.add_argument("--ipopt-monotone", action="store_true",
@@ -173,7 +185,8 @@ def main(argv=None):
         options = json.loads(a.kdto_options)
         if a.baseline:
             options = {"inertia_zero_first": False, **options}
-        r = run_kdto(jax, kdto, sc, a.members or a.n, a.segments, options)
+        r = run_kdto(jax, kdto, sc, a.members or a.n, a.segments, options, a.linear_solver,
+                     a.dtype)  # fmt: skip
         r.update(machine=meta, command=cmd, family=f"random-{a.n}", segments=a.segments)
         doc["runs"][a.label] = r
         print(f"kdto [{a.label}]: {r['summary']}; paper-4.1 {r['paper_4.1']}", flush=True)

@@ -7,7 +7,7 @@
   refinement); `Guess`, `Solution` (`Solution.save` / `load`), `RESULTS`.
 - Solvers (`kdto.solvers`, one protocol: `init / step / terminate / postprocess`):
   `InteriorPoint` (the default), `AugmentedLagrangian` with an `LBFGS`, `LBFGSB` or
-  `BarrierNewton` inner solver; linear solvers `BlockCholesky`, `CyclicReduction`.
+  `BarrierNewton` inner solver; linear solvers `BlockCholesky`, `CyclicReduction`, `Riccati`.
 - Gradients through the optimum (`jax.grad` of anything computed from a `Solution`), by the
   implicit function theorem; `evaluate_continuous` re-checks a solution between the nodes.
 - `setup()`, `watchdog()` / `beat()`: float64, the compilation cache, a stalled process exits
@@ -44,6 +44,7 @@ from kdto.solvers import (
     BlockCholesky,
     CyclicReduction,
     InteriorPoint,
+    Riccati,
 )
 
 

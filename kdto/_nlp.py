@@ -57,6 +57,7 @@ from kdto.solvers.base import bound_gaps as _bound_gaps
 from kdto.solvers.base import clip as _clip
 from kdto.solvers.base import phr_inequality as _phr_inequality
 from kdto.solvers.linear import AbstractLinearSolver, BlockCholesky
+from kdto.solvers.riccati import KKTBlocks, tail_segments
 
 _DEFAULT_LINEAR = BlockCholesky()
 
@@ -325,7 +326,8 @@ class CollocationNLP(AbstractNLP):
         constraints_only: bool = False,
         path_sigma=None,
         lin=None,
-    ) -> NewtonSystem:
+        exact_defects: bool = False,
+    ) -> NewtonSystem | KKTBlocks:
         """The stage-structured Hessian of the merit at `z` (with `path_linear` and `mu = 0`: of
         the Lagrangian, the path constraints entering as `nu . g`).  With `gauss_newton` the
         constraint curvature is weighted by the multipliers alone and the penalty enters only as
@@ -337,7 +339,10 @@ class CollocationNLP(AbstractNLP):
         of the boundary inequalities, add $B^T \\mathrm{diag}(\\sigma_b) B$ to the boundary
         block.  `lin`, this NLP's `linearize(z[, mult])` at the same `z` (inside the box),
         supplies the constraint Jacobians, and with `gauss_newton` and `path_linear` its
-        Lagrangian Hessian, instead of new passes through the user's functions."""
+        Lagrangian Hessian, instead of new passes through the user's functions.  With
+        `exact_defects` the defect rows are not condensed: the result is the augmented system
+        `KKTBlocks` of `kdto.solvers.riccati` (point blocks, the defect Jacobian, the time
+        border), the other equality rows condensed as before."""
         n, m, M = self.n, self.m, self.M
         s = n + m
         zc = _clip(z, self.lower, self.upper)
@@ -415,23 +420,25 @@ class CollocationNLP(AbstractNLP):
         JT = jnp.einsum("krp,kpn->krn", cg, JGs[..., s])  # (N, R, n)
         Jz = Jz.transpose(0, 1, 3, 2, 4).reshape(N, R * n, P * s)
         J = jnp.concatenate([Jz, JT.reshape(N, R * n, 1)], axis=2)
-        S = mu * jnp.einsum("kai,kaj->kij", J, J)  # (N, P*s+1, P*s+1)
-
         Pd = Hp[:, :s, :s]
         Cd = Hp[:, :s, s]
         Dd = jnp.sum(Hp[:, s, s])
         Q = jnp.zeros((M - 1, s, s), z.dtype)
         R2 = jnp.zeros((max(M - 2, 0), s, s), z.dtype)
-        blk = lambda a, b: S[:, a * s : (a + 1) * s, b * s : (b + 1) * s]
-        if P == 2:
-            Pd = Pd.at[:-1].add(blk(0, 0)).at[1:].add(blk(1, 1))
-            Q = Q + blk(1, 0)
-        else:
-            Pd = Pd.at[0:-1:2].add(blk(0, 0)).at[1::2].add(blk(1, 1)).at[2::2].add(blk(2, 2))
-            Q = Q.at[0::2].add(blk(1, 0)).at[1::2].add(blk(2, 1))
-            R2 = R2.at[0::2].add(blk(2, 0))
-        Cd = Cd.at[sp].add(S[:, : P * s, P * s].reshape(N, P, s))
-        Dd = Dd + jnp.sum(S[:, P * s, P * s])
+        # The defects' condensed term mu J^T J (none with `exact_defects`: they keep their
+        # multipliers, and the matrix stays block-diagonal over the points).
+        if not exact_defects:
+            S = mu * jnp.einsum("kai,kaj->kij", J, J)  # (N, P*s+1, P*s+1)
+            blk = lambda a, b: S[:, a * s : (a + 1) * s, b * s : (b + 1) * s]
+            if P == 2:
+                Pd = Pd.at[:-1].add(blk(0, 0)).at[1:].add(blk(1, 1))
+                Q = Q + blk(1, 0)
+            else:
+                Pd = Pd.at[0:-1:2].add(blk(0, 0)).at[1::2].add(blk(1, 1)).at[2::2].add(blk(2, 2))
+                Q = Q.at[0::2].add(blk(1, 0)).at[1::2].add(blk(2, 1))
+                R2 = R2.at[0::2].add(blk(2, 0))
+            Cd = Cd.at[sp].add(S[:, : P * s, P * s].reshape(N, P, s))
+            Dd = Dd + jnp.sum(S[:, P * s, P * s])
 
         if (
             self.ocp.terminal_cost is not None
@@ -488,6 +495,17 @@ class CollocationNLP(AbstractNLP):
         diag = actZ + jnp.concatenate([mask.astype(z.dtype), jnp.zeros((M, m), z.dtype)], axis=1)
         Pd = Pd + jax.vmap(jnp.diag)(diag)
         Dd = Dd + (actT if self.free_time else 0.0)
+        if exact_defects:
+            if self.tr.padded:
+                raise ValueError(
+                    "Riccati() does not support padded meshes (pad_to, or solve_refined's "
+                    "buckets): their defect rows vanish; use the default linear solver there"
+                )
+            fixed_end = int(np.sum(np.asarray(self.fixed_mask())[-1]))
+            return KKTBlocks(
+                P=Pd, C=Cd, D=Dd, J=J, sp=tuple(map(tuple, np.asarray(sp).tolist())),
+                tail=tail_segments(N, P, m, fixed_end), free_time=self.free_time,
+            )  # fmt: skip
         return NewtonSystem(
             P=Pd,
             Q=Q,
@@ -496,7 +514,13 @@ class CollocationNLP(AbstractNLP):
             D=Dd,
             hermite=(P == 3),
             free_time=self.free_time,
-            linear_solver=self.linear_solver,
+            # `Riccati()` factors only the augmented step; condensed systems (the interior
+            # point's least-squares multipliers) take the block Cholesky.
+            linear_solver=(
+                self.linear_solver
+                if isinstance(self.linear_solver, AbstractLinearSolver)
+                else BlockCholesky()
+            ),
         )
 
 

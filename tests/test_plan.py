@@ -477,12 +477,21 @@ def test_float32_paper_41_is_never_reported_infeasible():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="measured 2026-12-17: float32 paper-4.1 from the default guess stops at "
-    "max_iterations (issues 19/21: float32 convergence on the detumbling NLP is open)",
-)
-def test_float32_paper_41_converges_near_float64():
-    sols = _paper_41_float64_and_float32()
-    assert int(sols["float32"].status) == kdto.RESULTS.converged
-    assert abs(float(sols["float32"].T) / float(sols["float64"].T) - 1) < 5e-3
+def test_float32_paper_41_with_the_exact_defect_factorization_gives_the_float64_optimum():
+    """Issue 19 goal 3 on paper-4.1: float32 with the augmented KKT system's stage-wise
+    factorization (`Riccati(refinement_steps=1)`) converges at float32's tolerances, within
+    1e-3 of the float64 T*, and its float64 polish (warm-started from the float32 `Solution`)
+    is the float64 optimum (T* within 1e-6).  (The condensed default needs 461 of its 500
+    float32 steps here: benchmarks/results/iterations.json, `s_scan_f32`.)"""
+    sc = scenarios.get("paper-4.1")
+    ocp = dt.detumble_ocp(sc.config)
+    guess = dt.default_guess(sc.params)
+    ref = kdto.solve(ocp, sc.params, num_segments=50, guess=guess)
+    solver = kdto.InteriorPoint(linear_solver=kdto.Riccati(refinement_steps=1))
+    f32 = kdto.solve(ocp, sc.params, num_segments=50, guess=guess, dtype="float32", solver=solver)
+    assert f32.T.dtype == np.float32
+    assert int(f32.status) == kdto.RESULTS.converged, f32.message()
+    assert abs(float(f32.T) / float(ref.T) - 1) < 1e-3
+    polished = kdto.solve(ocp, sc.params, num_segments=50, guess=f32)
+    assert int(polished.status) == kdto.RESULTS.converged, polished.message()
+    assert abs(float(polished.T) / float(ref.T) - 1) < 1e-6

@@ -8,7 +8,8 @@
   outer loop, the subproblem by L-BFGS (bounds in the merit), by bound-constrained L-BFGS-B or
   by structured barrier Newton.
 - Linear solvers for the stage-structured Newton systems: `BlockCholesky` (default),
-  `CyclicReduction` (`init` factors, `compute` solves).
+  `CyclicReduction` (`init` factors, `compute` solves); `Riccati`, the interior point's
+  stage-wise factorization of the augmented KKT system with the defects exact.
 """
 
 from kdto.solvers.auglag import AugmentedLagrangian
@@ -18,6 +19,7 @@ from kdto.solvers.lbfgs import LBFGS
 from kdto.solvers.lbfgsb import LBFGSB
 from kdto.solvers.linear import AbstractLinearSolver, BlockCholesky, CyclicReduction
 from kdto.solvers.newton import BarrierNewton
+from kdto.solvers.riccati import Riccati
 
 #: The solver `kdto.solve` uses when none is given.
 DEFAULT_SOLVER = InteriorPoint()

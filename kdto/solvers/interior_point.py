@@ -83,6 +83,7 @@ from kdto.solvers.base import (
 )
 from kdto.solvers.base import maxabs as _maxabs
 from kdto.solvers.linear import AbstractLinearSolver, BlockCholesky
+from kdto.solvers.riccati import Riccati, regularized_kkt_step
 
 _KAPPA_EPS = 10.0
 _SLACK_PUSH = 1e-2
@@ -147,7 +148,9 @@ class InteriorPoint(AbstractSolver):
     - `inertia_zero_first`: each step first tries no inertia-correction shift ($\\delta = 0$,
       IPOPT's IC-1; module docstring); `False`: the step starts from a third of the last
       step's shift, so a shift once needed decays over several iterations;
-    - `linear_solver`: `BlockCholesky()` (default) or `CyclicReduction()`;
+    - `linear_solver`: the factorization of the step's KKT system: `BlockCholesky()` (default)
+      or `CyclicReduction()` of the condensed matrix, or `Riccati()`, the stage-wise
+      factorization of the augmented matrix with the defects exact (`kdto.solvers.riccati`);
     - `verbose`: one line per iteration at INFO on the "kdto" logger (iteration, scaled
       objective, violation, optimality error, barrier weight, step length: negative for a
       second-order correction, 0 for a rejected step; then the fraction-to-boundary step
@@ -166,7 +169,7 @@ class InteriorPoint(AbstractSolver):
     max_linesearch: int = eqx.field(static=True, default=25)
     warm_barrier: float = eqx.field(static=True, default=1e-6)
     inertia_zero_first: bool = eqx.field(static=True, default=True)
-    linear_solver: AbstractLinearSolver = eqx.field(static=True, default=BlockCholesky())
+    linear_solver: AbstractLinearSolver | Riccati = eqx.field(static=True, default=BlockCholesky())
     verbose: bool = eqx.field(static=True, default=False)
 
     def __check_init__(self):
@@ -177,10 +180,10 @@ class InteriorPoint(AbstractSolver):
             "warm_barrier",
         )  # fmt: skip
         check_count(self, "time_hold")
-        if not isinstance(self.linear_solver, AbstractLinearSolver):
+        if not isinstance(self.linear_solver, (AbstractLinearSolver, Riccati)):
             raise ValueError(
-                "InteriorPoint.linear_solver must be a kdto linear solver (BlockCholesky() or "
-                f"CyclicReduction()); got {self.linear_solver!r}"
+                "InteriorPoint.linear_solver must be a kdto linear solver (BlockCholesky(), "
+                f"CyclicReduction() or Riccati()); got {self.linear_solver!r}"
             )
 
     def _masks(self, nlp: AbstractNLP, z):
@@ -337,34 +340,63 @@ class InteriorPoint(AbstractSolver):
         _, bgrad, _ = barrier_terms(z, lo, hi, beta, flo, fhi)
         bgrad = jnp.where(held, 0.0, bgrad)
 
+        # With `Riccati()` the defect rows keep their multipliers (`kdto.solvers.riccati`):
+        # only the other equality rows are condensed.
+        exact = isinstance(self.linear_solver, Riccati)
+        nd = nlp.num_defect_rows if exact else 0
+
+        def condensed(c_vec):
+            return c_vec.at[:nd].set(0.0) if nd else c_vec
+
+        def defect_rows(c_vec):
+            return c_vec[:nd].reshape(nlp.tr.num_segments, -1)
+
         def kkt_rhs(c_vec, rg_vec):
-            r = vjp((jnp.ones_like(f), lam + rho * c_vec, sig_s * rg_vec + beta / s))
+            r = vjp((jnp.ones_like(f), lam + rho * condensed(c_vec), sig_s * rg_vec + beta / s))
             return jnp.where(held, 0.0, r) + bgrad
 
         sig = jnp.where(flo, nu_lo / slo, 0.0) + jnp.where(fhi, nu_hi / shi, 0.0)
         system = nlp.newton_system(
             z, eqx.tree_at(lambda m: m.lam, st.mult, lam), rho, bound_terms=False,
             gauss_newton=True, path_linear=True, path_sigma=sig_s if s.size else None, lin=lin,
+            exact_defects=exact,
         )  # fmt: skip
         # IPOPT's inertia correction tries delta = 0 first (`regularized_step`); after a failed
         # line search the next step starts from the raised shift instead.
         try_zero = (st.fails == 0) if self.inertia_zero_first else None
-        dz, delta, ok_dir, resolve = regularized_step(
-            nlp, system, sig, held, kkt_rhs(c, rg), st.delta, return_factor=True,
-            try_zero=try_zero,
-        )  # fmt: skip
+        if exact:
+            dz, dy_def, delta, ok_dir, resolve_kkt = regularized_kkt_step(
+                nlp, system, sig, held, kkt_rhs(c, rg), defect_rows(c), st.delta,
+                jnp.bool_(False) if try_zero is None else try_zero, self.linear_solver,
+            )  # fmt: skip
 
-        def duals(d, c_vec, rg_vec):
-            """(d_lambda, d_s, d_y) of the primal step `d` (module docstring)."""
+            def resolve(r, c_vec):
+                return resolve_kkt(r, defect_rows(c_vec))
+        else:
+            dz, delta, ok_dir, resolve_cond = regularized_step(
+                nlp, system, sig, held, kkt_rhs(c, rg), st.delta, return_factor=True,
+                try_zero=try_zero,
+            )  # fmt: skip
+            dy_def = None
+
+            def resolve(r, c_vec):
+                return resolve_cond(r), None
+
+        def duals(d, c_vec, rg_vec, d_def):
+            """(d_lambda, d_s, d_y) of the primal step `d` (module docstring); `d_def`: the
+            defect multipliers' step of the augmented solve (`Riccati()`)."""
             _, jd, gd = lin.jvp(d)
             lin_g = rg_vec + gd
-            return rho * (c_vec + jd), -lin_g, sig_s * lin_g + beta / s - y
+            dl = rho * (c_vec + jd)
+            if d_def is not None:
+                dl = dl.at[:nd].set(d_def.ravel())
+            return dl, -lin_g, sig_s * lin_g + beta / s - y
 
         def slack_step(ds):
             a = jnp.where(ds < 0, -_TAU * s / jnp.where(ds < 0, ds, -1.0), jnp.inf)
             return jnp.minimum(1.0, jnp.min(a, initial=jnp.inf))
 
-        dlam, ds, dy = duals(dz, c, rg)
+        dlam, ds, dy = duals(dz, c, rg, dy_def)
         dlam = jnp.where(ok_dir, dlam, 0.0)
 
         # Filter line search (IPOPT Sec. 2.3) on theta = |c|_1 + |g + s|_1 and phi = barrier
@@ -401,8 +433,8 @@ class InteriorPoint(AbstractSolver):
         # (and likewise for g + s).
         c_soc = amax * c + c_full
         rg_soc = amax * rg + rg_full
-        d_soc = resolve(kkt_rhs(c_soc, rg_soc))
-        dlam_soc, ds_soc, dy_soc = duals(d_soc, c_soc, rg_soc)
+        d_soc, dy_def_soc = resolve(kkt_rhs(c_soc, rg_soc), c_soc)
+        dlam_soc, ds_soc, dy_soc = duals(d_soc, c_soc, rg_soc, dy_def_soc)
         a_soc = jnp.minimum(max_step(z, d_soc, lo, hi, flo, fhi), slack_step(ds_soc))
         ok_soc, sw_soc, _, _, _ = acceptable(z + a_soc * d_soc, s + a_soc * ds_soc, amax)
         use_soc = ~ok_full & (th_full >= theta0) & ok_soc & jnp.all(jnp.isfinite(d_soc))
