@@ -6,7 +6,8 @@
 #     the cyclic-reduction KKT factorization, BATCHES_CR, BATCH_ARGS_CR, no IPOPT; stream:
 #     bench_stream.py, SPROBLEMS, SSLOTS, STREAM_ARGS); each gets at most SECONDS and at most
 #     what is left of DEADLINE (default 560 s from the start).  BATCH_ARGS: extra flags for the
-#     float64 bench_batch step (e.g. --no-check).
+#     float64 bench_batch step (e.g. --no-check); BATCH32_ARGS for the float32 one (e.g.
+#     --linear-solver riccati: the factorization float32 converges with, RESULTS.md).
 #
 # Expects the wheels in .whl/ (carried): equinox, optax, jaxtyping, wadler_lindig, diffrax,
 # lineax, optimistix, mujoco,
@@ -48,7 +49,7 @@ for arg in "$@"; do
         --family ${FAMILY:-random} --repeats ${REPEATS:-1} --no-ipopt --no-check ${BATCH_ARGS_CR:-} 2>&1 | quiet | log ;;
     batch32)
       timeout "$t" python3 benchmarks/bench_batch.py --dtype float32 --batches ${BATCHES32:-4096} \
-        --family ${FAMILY:-random} --repeats ${REPEATS:-1} --no-check --ipopt-problems 16 2>&1 | quiet | log ;;
+        --family ${FAMILY:-random} --repeats ${REPEATS:-1} --no-check --ipopt-problems 16 ${BATCH32_ARGS:-} 2>&1 | quiet | log ;;
     roofline)
       timeout "$t" python3 benchmarks/roofline.py --batches ${RBATCHES:-64 4096} 2>&1 | log ;;
     sharded)

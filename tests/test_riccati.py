@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from problems import BLOCK, MIN_TIME
+from problems import BLOCK, BLOCK_P, MIN_TIME
 
 import kdto
 from kdto._nlp import NewtonSystem
@@ -211,3 +211,26 @@ def test_riccati_is_an_interior_point_option_only():
     with pytest.raises(ValueError, match="padded"):
         kdto.solve(BLOCK, num_segments=6, pad_to=8,
                    solver=kdto.InteriorPoint(linear_solver=kdto.Riccati()))  # fmt: skip
+
+
+RICCATI = kdto.InteriorPoint(linear_solver=kdto.Riccati(refinement_steps=1))
+
+
+def test_riccati_batch_equals_the_loop_and_its_gradient_the_closed_form():
+    """With `Riccati()`: a vmapped `solve_batch` equals member-by-member solves, and
+    `jax.grad` through the optimum of the block move to x_f equals dJ*/dx_f = 24 x_f (J* = 12
+    x_f^2; `BLOCK_P`, bound inactive)."""
+    xs = jnp.asarray([0.3, 0.5])
+    p = {"xf": xs, "umax": jnp.asarray([10.0, 10.0])}
+    batch = kdto.solve_batch(BLOCK_P, p, num_segments=8, solver=RICCATI)
+    for i in range(2):
+        one = kdto.solve(BLOCK_P, {"xf": xs[i], "umax": 10.0}, num_segments=8, solver=RICCATI)
+        assert int(one.status) == kdto.RESULTS.converged
+        np.testing.assert_allclose(float(batch.cost[i]), float(one.cost), rtol=1e-9)
+        np.testing.assert_allclose(np.asarray(batch.x[i]), np.asarray(one.x), atol=1e-8)
+        np.testing.assert_allclose(float(one.cost), 12 * float(xs[i]) ** 2, rtol=1e-6)
+    grad = jax.grad(
+        lambda xf: kdto.solve(BLOCK_P, {"xf": xf, "umax": 10.0}, num_segments=8,
+                              solver=RICCATI).cost
+    )(0.5)  # fmt: skip
+    np.testing.assert_allclose(float(grad), 24 * 0.5, rtol=1e-5)
