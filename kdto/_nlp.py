@@ -496,15 +496,20 @@ class CollocationNLP(AbstractNLP):
         Pd = Pd + jax.vmap(jnp.diag)(diag)
         Dd = Dd + (actT if self.free_time else 0.0)
         if exact_defects:
-            if self.tr.padded:
+            fixed_end = int(np.sum(np.asarray(self.ocp.xT_fixed)))
+            tail = tail_segments(N, P, m, fixed_end)
+            if self.tr.padded and tail > 1:
                 raise ValueError(
-                    "Riccati() does not support padded meshes (pad_to, or solve_refined's "
-                    "buckets): their defect rows vanish; use the default linear solver there"
+                    f"Riccati() on a padded mesh (pad_to, or solve_refined's buckets) needs "
+                    f"each segment's defect rows to be of full rank alone, but the {fixed_end} "
+                    f"fixed components of x(T) with {m} controls per point need the last "
+                    f"{tail} segments in one block; solve unpadded, or use the default "
+                    f"linear solver"
                 )
-            fixed_end = int(np.sum(np.asarray(self.fixed_mask())[-1]))
             return KKTBlocks(
-                P=Pd, C=Cd, D=Dd, J=J, sp=tuple(map(tuple, np.asarray(sp).tolist())),
-                tail=tail_segments(N, P, m, fixed_end), free_time=self.free_time,
+                P=Pd, C=Cd, D=Dd, J=J, pad=self.tr.segment_pad(),
+                sp=tuple(map(tuple, np.asarray(sp).tolist())), tail=tail,
+                free_time=self.free_time,
             )  # fmt: skip
         return NewtonSystem(
             P=Pd,

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from problems import BLOCK, BLOCK_P, MIN_TIME
+from problems import BLOCK, BLOCK_P, CATALOGUE, MIN_TIME
 
 import kdto
 from kdto._nlp import NewtonSystem
@@ -32,7 +32,7 @@ def random_kkt(rng, N, n, m, npts, free_time, tail=1, fixed_end=0, indefinite=0.
     if not free_time:
         C[:], J[:, :, -1], D = 0.0, 0.0, 0.0
     sys_ = KKTBlocks(
-        P=jnp.asarray(P), C=jnp.asarray(C), D=jnp.asarray(D), J=jnp.asarray(J),
+        P=jnp.asarray(P), C=jnp.asarray(C), D=jnp.asarray(D), J=jnp.asarray(J), pad=None,
         sp=tuple(map(tuple, sp.tolist())), tail=tail, free_time=free_time,
     )  # fmt: skip
     if fixed_end:
@@ -204,12 +204,15 @@ def test_exact_defects_step_is_the_condensed_steps_limit(ocp, method):
 
 def test_riccati_is_an_interior_point_option_only():
     """`Riccati()` is accepted by the interior point and refused, by name, elsewhere; a padded
-    mesh says it is not supported before anything compiles."""
+    mesh whose fixed x(T) needs a multi-segment last block says so before anything compiles
+    (the block move's trapezoidal rule: two segments)."""
     kdto.InteriorPoint(linear_solver=kdto.Riccati())
     with pytest.raises(ValueError, match="BarrierNewton.linear_solver"):
         kdto.BarrierNewton(linear_solver=kdto.Riccati())
-    with pytest.raises(ValueError, match="padded"):
-        kdto.solve(BLOCK, num_segments=6, pad_to=8,
+    with pytest.raises(ValueError, match="Riccati.refinement_steps"):
+        kdto.Riccati(refinement_steps=-1)
+    with pytest.raises(ValueError, match="padded mesh"):
+        kdto.solve(BLOCK, num_segments=6, pad_to=8, method="trapezoidal",
                    solver=kdto.InteriorPoint(linear_solver=kdto.Riccati()))  # fmt: skip
 
 
@@ -234,3 +237,16 @@ def test_riccati_batch_equals_the_loop_and_its_gradient_the_closed_form():
                               solver=RICCATI).cost
     )(0.5)  # fmt: skip
     np.testing.assert_allclose(float(grad), 24 * 0.5, rtol=1e-5)
+
+
+def test_riccati_padded_solve_equals_unpadded():
+    """On a padded mesh (zero-width segments at the end, their defect rows replaced by the
+    selector of their held states) `Riccati()` gives the unpadded optimum: the block move with
+    its speed limit active, Hermite-Simpson, 8 segments padded to 12."""
+    ocp, p, segments, _ = CATALOGUE["block_path"]
+    a = kdto.solve(ocp, p, num_segments=segments, solver=RICCATI)
+    b = kdto.solve(ocp, p, num_segments=segments, pad_to=12, solver=RICCATI)
+    assert int(a.status) == int(b.status) == kdto.RESULTS.converged
+    assert abs(float(a.cost) - float(b.cost)) <= 1e-8 * abs(float(a.cost))
+    np.testing.assert_allclose(np.asarray(b.x), np.asarray(a.x), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(b.u), np.asarray(a.u), atol=1e-6)

@@ -39,8 +39,14 @@ the time border's Schur complement exist (Haynsworth).  As for the condensed mat
 inertia correction is: raise $\delta$ until the factor is finite.  No $\rho$ enters, so the
 factorization's error is relative to $|H|$, not to $\rho |J|^2$.
 
-Not supported: padded meshes (their defect rows vanish, so $B_k$ loses rank) and the
-augmented Lagrangian's Newton systems (whose merit is condensed by construction).
+**Padded meshes** (`pad_to`): a padded segment's defect rows vanish identically, and its
+points' states are held; there its rows are replaced by the selector of those held states
+($B_k = [I_n\,0]$ per point, $G_k = 0$), which keeps $B_k$ of full row rank and gives zero
+steps and multipliers there, as the condensed matrix does.  Fixed components of x(T) then sit
+at the real final node, inside the mesh, so the last block cannot absorb them: a padded mesh
+needs `tail` = 1 (a `ValueError` otherwise, e.g. the trapezoidal rule with a fully fixed x(T)).
+Not supported: the augmented Lagrangian's Newton systems (whose merit is condensed by
+construction).
 """
 
 from __future__ import annotations
@@ -112,9 +118,24 @@ class KKTBlocks(eqx.Module):
     C: jax.Array
     D: jax.Array
     J: jax.Array
+    pad: jax.Array | None
     sp: tuple = eqx.field(static=True)
     tail: int = eqx.field(static=True)
     free_time: bool = eqx.field(static=True)
+
+    def effective_J(self):
+        """J with each padded segment's rows replaced by the selector of its points' (held)
+        states (module docstring); J itself unpadded."""
+        if self.pad is None:
+            return self.J
+        N, r, cols = self.J.shape
+        npts = np.asarray(self.sp).shape[1]
+        s = (cols - 1) // npts
+        n = r // (npts - 1)
+        sel = np.zeros((r, cols))
+        for p in range(1, npts):
+            sel[(p - 1) * n : p * n, p * s : p * s + n] = np.eye(n)
+        return jnp.where(self.pad[:, None, None], jnp.asarray(sel, self.J.dtype), self.J)
 
     def restricted(self, active_Z, active_T, diag_Z, diag_T):
         """The system with the `active` variables removed (their rows and columns zeroed,
@@ -142,16 +163,17 @@ class KKTBlocks(eqx.Module):
         """(K + delta I_primal) (xZ, y, xT): the products by the unfactored blocks."""
         sp = np.asarray(self.sp)
         M, s, _ = self.P.shape
-        N, r, _ = self.J.shape
+        J = self.effective_J()
+        N, r, _ = J.shape
         npts = sp.shape[1]
-        Jp = self.J[:, :, : npts * s].reshape(N, r, npts, s)
+        Jp = J[:, :, : npts * s].reshape(N, r, npts, s)
         xs = xZ[sp]  # (N, npts, s)
         ky = jnp.einsum("krpi,kpi->kr", Jp, xs)
         kZ = jnp.einsum("mij,mj->mi", self.P, xZ) + delta * xZ
         kZ = kZ.at[sp].add(jnp.einsum("krpi,kr->kpi", Jp, y))
         if not self.free_time:
             return kZ, ky, jnp.zeros((), xZ.dtype)
-        JT = self.J[:, :, npts * s]
+        JT = J[:, :, npts * s]
         kZ = kZ + self.C * xT
         ky = ky + JT * xT
         kT = jnp.sum(self.C * xZ) + jnp.sum(JT * y) + (self.D + delta) * xT
@@ -160,7 +182,7 @@ class KKTBlocks(eqx.Module):
     def factor(self, delta) -> RiccatiFactor:
         """Factor the system with $\\delta I$ added to its primal part (module docstring); NaN
         in the factor (or a non-positive `schur`) means the inertia is wrong."""
-        P, J, sp, tail = self.P, self.J, np.asarray(self.sp), self.tail
+        P, J, sp, tail = self.P, self.effective_J(), np.asarray(self.sp), self.tail
         M, s, _ = P.shape
         N, r, _ = J.shape
         npts = sp.shape[1]
@@ -204,7 +226,7 @@ class KKTBlocks(eqx.Module):
     def dense(self):
         """The dense matrix (numpy), unknowns ordered (Z stage-major (M s), y (N r), T) (tests
         only)."""
-        P, J, C, sp = (np.asarray(a) for a in (self.P, self.J, self.C, self.sp))
+        P, J, C, sp = (np.asarray(a) for a in (self.P, self.effective_J(), self.C, self.sp))
         M, s, _ = P.shape
         N, r, _ = J.shape
         npts = sp.shape[1]
