@@ -98,7 +98,8 @@ def test_factor_solves_the_augmented_system_like_the_dense_solve(
         np.testing.assert_allclose(got, ref, rtol=1e-8, atol=1e-9 * np.abs(ref).max())
         if not free_time:
             assert float(xT) == 0.0
-    assert True in seen, "no random system had the correct inertia: the solve went unchecked"
+    # Both directions of the inertia test, and the solve, were exercised.
+    assert seen == {True, False}, f"only {'correct' if True in seen else 'wrong'} inertia seen"
 
 
 def test_several_right_hand_sides_and_a_held_final_time():
