@@ -102,6 +102,25 @@ def multiplier_step(slo, shi, d, nu_lo, nu_hi, beta, flo, fhi):
     return dnu_lo, dnu_hi, jnp.minimum(1.0, jnp.minimum(cap(nu_lo, dnu_lo), cap(nu_hi, dnu_hi)))
 
 
+def first_shift(delta_prev, try_zero=None):
+    """The inertia correction's first shift (`regularized_step`): 0 where `try_zero`, else a
+    third of the last one (0 without one)."""
+    delta0 = jnp.where(delta_prev > _DELTA_MIN, delta_prev / 3.0, 0.0)
+    return delta0 if try_zero is None else jnp.where(try_zero, 0.0, delta0)
+
+
+def next_shift(delta, delta_prev, try_zero=None):
+    """The shift to try after `delta` failed (`regularized_step`'s schedule): eightfold without
+    `try_zero`; with it IPOPT's IC-1 to IC-5 (from 0: a third of `delta_prev` or 1e-4, then
+    eightfold, hundredfold without a `delta_prev`)."""
+    if try_zero is None:
+        return jnp.maximum(8.0 * delta, _DELTA_MIN)
+    has_last = delta_prev > _DELTA_MIN
+    first = jnp.where(has_last, jnp.maximum(delta_prev / 3.0, _DELTA_MIN), _DELTA_W0)
+    grow = jnp.where(try_zero & ~has_last, _KAPPA_W_BIG, 8.0) * delta
+    return jnp.where(delta == 0, first, jnp.maximum(grow, _DELTA_MIN))
+
+
 def regularized_step(nlp, system, sigma, hold, g, delta_prev, return_factor=False, try_zero=None):
     r"""Solve $(H + \Sigma + \delta I) d = -g$ on the stage-structured `system` with the smallest
     shift $\delta$ (tried upwards eightfold from a third of `delta_prev`) for which the factor is
@@ -133,18 +152,9 @@ def regularized_step(nlp, system, sigma, hold, g, delta_prev, return_factor=Fals
         dZ, dT = fac.solve(-gZ, -gT)
         d = jnp.where(hold, 0.0, nlp.join(dZ, dT))
         ok = jnp.all(jnp.isfinite(d)) & (jnp.dot(g, d) < 0)
-        if try_zero is None:
-            nxt = jnp.maximum(8.0 * delta, _DELTA_MIN)
-        else:
-            has_last = delta_prev > _DELTA_MIN
-            first = jnp.where(has_last, jnp.maximum(delta_prev / 3.0, _DELTA_MIN), _DELTA_W0)
-            grow = jnp.where(try_zero & ~has_last, _KAPPA_W_BIG, 8.0) * delta
-            nxt = jnp.where(delta == 0, first, jnp.maximum(grow, _DELTA_MIN))
-        return jnp.where(ok, delta, nxt), d, ok, k + 1, fac
+        return jnp.where(ok, delta, next_shift(delta, delta_prev, try_zero)), d, ok, k + 1, fac
 
-    delta0 = jnp.where(delta_prev > _DELTA_MIN, delta_prev / 3.0, 0.0)
-    if try_zero is not None:
-        delta0 = jnp.where(try_zero, 0.0, delta0)
+    delta0 = first_shift(delta_prev, try_zero)
     fac0 = jax.tree_util.tree_map(
         lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(system.factor, delta0)
     )

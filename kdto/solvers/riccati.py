@@ -59,7 +59,7 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import numpy as np
 
-from kdto.solvers.barrier import _DELTA_MIN, _DELTA_W0, _KAPPA_W_BIG, _TRIES
+from kdto.solvers.barrier import _TRIES, first_shift, next_shift
 
 
 class Riccati(eqx.Module):
@@ -410,13 +410,9 @@ def regularized_kkt_step(
         fac = system.factor(delta)
         d, dy = solve_with(fac, delta, gZ, gT, c_def)
         ok = fac.ok() & jnp.all(jnp.isfinite(d)) & jnp.all(jnp.isfinite(dy))
-        has_last = delta_prev > _DELTA_MIN
-        first = jnp.where(has_last, jnp.maximum(delta_prev / 3.0, _DELTA_MIN), _DELTA_W0)
-        grow = jnp.where(try_zero & ~has_last, _KAPPA_W_BIG, 8.0) * delta
-        nxt = jnp.where(delta == 0, first, jnp.maximum(grow, _DELTA_MIN))
-        return jnp.where(ok, delta, nxt), d, dy, ok, k + 1, fac
+        return jnp.where(ok, delta, next_shift(delta, delta_prev, try_zero)), d, dy, ok, k + 1, fac
 
-    delta0 = jnp.where(try_zero, 0.0, jnp.where(delta_prev > _DELTA_MIN, delta_prev / 3.0, 0.0))
+    delta0 = first_shift(delta_prev, try_zero)
     fac0 = jax.tree_util.tree_map(
         lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(system.factor, delta0)
     )
