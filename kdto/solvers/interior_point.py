@@ -99,7 +99,9 @@ _ETA_PHI = 1e-8
 
 
 class IPState(eqx.Module):
-    """The interior-point iterate and its bookkeeping (`rho`: the condensing weight)."""
+    """The interior-point iterate and its bookkeeping (`rho`: the condensing weight;
+    `pending`: a cold start's equality multipliers are still to be estimated, which the next
+    `step` does instead of moving)."""
 
     z: Float[Array, " nz"]
     mult: KKTMultipliers
@@ -125,6 +127,7 @@ class IPState(eqx.Module):
     status: Int[Array, ""]
     done: Bool[Array, ""]
     frozen: Bool[Array, ""]
+    pending: Bool[Array, ""]
 
 
 class InteriorPoint(AbstractSolver):
@@ -212,9 +215,7 @@ class InteriorPoint(AbstractSolver):
                 nu_lo=jnp.where(flo, beta / slo, 0.0),
                 nu_hi=jnp.where(fhi, beta / shi, 0.0),
             )
-            mult = eqx.tree_at(
-                lambda m: m.lam, mult, self._least_squares_multipliers(nlp, z0, mult, rho, hold)
-            )
+            # lam: IPOPT's least-squares estimate, computed by the first `step` (`pending`).
         else:
             # The earlier multipliers, each bound pair and slack centred on the barrier weight
             # (s nu = beta) so that the first step starts on the central path.
@@ -255,21 +256,8 @@ class InteriorPoint(AbstractSolver):
             done=~finite,
             # A warm start's final time is already an estimate of the optimum's: not held.
             frozen=jnp.asarray(self.time_hold > 0 and nlp.free_time and warm is None),
+            pending=jnp.asarray(warm is None),
         )
-
-    def _least_squares_multipliers(self, nlp, z, mult, rho, hold):
-        r"""$\lambda = \arg\min |\nabla f + J^T\lambda - \nu_l + \nu_u|$ (IPOPT's initial
-        multipliers), from $(I + \rho J^T J) w = -(\nabla f - \nu_l + \nu_u)$, $\lambda = \rho J w$
-        (the regularized augmented system); discarded (zero) when larger than 1e3."""
-        grad_f = jax.grad(lambda zz: nlp.evaluate(zz)[0])(z)
-        r = jnp.where(hold, 0.0, grad_f - mult.nu_lo + mult.nu_hi)
-        system = nlp.newton_system(
-            z, mult, rho, bound_terms=False, gauss_newton=True, constraints_only=True
-        )
-        w, _, ok = regularized_step(nlp, system, jnp.ones_like(z), hold, r, jnp.zeros((), z.dtype))
-        _, jw = jax.jvp(lambda zz: nlp.evaluate(zz)[1], (z,), (w,))
-        lam = rho * jw
-        return jnp.where(ok & (_maxabs(lam) <= 1e3) & jnp.all(jnp.isfinite(lam)), lam, 0.0)
 
     def _errors(self, nlp, z, mult, st, grad_lag, beta, flo, fhi, hold):
         """Scaled dual residual and complementarity of the barrier problem (IPOPT eq. 5);
@@ -300,9 +288,14 @@ class InteriorPoint(AbstractSolver):
         z, lam, rho = st.z, st.mult.lam, st.rho
         y, s = st.mult.nu, st.slack
         flo, fhi, hold = self._masks(nlp, z)
+        # The first step of a cold start only estimates the equality multipliers (IPOPT's
+        # least-squares initialization), through this step's own linearization and
+        # factorization: one call site of each in the compiled solver (a separate estimate in
+        # `init` was a second copy, ~8 of paper-4.1's ~25 s of XLA compile).
+        pending = st.pending
         # Time continuation: while `frozen`, the final time stays at its guess, so the first
         # steps (taken with rough multipliers) cannot buy a shorter time with infeasibility.
-        held = hold | (nlp.continuation_mask() & st.frozen)
+        held = hold | (nlp.continuation_mask() & st.frozen & ~pending)
         # One linearization serves every derivative of this iteration (`kdto._linearize`): the
         # values, the Lagrangian's Hessian blocks and the Jacobians behind every J^T w and J d
         # below, from one forward-over-reverse pass.  (With jax.vjp / jax.jvp of `evaluate`
@@ -356,17 +349,31 @@ class InteriorPoint(AbstractSolver):
             return jnp.where(held, 0.0, r) + bgrad
 
         sig = jnp.where(flo, nu_lo / slo, 0.0) + jnp.where(fhi, nu_hi / shi, 0.0)
+        grad_f = vjp((jnp.ones_like(f), jnp.zeros_like(c), jnp.zeros_like(g)))
+        # While `pending`: the least-squares multipliers $\lambda = \arg\min|\nabla f - \nu_l +
+        # \nu_u + J^T\lambda|$ of the equality rows, from the same KKT system with the
+        # Hessian, the slack curvature and the constraint values replaced by (I, 0, 0):
+        # $\begin{pmatrix} I & J^T \\ J & -\rho^{-1} I\end{pmatrix}\begin{pmatrix} w \\
+        # \lambda\end{pmatrix} = -\begin{pmatrix} r \\ 0 \end{pmatrix}$.
+        c_k = jnp.where(pending, 0.0, c)
+        lin_k = eqx.tree_at(
+            lambda l: (l.H, l.HB), lin,
+            (jnp.where(pending, 0.0, lin.H), jnp.where(pending, 0.0, lin.HB)),
+        )  # fmt: skip
+        sig = jnp.where(pending, 1.0, sig)
         system = nlp.newton_system(
             z, eqx.tree_at(lambda m: m.lam, st.mult, lam), rho, bound_terms=False,
-            gauss_newton=True, path_linear=True, path_sigma=sig_s if s.size else None, lin=lin,
-            exact_defects=exact,
+            gauss_newton=True, path_linear=True, lin=lin_k, exact_defects=exact,
+            path_sigma=jnp.where(pending, 0.0, sig_s) if s.size else None,
         )  # fmt: skip
+        r_ls = jnp.where(hold, 0.0, grad_f - st.mult.nu_lo + st.mult.nu_hi)
+        rhs = jnp.where(pending, r_ls, kkt_rhs(c_k, rg))
         # IPOPT's inertia correction tries delta = 0 first (`regularized_step`); after a failed
         # line search the next step starts from the raised shift instead.
         try_zero = (st.fails == 0) if self.inertia_zero_first else None
         if exact:
             dz, dy_def, delta, ok_dir, resolve_kkt = regularized_kkt_step(
-                nlp, system, sig, held, kkt_rhs(c, rg), defect_rows(c), st.delta,
+                nlp, system, sig, held, rhs, defect_rows(c_k), st.delta,
                 jnp.bool_(False) if try_zero is None else try_zero, self.linear_solver,
             )  # fmt: skip
 
@@ -374,7 +381,7 @@ class InteriorPoint(AbstractSolver):
                 return resolve_kkt(r, defect_rows(c_vec))
         else:
             dz, delta, ok_dir, resolve_cond = regularized_step(
-                nlp, system, sig, held, kkt_rhs(c, rg), st.delta, return_factor=True,
+                nlp, system, sig, held, rhs, st.delta, return_factor=True,
                 try_zero=try_zero,
             )  # fmt: skip
             dy_def = None
@@ -396,12 +403,13 @@ class InteriorPoint(AbstractSolver):
             a = jnp.where(ds < 0, -_TAU * s / jnp.where(ds < 0, ds, -1.0), jnp.inf)
             return jnp.minimum(1.0, jnp.min(a, initial=jnp.inf))
 
-        dlam, ds, dy = duals(dz, c, rg, dy_def)
+        dlam, ds, dy = duals(dz, c_k, rg, dy_def)
         dlam = jnp.where(ok_dir, dlam, 0.0)
+        # The estimate is discarded (zero) when larger than 1e3 (IPOPT's constr_mult_init_max).
+        lam_ls = jnp.where((_maxabs(dlam) <= 1e3) & jnp.all(jnp.isfinite(dlam)), dlam, 0.0)
 
         # Filter line search (IPOPT Sec. 2.3) on theta = |c|_1 + |g + s|_1 and phi = barrier
         # objective.
-        grad_f = vjp((jnp.ones_like(f), jnp.zeros_like(c), jnp.zeros_like(g)))
 
         def phi_of(ft, zt, st_):
             return ft + barrier_terms(zt, lo, hi, beta, flo, fhi)[0] - beta * jnp.sum(jnp.log(st_))
@@ -448,7 +456,7 @@ class InteriorPoint(AbstractSolver):
         alpha, _, ok_ls, switched = jax.lax.while_loop(
             lambda t: ~t[2] & (t[1] < self.max_linesearch),
             ls_body,
-            (amax, jnp.zeros((), jnp.int32), ok_full | use_soc, sw_full),
+            (amax, jnp.zeros((), jnp.int32), ok_full | use_soc | pending, sw_full),
         )
         switched = jnp.where(use_soc, sw_soc, switched)
         d_used = jnp.where(use_soc, d_soc, dz)
@@ -515,7 +523,7 @@ class InteriorPoint(AbstractSolver):
             log_iteration(
                 "kdto ipm %4d  f %+.8e  viol %.2e  opt %.2e  barrier %.1e  step %+.2e  "
                 "max %.2e  dual %.2e  reg %.1e",
-                st.done, st.outer, f, e_p, jnp.maximum(e_d, e_c), beta,
+                st.done | pending, st.outer, f, e_p, jnp.maximum(e_d, e_c), beta,
                 jnp.where(ok, jnp.where(use_soc, -alpha, alpha), 0.0), amax, a_nu, delta,
             )  # fmt: skip
         new = IPState(
@@ -543,12 +551,15 @@ class InteriorPoint(AbstractSolver):
             status=status,
             done=done,
             frozen=frozen,
+            pending=jnp.bool_(False),
         )
         # A non-finite trial keeps the last finite iterate for inspection.
         keep = eqx.tree_at(
             lambda s: (s.status, s.done, s.outer, s.inner), st, (status, done, outer, outer)
         )
-        return jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), new, keep)
+        new = jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), new, keep)
+        estimated = eqx.tree_at(lambda s: (s.mult.lam, s.pending), st, (lam_ls, jnp.bool_(False)))
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(pending, a, b), estimated, new)
 
     def terminate(self, nlp: AbstractNLP, st: IPState) -> Bool[Array, ""]:
         return st.done
