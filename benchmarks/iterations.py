@@ -3,7 +3,8 @@
 
     .venv/bin/python benchmarks/iterations.py [--n 64] [--segments 50] [--label after]
         [--baseline] [--kdto-options '{"max_steps": 500}'] [--members k] [--no-ipopt]
-        [--ipopt-monotone] [--linear-solver riccati] [--dtype float32]
+        [--ipopt-monotone] [--ipopt-options '{"kappa_d": 0}'] [--linear-solver riccati]
+        [--dtype float32]
 
 Solves the members of `random-<n>` one at a time with `kdto.solve` (one compile, then one call
 per member, each from `detumble.default_guess`) and, on the same NLP from the same guess, with
@@ -101,13 +102,13 @@ def run_kdto(jax, kdto, sc, n, segments, options, linear_solver="scan", dtype="f
     }
 
 
-def run_ipopt(sc, n, segments, mu_strategy, mu_init=None) -> dict:
+def run_ipopt(sc, n, segments, mu_strategy, mu_init=None, extra=None) -> dict:
     import casadi_baseline as cb
     import ipopt_bench as ib
 
     probs = ib.problems_of(sc.params, n)
     w = ib.weights_of(sc.params)
-    opts = {} if mu_init is None else {"mu_init": mu_init}
+    opts = ({} if mu_init is None else {"mu_init": mu_init}) | (extra or {})
     prob = cb.build(segments, "hermite_simpson", mu_strategy=mu_strategy, ipopt_options=opts, **w)
     rows = []
     for i, (s0, s1) in enumerate(probs):
@@ -169,6 +170,9 @@ def main(argv=None):
     ap.add_argument("--no-ipopt", action="store_true")
     ap.add_argument("--ipopt-monotone", action="store_true",
                     help="also IPOPT's monotone barrier from mu = 0.1")  # fmt: skip
+    ap.add_argument("--ipopt-options", default=None,
+                    help="more IPOPT options, JSON (e.g. '{\"kappa_d\": 0}'): the IPOPT rows are "
+                         "then named ipopt_<strategy>_<label>")  # fmt: skip
     a = ap.parse_args(argv)
     jax = C.setup_jax("float64")
     import kdto
@@ -195,9 +199,11 @@ def main(argv=None):
         strategies = [("ipopt_adaptive", "adaptive", None)]
         if a.ipopt_monotone:
             strategies.append(("ipopt_monotone", "monotone", 0.1))
+        extra = json.loads(a.ipopt_options) if a.ipopt_options else None
         for name, strat, mu0 in strategies:
+            name = name if extra is None else f"{name}_{a.label}"
             t0 = time.perf_counter()
-            r = run_ipopt(sc, a.n, a.segments, strat, mu0)
+            r = run_ipopt(sc, a.n, a.segments, strat, mu0, extra)
             r.update(machine=C.machine(), command=cmd, family=f"random-{a.n}",
                      segments=a.segments, wall_s=time.perf_counter() - t0)  # fmt: skip
             doc["runs"][name] = r

@@ -162,7 +162,13 @@ def phr_inequality(nu, gap, mu):
 def violation(nlp: AbstractNLP, z) -> tuple[Violation, tuple]:
     """Max violation of each constraint kind at `z` (functions evaluated inside the box), and
     the values (f, c, g) there."""
-    f, c, g = nlp.evaluate(clip(z, nlp.lower, nlp.upper))
+    values = nlp.evaluate(clip(z, nlp.lower, nlp.upper))
+    return violation_of(nlp, z, values), values
+
+
+def violation_of(nlp: AbstractNLP, z, values) -> Violation:
+    """`violation`'s `Violation` at `z` from the values (f, c, g) already evaluated there."""
+    _, c, g = values
     lo, hi = bound_gaps(nlp, z)
     v = Violation(
         equality=maxabs(c),
@@ -171,7 +177,7 @@ def violation(nlp: AbstractNLP, z) -> tuple[Violation, tuple]:
             jnp.max(jnp.maximum(lo, 0.0), initial=0.0), jnp.max(jnp.maximum(hi, 0.0), initial=0.0)
         ),
     )
-    return v, (f, c, g)
+    return v
 
 
 # -- the protocol ---------------------------------------------------------------------------

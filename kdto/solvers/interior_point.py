@@ -80,6 +80,7 @@ from kdto.solvers.base import (
     check_positive,
     log_iteration,
     violation,
+    violation_of,
 )
 from kdto.solvers.base import maxabs as _maxabs
 from kdto.solvers.linear import AbstractLinearSolver, BlockCholesky
@@ -432,10 +433,12 @@ class InteriorPoint(AbstractSolver):
             armijo = ph <= phi0 + _ETA_PHI * alpha * gphi
             progress = (th <= (1 - _GAMMA_THETA) * theta0) | (ph <= phi0 - _GAMMA_PHI * theta0)
             ok = jnp.isfinite(ph) & ~blocked & jnp.where(switching, armijo, progress)
-            return ok, switching, ct, rgt, th
+            return ok, switching, ct, rgt, th, (ft, ct, gt)
 
         amax = jnp.minimum(max_step(z, dz, lo, hi, flo, fhi), slack_step(ds))
-        ok_full, sw_full, c_full, rg_full, th_full = acceptable(z + amax * dz, s + amax * ds, amax)
+        ok_full, sw_full, c_full, rg_full, th_full, v_full = acceptable(
+            z + amax * dz, s + amax * ds, amax
+        )
         # Second-order correction (IPOPT Sec. 2.4) when the full step is rejected for its
         # infeasibility: same matrix, constraint right-hand sides amax c(z) + c(z + amax dz)
         # (and likewise for g + s).
@@ -444,19 +447,22 @@ class InteriorPoint(AbstractSolver):
         d_soc, dy_def_soc = resolve(kkt_rhs(c_soc, rg_soc), c_soc)
         dlam_soc, ds_soc, dy_soc = duals(d_soc, c_soc, rg_soc, dy_def_soc)
         a_soc = jnp.minimum(max_step(z, d_soc, lo, hi, flo, fhi), slack_step(ds_soc))
-        ok_soc, sw_soc, _, _, _ = acceptable(z + a_soc * d_soc, s + a_soc * ds_soc, amax)
+        ok_soc, sw_soc, _, _, _, v_soc = acceptable(z + a_soc * d_soc, s + a_soc * ds_soc, amax)
         use_soc = ~ok_full & (th_full >= theta0) & ok_soc & jnp.all(jnp.isfinite(d_soc))
 
+        # The loop carries the last trial's values (f, c, g): those of the accepted point,
+        # so the new iterate needs no evaluation of its own (one call site fewer to compile).
         def ls_body(t):
-            alpha, k, _, _ = t
+            alpha, k, _, _, _ = t
             alpha = 0.5 * alpha
-            ok, sw, _, _, _ = acceptable(z + alpha * dz, s + alpha * ds, alpha)
-            return alpha, k + 1, ok, sw
+            ok, sw, _, _, _, vals = acceptable(z + alpha * dz, s + alpha * ds, alpha)
+            return alpha, k + 1, ok, sw, vals
 
-        alpha, _, ok_ls, switched = jax.lax.while_loop(
+        v_first = jax.tree_util.tree_map(lambda a, b: jnp.where(use_soc, a, b), v_soc, v_full)
+        alpha, _, ok_ls, switched, v_trial = jax.lax.while_loop(
             lambda t: ~t[2] & (t[1] < self.max_linesearch),
             ls_body,
-            (amax, jnp.zeros((), jnp.int32), ok_full | use_soc | pending, sw_full),
+            (amax, jnp.zeros((), jnp.int32), ok_full | use_soc | pending, sw_full, v_first),
         )
         switched = jnp.where(use_soc, sw_soc, switched)
         d_used = jnp.where(use_soc, d_soc, dz)
@@ -484,7 +490,8 @@ class InteriorPoint(AbstractSolver):
         nu_hi1 = safeguard(jnp.where(ok, nu_hi + a_nu * dnu_hi, nu_hi), shi1, fhi, beta)
         nu_s1 = safeguard(jnp.where(ok, nu_s + a_nu * dnu_s, nu_s), s1, ones_s, beta)
 
-        viol, (f1, c1, g1) = violation(nlp, z1)
+        f1, c1, g1 = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), v_trial, (f, c, g))
+        viol = violation_of(nlp, z1, (f1, c1, g1))
         v = jnp.maximum(viol.total, _maxabs(g1 + s1))
         finite = (
             jnp.isfinite(f1) & jnp.all(jnp.isfinite(c1)) & jnp.all(jnp.isfinite(lam1))
