@@ -447,24 +447,27 @@ class InteriorPoint(AbstractSolver):
         d_soc, dy_def_soc = resolve(kkt_rhs(c_soc, rg_soc), c_soc)
         dlam_soc, ds_soc, dy_soc = duals(d_soc, c_soc, rg_soc, dy_def_soc)
         a_soc = jnp.minimum(max_step(z, d_soc, lo, hi, flo, fhi), slack_step(ds_soc))
-        ok_soc, sw_soc, _, _, _, v_soc = acceptable(z + a_soc * d_soc, s + a_soc * ds_soc, amax)
-        use_soc = ~ok_full & (th_full >= theta0) & ok_soc & jnp.all(jnp.isfinite(d_soc))
+        try_soc = ~ok_full & (th_full >= theta0) & jnp.all(jnp.isfinite(d_soc))
 
-        # The loop carries the last trial's values (f, c, g): those of the accepted point,
-        # so the new iterate needs no evaluation of its own (one call site fewer to compile).
+        # One loop, one call site of the NLP's functions: the correction's trial first (when
+        # `try_soc`), then the backtracking of dz.  It carries the last trial's values (f, c,
+        # g): those of the accepted point, so the new iterate needs no evaluation of its own.
         def ls_body(t):
-            alpha, k, _, _, _ = t
-            alpha = 0.5 * alpha
-            ok, sw, _, _, _, vals = acceptable(z + alpha * dz, s + alpha * ds, alpha)
-            return alpha, k + 1, ok, sw, vals
+            alpha, k, _, _, _, _ = t
+            soc = (k == 0) & try_soc
+            alpha = jnp.where(soc, alpha, 0.5 * alpha)
+            ok, sw, _, _, _, vals = acceptable(
+                jnp.where(soc, z + a_soc * d_soc, z + alpha * dz),
+                jnp.where(soc, s + a_soc * ds_soc, s + alpha * ds),
+                jnp.where(soc, amax, alpha),
+            )  # fmt: skip
+            return alpha, k + 1, ok, sw, vals, soc & ok
 
-        v_first = jax.tree_util.tree_map(lambda a, b: jnp.where(use_soc, a, b), v_soc, v_full)
-        alpha, _, ok_ls, switched, v_trial = jax.lax.while_loop(
-            lambda t: ~t[2] & (t[1] < self.max_linesearch),
+        alpha, _, ok_ls, switched, v_trial, use_soc = jax.lax.while_loop(
+            lambda t: ~t[2] & (t[1] < self.max_linesearch + try_soc.astype(jnp.int32)),
             ls_body,
-            (amax, jnp.zeros((), jnp.int32), ok_full | use_soc | pending, sw_full, v_first),
+            (amax, jnp.zeros((), jnp.int32), ok_full | pending, sw_full, v_full, jnp.bool_(False)),
         )
-        switched = jnp.where(use_soc, sw_soc, switched)
         d_used = jnp.where(use_soc, d_soc, dz)
         ds_used = jnp.where(use_soc, ds_soc, ds)
         dy = jnp.where(use_soc, dy_soc, dy)
