@@ -323,7 +323,6 @@ class CollocationNLP(AbstractNLP):
         bound_terms: bool = True,
         path_linear: bool = False,
         gauss_newton: bool = False,
-        constraints_only: bool = False,
         path_sigma=None,
         lin=None,
         exact_defects: bool = False,
@@ -332,8 +331,7 @@ class CollocationNLP(AbstractNLP):
         the Lagrangian, the path constraints entering as `nu . g`).  With `gauss_newton` the
         constraint curvature is weighted by the multipliers alone and the penalty enters only as
         $\\mu J^T J$: the condensed primal-dual KKT matrix $\\nabla^2 L + \\mu J^T J$ of
-        `kdto.solvers.interior_point`; with `constraints_only` as well, only $\\mu J^T J$ (for
-        least-squares multiplier estimates).  `path_sigma` (M * ng + nb,) adds
+        `kdto.solvers.interior_point`.  `path_sigma` (M * ng + nb,) adds
         $G_j^T \\mathrm{diag}(\\sigma_j) G_j$ per point, $G_j$ the path-constraint Jacobian: the
         interior point's eliminated slacks (`kdto.solvers.interior_point`); its last nb entries,
         of the boundary inequalities, add $B^T \\mathrm{diag}(\\sigma_b) B$ to the boundary
@@ -392,9 +390,7 @@ class CollocationNLP(AbstractNLP):
         # The linearization's Hessian is the Lagrangian's, the one asked for with the
         # multipliers alone weighting the curvature and the path constraints linear.
         lin_hessian = lin is not None and lin.H is not None and gauss_newton and path_linear
-        if constraints_only:
-            Hp = jnp.zeros((M, s + 1, s + 1), z.dtype)
-        elif lin_hessian:
+        if lin_hessian:
             Hp = lin.H
         else:
             Hp = jax.vmap(jax.hessian(psi))(V, tau, w, mask, fixed, wbar, nu_path, lam_e, pad)
@@ -468,10 +464,7 @@ class CollocationNLP(AbstractNLP):
                 return out
 
             vB = jnp.concatenate([Xt[0], Xt[end], jnp.atleast_1d(Tt)])
-            if constraints_only:
-                HB = jnp.zeros((2 * n + 1,) * 2, z.dtype)
-            else:
-                HB = lin.HB if lin_hessian else jax.hessian(psiB)(vB)
+            HB = lin.HB if lin_hessian else jax.hessian(psiB)(vB)
             if gauss_newton and lam_h.size:
                 Jh = lin.JB[1 : 1 + nh] if lin is not None else jax.jacfwd(hB)(vB)
                 HB = HB + mu * Jh.T @ Jh
