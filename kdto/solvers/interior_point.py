@@ -292,7 +292,7 @@ class InteriorPoint(AbstractSolver):
         # The first step of a cold start only estimates the equality multipliers (IPOPT's
         # least-squares initialization), through this step's own linearization and
         # factorization: one call site of each in the compiled solver (a separate estimate in
-        # `init` was a second copy, ~8 of paper-4.1's ~25 s of XLA compile).
+        # `init` was a second copy; paper-4.1's `init` compiled in 9.4 s with it, 2.1 without).
         pending = st.pending
         # Time continuation: while `frozen`, the final time stays at its guess, so the first
         # steps (taken with rough multipliers) cannot buy a shorter time with infeasibility.
@@ -449,8 +449,9 @@ class InteriorPoint(AbstractSolver):
         a_soc = jnp.minimum(max_step(z, d_soc, lo, hi, flo, fhi), slack_step(ds_soc))
         try_soc = ~ok_full & (th_full >= theta0) & jnp.all(jnp.isfinite(d_soc))
 
-        # One loop, one call site of the NLP's functions: the correction's trial first (when
-        # `try_soc`), then the backtracking of dz.  It carries the last trial's values (f, c,
+        # The correction's trial (first, when `try_soc`) and the backtracking of dz share this
+        # loop's call site of the NLP's functions (the full step's trial, above, is the other
+        # one).  It carries the last trial's values (f, c,
         # g): those of the accepted point, so the new iterate needs no evaluation of its own.
         def ls_body(t):
             alpha, k, _, _, _, _ = t
