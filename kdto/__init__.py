@@ -11,7 +11,8 @@
 - Gradients through the optimum (`jax.grad` of anything computed from a `Solution`), by the
   implicit function theorem; `evaluate_continuous` re-checks a solution between the nodes.
 - `setup()`, `watchdog()` / `beat()`: float64, the compilation cache, a stalled process exits
-  loudly; `io`: atomic files; `provenance()`: what wrote a result.
+  loudly; `io`: atomic files; `provenance()`: what wrote a result; `compile_ahead`: compile a
+  jitted function on another thread while the main one works.
 
 The detumbling client (the space robot, the paper's problem, the planner, the CLI and the MJX
 cross-check) is `kdto.detumble`; `import kdto` loads none of it, and no MuJoCo.
@@ -23,11 +24,12 @@ from kdto.config import avoid_cpu_pool_deadlock as _avoid_cpu_pool_deadlock
 _avoid_cpu_pool_deadlock()
 
 from kdto import config, io
+from kdto._ahead import compile_ahead
 from kdto._continuous import ContinuousEvaluation, evaluate_continuous
 from kdto._serialize import provenance
 from kdto._solution import RESULTS, Multipliers, Solution
 from kdto._solution import load_solution as load
-from kdto._solve import Guess, solve, solve_refined
+from kdto._solve import Guess, solution_shape, solve, solve_refined
 from kdto._version import __version__
 from kdto._watchdog import Watchdog, beat, watchdog
 from kdto.batching.batch import solve_batch

@@ -52,7 +52,7 @@ from kdto.solvers.base import AbstractSolver, KKTMultipliers, SolverResult, logg
 from kdto.solvers.base import clip as _clip
 from kdto.solvers.interior_point import InteriorPoint
 
-__all__ = ["solve", "solve_refined", "Guess"]
+__all__ = ["solve", "solve_refined", "solution_shape", "Guess"]
 
 
 class _Setup(eqx.Module):
@@ -484,6 +484,66 @@ def solve(
         kw.update(solver=solver, dtype=dtype, state_scale=state_scale)
         kw.update(control_scale=control_scale, throw=throw, pad_to=pad_to)
         return ocp.split(solve(ocp.ocp, p, **kw))
+    args, tr, real, core_states = _checked_arguments(
+        ocp, p, num_segments, method, guess, mesh, solver, dtype, state_scale, control_scale,
+        throw, pad_to,
+    )  # fmt: skip
+    what = f"kdto.solve, {real} segments" + (f" padded to {tr.num_segments}" if tr.padded else "")
+    with _closure_hint(ocp), _compile_log(what, args[4]):
+        sol = _solve_jit(*args)
+    if tr.padded:
+        sol = strip_padding(sol, real, core_states)
+    return sol
+
+
+def solution_shape(
+    ocp: OCP,
+    p=None,
+    *,
+    num_segments: int = 50,
+    method: str = "hermite_simpson",
+    guess=None,
+    mesh=None,
+    solver: AbstractSolver | None = None,
+    dtype: str = "float64",
+    state_scale=None,
+    control_scale=None,
+    throw: bool = False,
+    pad_to: int | None = None,
+) -> Solution:
+    """The `Solution` that `kdto.solve` with these arguments returns, as `jax.ShapeDtypeStruct`
+    leaves, without solving: the inputs are checked as `solve` checks them and the solve is
+    traced, not compiled (its first call then reuses the trace).  For compiling what consumes a
+    solution ahead of time (`kdto.compile_ahead`)."""
+    if isinstance(ocp, MultiPhaseOCP):
+        raise ValueError("kdto.solution_shape: a MultiPhaseOCP is not supported; pass one phase")
+    args, tr, real, core_states = _checked_arguments(
+        ocp, p, num_segments, method, guess, mesh, solver, dtype, state_scale, control_scale,
+        throw, pad_to,
+    )  # fmt: skip
+    with _closure_hint(ocp):
+        shape = eqx.filter_eval_shape(_solve_jit, *args)
+    if tr.padded:
+        shape = eqx.filter_eval_shape(lambda s: strip_padding(s, real, core_states), shape)
+    return shape
+
+
+def _checked_arguments(
+    ocp,
+    p,
+    num_segments,
+    method,
+    guess,
+    mesh,
+    solver,
+    dtype,
+    state_scale,
+    control_scale,
+    throw,
+    pad_to,
+):
+    """`solve`'s checks and the compiled solve's arguments: (args, transcription, real
+    segment count, the solved core problem's state count)."""
     _check_ocp(ocp)
     setup = _make_setup(ocp, solver, state_scale, control_scale)
     dtype = _dtype(dtype)
@@ -507,12 +567,7 @@ def solve(
         setup = dataclasses.replace(setup, warm_multipliers=guess.num_segments == real)
         guess = pad_solution(guess, tr.num_segments)
     args = (_cast(ocp, dtype), _cast(p, dtype), _cast(guess, dtype), tr, setup, bool(throw))
-    what = f"kdto.solve, {real} segments" + (f" padded to {tr.num_segments}" if tr.padded else "")
-    with _closure_hint(ocp), _compile_log(what, setup):
-        sol = _solve_jit(*args)
-    if tr.padded:
-        sol = strip_padding(sol, real, ocp.num_states)
-    return sol
+    return args, tr, real, ocp.num_states
 
 
 _COMPILE_EVENTS = {

@@ -11,6 +11,7 @@ __all__ = [
     "avoid_cpu_pool_deadlock",
     "cpu_pool_size",
     "cpu_codegen_flags",
+    "spare_cores",
 ]
 
 # The XLA:CPU wedge (issue 17; reproducer `benchmarks/hang_reproducer.py`, native stacks in
@@ -133,3 +134,13 @@ def setup(x64: bool = True, cache_dir: str | os.PathLike | None = None) -> Path 
     jax.config.update("jax_compilation_cache_dir", str(cache))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     return cache
+
+
+def spare_cores() -> int:
+    """The cores this process may run on beyond one (0 on a single core: nothing to gain from
+    compiling beside the main thread there, and the main thread's timings would suffer)."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # not Linux
+        n = os.cpu_count() or 1
+    return max(n - 1, 0)

@@ -368,6 +368,7 @@ def _scripted_plan(monkeypatch, script, **kw):
     monkeypatch.setattr(P, "_solve_one", solve_one)
     monkeypatch.setattr(P, "make_checks", checks)
     monkeypatch.setattr(P.an, "analyze_jit", lambda *a: None)
+    monkeypatch.setattr(P, "_analysis_ahead", lambda *a: None)
     # The script stands in for the parameters too (tested in test_reliability.py).
     monkeypatch.setattr(P, "validate_params", lambda *a, **kw: None)
     monkeypatch.setattr(P.dt, "default_guess", lambda p: "default")

@@ -41,7 +41,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from kdto import RESULTS, InteriorPoint, Solution, beat, solve, solve_batch
+from kdto import (
+    RESULTS,
+    InteriorPoint,
+    Solution,
+    beat,
+    compile_ahead,
+    solution_shape,
+    solve,
+    solve_batch,
+)
+from kdto import config as kdto_config
 from kdto.detumble import analysis as an
 from kdto.detumble import problem as dt
 from kdto.detumble import record as _record
@@ -195,6 +205,16 @@ def _outcome(sol) -> str:
         return what
 
 
+def _analysis_ahead(config, ocp, params, n, method, solver, guess, per_segment):
+    """Compile the analysis of an n-segment plan on another thread (`kdto.compile_ahead`), at
+    the solution's shapes (`kdto.solution_shape`: a trace of the solve, which its first call
+    then reuses)."""
+    shape = solution_shape(ocp, params, num_segments=n, method=method, guess=guess, solver=solver)
+    return compile_ahead(
+        an.analyze_jit, config, ocp, params, shape, per_segment, what="the plan's analysis"
+    )
+
+
 def _solve_logged(ocp, p, n, method, solver, guess, why, compiled):
     """`_solve_one` with its phase told to the log and the watchdog; `compiled`: the set of
     segment counts solved before in this `plan` call (a new one compiles first)."""
@@ -221,13 +241,17 @@ def plan(
     guess=None,
     per_segment: int = 20,
     measure_compile: bool = True,
+    compile_analysis_ahead: bool = True,
 ) -> Plan:
     """Solve, analyze and check one detumbling problem (see the module docstring).
 
     The parameters are checked first (`validate_params`).  With `measure_compile` the first
     solve runs twice, so that `compile_time_s` (first call minus second) and `solve_time_s`
     (second call) are honest; without it the first call's time, which includes any
-    compilation, is reported as the solve time."""
+    compilation, is reported as the solve time.  With `compile_analysis_ahead` (and a spare
+    core) the analysis of a `num_segments` plan compiles on another thread while the solver
+    compiles (`kdto.compile_ahead`), so a cold plan waits for the longer of the two compiles
+    rather than for both."""
     validate_params(params)
     config = config or dt.DetumbleConfig()
     solver = solver or DEFAULT_SOLVER
@@ -241,6 +265,9 @@ def plan(
     compiled: set[int] = set()
     why = ""
     t_start = time.perf_counter()
+    ahead = None
+    if compile_analysis_ahead and kdto_config.spare_cores():
+        ahead = _analysis_ahead(config, ocp, params, n, method, solver, guess, per_segment)
     for round_ in range(max_refinements + 1):
         sol, elapsed = _solve_logged(ocp, params, n, method, solver, guess, why, compiled)
         if round_ == 0 and measure_compile:
@@ -275,6 +302,9 @@ def plan(
         beat(f"checking {n} segments in continuous time")
         log.info("  checking in continuous time")
         t0 = time.perf_counter()
+        if ahead is not None:
+            ahead.wait()  # a call while it compiles would compile a second copy
+            ahead = None
         A = an.analyze_jit(config, ocp, params, sol, per_segment)
         checks = make_checks(params, sol, A, config=config)
         log.info(
