@@ -14,15 +14,24 @@ round-trip through memory, so the depth bounds the latency of an iteration from 
     python benchmarks/hlo_depth.py                      # interior point, paper-4.1, 50 segments
     python benchmarks/hlo_depth.py --linear-solver cyclic
     python benchmarks/hlo_depth.py --out benchmarks/results/hlo_depth.json
+    python benchmarks/hlo_depth.py --problem block --segments 8 16 --linear-solver scan cyclic
 
-The HLO is XLA:CPU's (the machine this runs on); a GPU's fusion decisions differ in detail but
-not in the dependency structure that sets the depth.
+The HLO is XLA:CPU's (the machine this runs on) with XLA's default pipeline: the script sets
+`KDTO_XLA_DEFAULTS=1` before kdto is imported, so kdto's CPU code generator flag
+(`kdto.config.cpu_codegen_flags`) is not applied, and it takes that flag out of an inherited
+`XLA_FLAGS`.  The flag is CPU-only (a GPU never gets it), and it changes the HLO, not just
+the code: XLA:CPU's older emitter expands every scatter into a sequential loop (a scatter-add
+of the segments onto the collocation points becomes a loop of 150 steps), which would dominate
+the count and says nothing about a GPU.  A GPU's fusion decisions differ in detail from
+XLA:CPU's default ones, but not in the dependency structure that sets the depth.
+`--problem block` is a two-state double integrator (the CI test, `tests/test_hlo_depth.py`).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import sys
 import time
@@ -61,7 +70,7 @@ def parse(text: str) -> tuple[dict, str]:
         if not op:
             continue
         opcode = op.group(1)
-        start = op.end()
+        start = op.end() - 1  # `op` matched " " + rest: back to rest's index after "("
         depth, i = 1, start
         while i < len(rest) and depth:
             depth += {"(": 1, ")": -1}.get(rest[i], 0)
@@ -72,7 +81,9 @@ def parse(text: str) -> tuple[dict, str]:
 
 
 def _called(attrs: str, key: str) -> list[str]:
-    m = re.search(key + r"=\{?([%\w.\-, ]+)\}?", attrs)
+    # `calls=%a` or `branch_computations={%a, %b}`: names start with "%" (the next attribute's
+    # name, after ", ", does not).
+    m = re.search(key + r"=\{?(%[\w.\-]+(?:,\s*%[\w.\-]+)*)\}?", attrs)
     return [c.strip().lstrip("%") for c in m.group(1).split(",")] if m else []
 
 
@@ -129,19 +140,38 @@ def depth_of_hlo(text: str) -> dict:
     }
 
 
-def _step_program(segments: int, linear_solver: str, dtype: str):
-    """The compiled program of one interior-point step on paper-4.1 (and its input)."""
+def _problem(name: str):
+    """(ocp, params, guess) of a named problem: paper-4.1, or `block` (rest to rest in T = 1,
+    min u^2; a tiny problem for CI)."""
+    import jax.numpy as jnp
+
+    import kdto
+
+    if name == "block":
+        ocp = kdto.OCP(
+            dynamics=lambda t, x, u, p: jnp.stack([x[1], u[0]]),
+            running_cost=lambda t, x, u, p: u[0] ** 2,
+            x0=[0.0, 0.0], xT=[1.0, 0.0], time_bounds=(1.0, 1.0), num_controls=1,
+        )  # fmt: skip
+        return ocp, {}, None
+    import kdto.detumble
+
+    sc = kdto.detumble.scenarios.get(name)
+    ocp = kdto.detumble.problem.detumble_ocp(sc.config)
+    return ocp, sc.params, kdto.detumble.problem.default_guess(sc.params)
+
+
+def _step_program(segments: int, linear_solver: str, dtype: str, problem: str = "paper-4.1"):
+    """The compiled program of one interior-point step (from the problem's first iterate)."""
+    import equinox as eqx
     import jax
     import jax.numpy as jnp
 
     import kdto
-    import kdto.detumble
     from kdto import _solve as S
 
     jax.config.update("jax_enable_x64", True)
-    sc = kdto.detumble.scenarios.get("paper-4.1")
-    ocp = kdto.detumble.problem.detumble_ocp(sc.config)
-    params = sc.params
+    ocp, params, guess = _problem(problem)
     lin = {"cyclic": kdto.CyclicReduction(), "riccati": kdto.Riccati(refinement_steps=1)}.get(
         linear_solver, kdto.BlockCholesky()
     )
@@ -150,13 +180,10 @@ def _step_program(segments: int, linear_solver: str, dtype: str):
     tr = S._transcription(segments, "hermite_simpson", None, jdt, ocp)
     setup = S._Setup(solver)
     ocp_c, p_c = S._cast(ocp, jdt), S._cast(params, jdt)
-    guess = S._cast(kdto.detumble.problem.default_guess(params), jdt)
+    guess = S._cast(S._check_guess(ocp, guess), jdt)
     scaling, z0 = S._prepare(ocp_c, p_c, guess, tr, setup)
     nlp = S._build_nlp(ocp_c, tr, p_c, scaling, lin)
     state = solver.init(nlp, z0)
-
-    import equinox as eqx
-
     dyn, static = eqx.partition((nlp, state), eqx.is_array)
     step = jax.jit(lambda d: solver.step(*eqx.combine(d, static)))
     t0 = time.perf_counter()
@@ -166,31 +193,40 @@ def _step_program(segments: int, linear_solver: str, dtype: str):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--segments", type=int, default=50)
-    ap.add_argument("--linear-solver", choices=["scan", "cyclic", "riccati"], default="scan")
+    ap.add_argument("--problem", choices=["paper-4.1", "block"], default="paper-4.1")
+    ap.add_argument("--segments", type=int, nargs="+", default=[50])
+    ap.add_argument("--linear-solver", choices=["scan", "cyclic", "riccati"], nargs="+",
+                    default=["scan"])  # fmt: skip
     ap.add_argument("--dtype", choices=["float64", "float32"], default="float64")
-    ap.add_argument("--out", type=Path, help="write the row to this JSON file (a list of rows)")
+    ap.add_argument("--out", type=Path, help="write the rows to this JSON file (a list of rows)")
     args = ap.parse_args(argv)
-    compiled, seconds = _step_program(args.segments, args.linear_solver, args.dtype)
-    row = {
-        "what": "one kdto.InteriorPoint step, paper-4.1, Hermite-Simpson",
-        "segments": args.segments,
-        "linear_solver": args.linear_solver,
-        "dtype": args.dtype,
-        **depth_of_hlo(compiled.as_text()),
-        "compile_s": round(seconds, 2),
-    }
-    print(json.dumps(row))
+    # XLA's default pipeline, the one a GPU's jax compiles with (module docstring): kdto adds
+    # no flag, and one that a parent kdto process added to XLA_FLAGS is taken out.
+    os.environ["KDTO_XLA_DEFAULTS"] = "1"
+    flags = os.environ.get("XLA_FLAGS", "").split()
+    os.environ["XLA_FLAGS"] = " ".join(f for f in flags if "xla_cpu_use_fusion_emitters" not in f)
+    rows = []
+    for segments in args.segments:
+        for linear_solver in args.linear_solver:
+            compiled, seconds = _step_program(segments, linear_solver, args.dtype, args.problem)
+            row = {
+                "what": f"one kdto.InteriorPoint step, {args.problem}, Hermite-Simpson",
+                "segments": segments,
+                "linear_solver": linear_solver,
+                "dtype": args.dtype,
+                "xla_pipeline": "XLA's defaults (KDTO_XLA_DEFAULTS=1)",
+                **depth_of_hlo(compiled.as_text()),
+                "compile_s": round(seconds, 2),
+            }
+            print(json.dumps(row), flush=True)
+            rows.append(row)
     if args.out is not None:
         from kdto import io
 
-        rows = io.read_json(args.out) if args.out.exists() else []
-        rows = [
-            r for r in rows
-            if (r.get("segments"), r.get("linear_solver"), r.get("dtype"))
-            != (row["segments"], row["linear_solver"], row["dtype"])
-        ] + [row]  # fmt: skip
-        io.write_json(args.out, rows)
+        key = lambda r: (r.get("what"), r.get("segments"), r.get("linear_solver"), r.get("dtype"))
+        old = io.read_json(args.out) if args.out.exists() else []
+        new = {key(r) for r in rows}
+        io.write_json(args.out, [r for r in old if key(r) not in new] + rows)
     return 0
 
 
