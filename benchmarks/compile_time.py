@@ -17,7 +17,7 @@ the single-solve comparison of issue 19's goal 2 comes from one run on one machi
 
 `--flags` gives one row per XLA flag set (e.g. `--xla_llvm_disable_expensive_passes=true`:
 no faster on this CPU, RESULTS.md); `--kdto-path DIR...` imports kdto from other checkouts, a row each (a
-baseline: `git worktree add DIR COMMIT`; `.` is this one).
+baseline: `git worktree add DIR COMMIT`; `.` is this one), the `--cold-cli` rows too.
 """
 
 from __future__ import annotations
@@ -86,26 +86,33 @@ def _row(flags: str, segments: int, kdto_path: Path | None = None, linear_solver
         check=True, cwd=kdto_path or ROOT,
     )  # fmt: skip
     row = json.loads(out.stdout.strip().splitlines()[-1])
+    return {"xla_flags": flags or "(kdto's defaults)", **_where(kdto_path), **row}
+
+
+def _where(kdto_path: Path | None) -> dict:
+    """{"kdto": the checkout's commit (+ whether it has uncommitted changes)}."""
     src = kdto_path or ROOT
     commit = subprocess.run(["git", "-C", str(src), "rev-parse", "--short", "HEAD"],
                             capture_output=True, text=True).stdout.strip()  # fmt: skip
     dirty = subprocess.run(["git", "-C", str(src), "status", "--porcelain", "--untracked-files=no"],
                            capture_output=True, text=True).stdout.strip()  # fmt: skip
-    where = {"kdto": commit + (" + uncommitted changes" if dirty else "")}
-    return {"xla_flags": flags or "(kdto's defaults)", **where, **row}
+    return {"kdto": commit + (" + uncommitted changes" if dirty else "")}
 
 
-def _cold_cli() -> dict:
+def _cold_cli(kdto_path: Path | None = None) -> dict:
+    env = dict(os.environ)
+    if kdto_path is not None:
+        env["PYTHONPATH"] = str(kdto_path.resolve())
     with tempfile.TemporaryDirectory() as d:
-        env = dict(os.environ, KDTO_CACHE_DIR=str(Path(d) / "cache"))
+        env["KDTO_CACHE_DIR"] = str(Path(d) / "cache")
         t0 = time.perf_counter()
         subprocess.run(
             [sys.executable, "-m", "kdto.detumble.cli", "solve", "paper-4.1", "--no-figures",
              "--out", str(Path(d) / "out"), "--quiet"],
-            env=env, check=True, cwd=ROOT, capture_output=True,
+            env=env, check=True, cwd=kdto_path or ROOT, capture_output=True,
         )  # fmt: skip
-        return {"what": "cold `kdto solve paper-4.1 --no-figures`", "wall_s":
-                round(time.perf_counter() - t0, 1)}  # fmt: skip
+        return {"what": "cold `kdto solve paper-4.1 --no-figures`", **_where(kdto_path),
+                "wall_s": round(time.perf_counter() - t0, 1)}  # fmt: skip
 
 
 def _warm_cli() -> dict:
@@ -169,8 +176,9 @@ def main(argv=None) -> int:
         rows.append(_ipopt(args.segments))
         print(json.dumps(rows[-1]), flush=True)
     if args.cold_cli:
-        rows.append(_cold_cli())
-        print(json.dumps(rows[-1]), flush=True)
+        for path in args.kdto_path:  # one row per checkout, in the order given
+            rows.append(_cold_cli(path))
+            print(json.dumps(rows[-1]), flush=True)
     if args.warm_cli:
         rows.append(_warm_cli())
         print(json.dumps(rows[-1]), flush=True)
