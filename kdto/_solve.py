@@ -7,6 +7,7 @@ the starting point by `kdto._guess`.
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import logging
 import math
 import threading
@@ -496,31 +497,19 @@ def solve(
     return sol
 
 
-def solution_shape(
-    ocp: OCP,
-    p=None,
-    *,
-    num_segments: int = 50,
-    method: str = "hermite_simpson",
-    guess=None,
-    mesh=None,
-    solver: AbstractSolver | None = None,
-    dtype: str = "float64",
-    state_scale=None,
-    control_scale=None,
-    throw: bool = False,
-    pad_to: int | None = None,
-) -> Solution:
-    """The `Solution` that `kdto.solve` with these arguments returns, as `jax.ShapeDtypeStruct`
-    leaves, without solving: the inputs are checked as `solve` checks them and the solve is
-    traced, not compiled (its first call then reuses the trace).  For compiling what consumes a
-    solution ahead of time (`kdto.compile_ahead`)."""
+def solution_shape(ocp: OCP, p=None, **solve_keywords) -> Solution:
+    """The `Solution` that `kdto.solve(ocp, p, **solve_keywords)` returns, as
+    `jax.ShapeDtypeStruct` leaves, without solving: the inputs are checked as `solve` checks
+    them and the solve is traced, not compiled (its first call then reuses the trace).  For
+    compiling what consumes a solution ahead of time (`kdto.compile_ahead`).  The keywords are
+    `solve`'s (`num_segments`, `method`, `guess`, `mesh`, `solver`, `dtype`, ...)."""
     if isinstance(ocp, MultiPhaseOCP):
         raise ValueError("kdto.solution_shape: a MultiPhaseOCP is not supported; pass one phase")
-    args, tr, real, core_states = _checked_arguments(
-        ocp, p, num_segments, method, guess, mesh, solver, dtype, state_scale, control_scale,
-        throw, pad_to,
-    )  # fmt: skip
+    bound = inspect.signature(solve).bind(ocp, p, **solve_keywords)
+    bound.apply_defaults()
+    kw = dict(bound.arguments)
+    _no_unknown_keywords("kdto.solution_shape", kw.pop("unknown"))
+    args, tr, real, core_states = _checked_arguments(**kw)
     with _closure_hint(ocp):
         shape = eqx.filter_eval_shape(_solve_jit, *args)
     if tr.padded:

@@ -104,5 +104,7 @@ def test_solution_shape_is_what_solve_returns_without_compiling_the_solve(caplog
 def test_solution_shape_checks_its_input_as_solve_does():
     with pytest.raises(ValueError, match="num_segments"):
         kdto.solution_shape(P.BLOCK, num_segments=0)
+    with pytest.raises(TypeError, match="num_segment"):
+        kdto.solution_shape(P.BLOCK, num_segment=5)
     with pytest.raises(ValueError, match="MultiPhaseOCP"):
         kdto.solution_shape(kdto.MultiPhaseOCP.__new__(kdto.MultiPhaseOCP))
