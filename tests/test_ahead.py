@@ -108,3 +108,13 @@ def test_solution_shape_checks_its_input_as_solve_does():
         kdto.solution_shape(P.BLOCK, num_segment=5)
     with pytest.raises(ValueError, match="MultiPhaseOCP"):
         kdto.solution_shape(kdto.MultiPhaseOCP.__new__(kdto.MultiPhaseOCP))
+
+
+def test_a_member_shape_with_a_batch_axis_is_what_solve_batch_returns():
+    # What `kdto.detumble.plan.plan_batch` compiles its batch analysis at, ahead of the solve.
+    pb = {"xf": np.array([0.5, 0.8]), "umax": np.array([10.0, 10.0])}
+    one = kdto.solution_shape(P.BLOCK_P, {"xf": pb["xf"][0], "umax": pb["umax"][0]}, num_segments=6)
+    batch = kdto.solve_batch(P.BLOCK_P, pb, num_segments=6)
+    assert jax.tree_util.tree_structure(one) == jax.tree_util.tree_structure(batch)
+    for s, a in zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(batch), strict=True):
+        assert ((2, *s.shape), s.dtype, s.weak_type) == (a.shape, a.dtype, a.aval.weak_type)

@@ -215,6 +215,28 @@ def _analysis_ahead(config, ocp, params, n, method, solver, guess, per_segment):
     )
 
 
+# The batch's analysis: one function (so that `compile_ahead` and the call share its cache),
+# `vmap`ped over the parameters and solutions only.
+_analyze_batch = eqx.filter_jit(
+    eqx.filter_vmap(an.analyze, in_axes=(None, None, eqx.if_array(0), eqx.if_array(0), None))
+)
+
+
+def _batch_analysis_ahead(config, ocp, params, b, n, method, solver, per_segment):
+    """`_analysis_ahead` for a batch of b: a member's solution shape with a batch axis on every
+    leaf (as `kdto.solve_batch` returns it), from one member's trace."""
+    member = jax.tree_util.tree_map(lambda x: x[0], params)
+    one = solution_shape(
+        ocp, member, num_segments=n, method=method, guess=dt.default_guess(member), solver=solver
+    )
+    batched = jax.tree_util.tree_map(
+        lambda s: jax.ShapeDtypeStruct((b, *s.shape), s.dtype, weak_type=s.weak_type), one
+    )
+    return compile_ahead(
+        _analyze_batch, config, ocp, params, batched, per_segment, what="the batch's analysis"
+    )
+
+
 def _solve_logged(ocp, p, n, method, solver, guess, why, compiled):
     """`_solve_one` with its phase told to the log and the watchdog; `compiled`: the set of
     segment counts solved before in this `plan` call (a new one compiles first)."""
@@ -367,10 +389,12 @@ def plan_batch(
     max_refinements: int = 2,
     per_segment: int = 20,
     progress=None,
+    compile_analysis_ahead: bool = True,
 ) -> list[Plan]:
     """Plan a batch (every leaf of `params` has a leading batch axis) with one vmapped solve;
     members that fail a check are re-planned one by one with mesh refinement.  The parameters
-    are checked first (`validate_params(params, batched=True)`)."""
+    are checked first (`validate_params(params, batched=True)`).  `compile_analysis_ahead`: as
+    `plan`'s, for the batch's vmapped analysis."""
     validate_params(params, batched=True)
     config = config or dt.DetumbleConfig()
     solver = solver or DEFAULT_SOLVER
@@ -378,6 +402,11 @@ def plan_batch(
     b = jax.tree_util.tree_leaves(params)[0].shape[0]
     labels = labels or [f"#{i}" for i in range(b)]
     guess = jax.vmap(dt.default_guess)(params)
+    ahead = None
+    if compile_analysis_ahead and kdto_config.spare_cores():
+        ahead = _batch_analysis_ahead(
+            config, ocp, params, b, num_segments, method, solver, per_segment
+        )
     phase = f"solving a batch of {b} on {num_segments} segments"
     beat(phase)
     log.info("  %s (one vmapped solve; a new size compiles first, ~1-2 min)", phase)
@@ -398,9 +427,9 @@ def plan_batch(
     beat(f"checking a batch of {b} in continuous time")
     log.info("  checking in continuous time")
     t0 = time.perf_counter()
-    analyses = eqx.filter_jit(
-        eqx.filter_vmap(lambda p, s: an.analyze(config, ocp, p, s, per_segment))
-    )(params, sols)
+    if ahead is not None:
+        ahead.wait()  # a call while it compiles would compile a second copy
+    analyses = _analyze_batch(config, ocp, params, sols, per_segment)
     jax.block_until_ready(analyses)
     log.info("  checked the batch in %.1f s", time.perf_counter() - t0)
     out = []
