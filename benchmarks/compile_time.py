@@ -99,7 +99,7 @@ def _where(kdto_path: Path | None) -> dict:
     return {"kdto": commit + (" + uncommitted changes" if dirty else "")}
 
 
-def _cold_cli(kdto_path: Path | None = None) -> dict:
+def _cold_cli(kdto_path: Path | None = None, scenario: str = "paper-4.1") -> dict:
     env = dict(os.environ)
     if kdto_path is not None:
         env["PYTHONPATH"] = str(kdto_path.resolve())
@@ -107,11 +107,11 @@ def _cold_cli(kdto_path: Path | None = None) -> dict:
         env["KDTO_CACHE_DIR"] = str(Path(d) / "cache")
         t0 = time.perf_counter()
         subprocess.run(
-            [sys.executable, "-m", "kdto.detumble.cli", "solve", "paper-4.1", "--no-figures",
+            [sys.executable, "-m", "kdto.detumble.cli", "solve", scenario, "--no-figures",
              "--out", str(Path(d) / "out"), "--quiet"],
             env=env, check=True, cwd=kdto_path or ROOT, capture_output=True,
         )  # fmt: skip
-        return {"what": "cold `kdto solve paper-4.1 --no-figures`", **_where(kdto_path),
+        return {"what": f"cold `kdto solve {scenario} --no-figures`", **_where(kdto_path),
                 "wall_s": round(time.perf_counter() - t0, 1)}  # fmt: skip
 
 
@@ -161,6 +161,8 @@ def main(argv=None) -> int:
                     help="the interior point's KKT factorization of each row (default scan: "
                          "BlockCholesky; riccati: Riccati(refinement_steps=1))")  # fmt: skip
     ap.add_argument("--cold-cli", action="store_true", help="also time a cold `kdto solve`")
+    ap.add_argument("--cli-scenario", default="paper-4.1",
+                    help="the scenario of --cold-cli (e.g. random-4: the batched path)")  # fmt: skip
     ap.add_argument("--warm-cli", action="store_true",
                     help="also time `kdto warmup` and the `kdto solve` after it")  # fmt: skip
     ap.add_argument("--ipopt", action="store_true", help="also time IPOPT on the same NLP")
@@ -177,7 +179,7 @@ def main(argv=None) -> int:
         print(json.dumps(rows[-1]), flush=True)
     if args.cold_cli:
         for path in args.kdto_path:  # one row per checkout, in the order given
-            rows.append(_cold_cli(path))
+            rows.append(_cold_cli(path, args.cli_scenario))
             print(json.dumps(rows[-1]), flush=True)
     if args.warm_cli:
         rows.append(_warm_cli())
