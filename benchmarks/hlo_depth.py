@@ -16,14 +16,14 @@ round-trip through memory, so the depth bounds the latency of an iteration from 
     python benchmarks/hlo_depth.py --out benchmarks/results/hlo_depth.json
     python benchmarks/hlo_depth.py --problem block --segments 8 16 --linear-solver scan cyclic
 
-The HLO is XLA:CPU's (the machine this runs on) with XLA's default pipeline: the script sets
-`KDTO_XLA_DEFAULTS=1` before kdto is imported, so kdto's CPU code generator flag
-(`kdto.config.cpu_codegen_flags`) is not applied, and it takes that flag out of an inherited
-`XLA_FLAGS`.  The flag is CPU-only (a GPU never gets it), and it changes the HLO, not just
-the code: XLA:CPU's older emitter expands every scatter into a sequential loop (a scatter-add
-of the segments onto the collocation points becomes a loop of 150 steps), which would dominate
-the count and says nothing about a GPU.  A GPU's fusion decisions differ in detail from
-XLA:CPU's default ones, but not in the dependency structure that sets the depth.
+The HLO is XLA:CPU's (the machine this runs on) with XLA's default pipeline: where kdto's CPU
+code generator flag is in `XLA_FLAGS` (`kdto.config.cpu_codegen_flags`, which `import kdto`
+adds on jaxlib 0.10), the step is compiled with it undone (`compiler_options`).  The flag is
+CPU-only (a GPU never gets it), and it changes the HLO, not just the code: XLA:CPU's older
+emitter expands every scatter into a sequential loop (a scatter-add of the segments onto the
+collocation points becomes a loop of 150 steps), which would dominate the count and says
+nothing about a GPU.  A GPU's fusion decisions differ in detail from XLA:CPU's default ones,
+but not in the dependency structure that sets the depth.
 `--problem block` is a two-state double integrator (the CI test, `tests/test_hlo_depth.py`).
 """
 
@@ -140,6 +140,16 @@ def depth_of_hlo(text: str) -> dict:
     }
 
 
+def _default_pipeline() -> dict | None:
+    """XLA options that undo kdto's CPU code generator flag for this compile, when the process
+    runs with it (module docstring), so that the count is the default pipeline's in any
+    process: a test's, whose kdto already set `XLA_FLAGS`, too."""
+    flags = os.environ.get("XLA_FLAGS", "").split()
+    if "--xla_cpu_use_fusion_emitters=false" in flags:
+        return {"xla_cpu_use_fusion_emitters": True}
+    return None
+
+
 def _problem(name: str):
     """(ocp, params, guess) of a named problem: paper-4.1, or `block` (rest to rest in T = 1,
     min u^2; a tiny problem for CI)."""
@@ -183,11 +193,12 @@ def _step_program(segments: int, linear_solver: str, dtype: str, problem: str = 
     guess = S._cast(S._check_guess(ocp, guess), jdt)
     scaling, z0 = S._prepare(ocp_c, p_c, guess, tr, setup)
     nlp = S._build_nlp(ocp_c, tr, p_c, scaling, lin)
-    state = solver.init(nlp, z0)
-    dyn, static = eqx.partition((nlp, state), eqx.is_array)
+    state = eqx.filter_eval_shape(solver.init, nlp, z0)  # shapes suffice to compile the step
+    is_leaf = lambda x: eqx.is_array(x) or isinstance(x, jax.ShapeDtypeStruct)
+    dyn, static = eqx.partition((nlp, state), is_leaf)
     step = jax.jit(lambda d: solver.step(*eqx.combine(d, static)))
     t0 = time.perf_counter()
-    compiled = step.lower(dyn).compile()
+    compiled = step.lower(dyn).compile(compiler_options=_default_pipeline())
     return compiled, time.perf_counter() - t0
 
 
@@ -200,11 +211,6 @@ def main(argv=None) -> int:
     ap.add_argument("--dtype", choices=["float64", "float32"], default="float64")
     ap.add_argument("--out", type=Path, help="write the rows to this JSON file (a list of rows)")
     args = ap.parse_args(argv)
-    # XLA's default pipeline, the one a GPU's jax compiles with (module docstring): kdto adds
-    # no flag, and one that a parent kdto process added to XLA_FLAGS is taken out.
-    os.environ["KDTO_XLA_DEFAULTS"] = "1"
-    flags = os.environ.get("XLA_FLAGS", "").split()
-    os.environ["XLA_FLAGS"] = " ".join(f for f in flags if "xla_cpu_use_fusion_emitters" not in f)
     rows = []
     for segments in args.segments:
         for linear_solver in args.linear_solver:
@@ -214,7 +220,7 @@ def main(argv=None) -> int:
                 "segments": segments,
                 "linear_solver": linear_solver,
                 "dtype": args.dtype,
-                "xla_pipeline": "XLA's defaults (KDTO_XLA_DEFAULTS=1)",
+                "xla_pipeline": "XLA's defaults (xla_cpu_use_fusion_emitters=true for this compile)",
                 **depth_of_hlo(compiled.as_text()),
                 "compile_s": round(seconds, 2),
             }

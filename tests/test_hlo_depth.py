@@ -1,10 +1,9 @@
 """`benchmarks/hlo_depth.py`, the latency proxy of issue 19: its count on a hand-written HLO
 module (closed form) and on a tiny problem's compiled interior-point step (the scan's depth
-grows with the mesh, cyclic reduction's does not)."""
+grows with the mesh; cyclic reduction's grows by less, a slow test)."""
 
 import json
 import os
-import subprocess
 import sys
 from pathlib import Path
 
@@ -12,6 +11,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import hlo_depth  # noqa: E402
+import pytest  # noqa: E402
 
 # ENTRY: a (fusion) -> while x5 [body: two chained fusions; condition: one compare] -> b, and
 # beside it a data-dependent while [body: one fusion] and a conditional whose deeper branch
@@ -78,23 +78,33 @@ def test_depth_of_a_hand_written_module_is_its_closed_form():
     assert row["data_dependent_loops"] == 1
 
 
-def test_the_scan_deepens_with_the_mesh_and_cyclic_reduction_does_not():
-    # A child process: the script selects XLA's default pipeline before kdto starts JAX.
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    env.pop("XLA_FLAGS", None)  # this process's kdto flags; the script picks XLA's defaults
-    out = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "hlo_depth.py"), "--problem", "block",
-         "--segments", "4", "8", "--linear-solver", "scan", "cyclic"],
-        env=env, check=True, capture_output=True, text=True, cwd=ROOT,
-    ).stdout  # fmt: skip
-    rows = {
-        (r["segments"], r["linear_solver"]): r["depth"]
-        for r in map(json.loads, out.split("\n")[:-1])
-    }
-    scan_growth = rows[8, "scan"] - rows[4, "scan"]
-    cyclic_growth = rows[8, "cyclic"] - rows[4, "cyclic"]
-    # The scan's factorization and sweeps are loops over the blocks: at least one kernel per
-    # block and sweep; cyclic reduction adds one level when the blocks double.
-    assert scan_growth >= 4
-    assert cyclic_growth < scan_growth / 2
-    assert rows[8, "cyclic"] < rows[8, "scan"]
+def _depths(tmp_path, *argv):
+    """{(segments, linear solver): depth} from the script's `main` on the tiny problem."""
+    out = tmp_path / "depth.json"
+    assert hlo_depth.main(["--problem", "block", *argv, "--out", str(out)]) == 0
+    rows = json.loads(out.read_text())
+    assert all(r["xla_pipeline"].startswith("XLA's defaults") for r in rows)
+    return {(r["segments"], r["linear_solver"]): r["depth"] for r in rows}
+
+
+def test_the_scan_deepens_with_the_mesh(tmp_path):
+    # The scan's factorization and sweeps are loops over the blocks, counted per trip: at
+    # least one kernel per block and sweep.
+    d = _depths(tmp_path, "--segments", "4", "8", "--linear-solver", "scan")
+    assert d[8, "scan"] - d[4, "scan"] >= 4
+
+
+def test_the_count_is_the_default_pipelines_under_kdtos_cpu_flag():
+    # This process runs with kdto's CPU code generator flag, which turns scatters into loops;
+    # the script compiles with it undone.
+    assert "--xla_cpu_use_fusion_emitters=false" in os.environ["XLA_FLAGS"].split()
+    assert hlo_depth._default_pipeline() == {"xla_cpu_use_fusion_emitters": True}
+
+
+@pytest.mark.slow
+def test_cyclic_reduction_deepens_by_less_than_the_scan(tmp_path):
+    # Cyclic reduction adds one level when the blocks double.
+    d = _depths(tmp_path, "--segments", "4", "8", "--linear-solver", "scan", "cyclic")
+    scan_growth = d[8, "scan"] - d[4, "scan"]
+    assert d[8, "cyclic"] - d[4, "cyclic"] < scan_growth / 2
+    assert d[8, "cyclic"] < d[8, "scan"]
