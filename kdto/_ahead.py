@@ -2,10 +2,11 @@ r"""Compile a jitted function on another thread, ahead of its first call (`compi
 
 XLA compiles a program on one core and lets go of Python's GIL while it does, so a program
 whose input shapes are known early can be compiled beside other work: on a machine with a spare
-core its compile time is hidden.  `kdto.detumble.plan` compiles the plan's continuous-time
-analysis this way while the solver compiles (paper-4.1 on 2 cores, `kdto.config.spare_cores()` > 0: the analysis' ~8 s of XLA
-compile ran beside the solver's ~14 s; `benchmarks/RESULTS.md`, "How long does compiling
-take?").
+core (`kdto.config.spare_cores()`) its compile time is hidden.  `kdto.detumble.plan` compiles
+the plan's continuous-time analysis this way while the solver compiles: a cold `kdto solve
+paper-4.1` on 2 cores took ~32 s instead of ~37 (`benchmarks/RESULTS.md`, "How long does
+compiling take?"; the two compiles slow each other there, so less than the analysis' ~8 s is
+saved).
 
 The compiled program lands in JAX's own caches (the in-memory cache of the jitted function and,
 when it is on, the persistent cache), so the later call with arrays of the same shapes, dtypes
