@@ -36,9 +36,10 @@ _EIGEN_FLAG = "--xla_cpu_multi_thread_eigen=false"
 # compiles kdto's programs ~20 % faster, and they run as fast or faster
 # (docs/decisions/cpu-codegen.md; `benchmarks/compile_time.py --flags`): paper-4.1's solver
 # 20.3-21.8 -> 16.5-17.2 s to compile, 13.5-14.4 -> 12.3-13.6 ms per iteration; a two-state
-# problem's solver 4.1 -> 2.9 s; `make test` 20m30s -> 15m04s.  The HLO is the same, only the
-# machine code differs.  XLA aborts on a flag it does not know, so it is set only
-# for the jaxlib line it was measured on.
+# problem's solver 4.1 -> 2.9 s; `make test` 20m30s -> 15m04s.  The same mathematics, but not
+# the same optimized HLO: this pipeline expands scatters into loops (why
+# `benchmarks/hlo_depth.py` compiles with the flag undone).  XLA aborts on a flag it does not
+# know, so it is set only for the jaxlib line it was measured on.
 _FUSION_FLAG = "--xla_cpu_use_fusion_emitters=false"
 _FUSION_FLAG_JAXLIB = ("0.10.",)
 
