@@ -22,7 +22,8 @@ Scaling (automatic, from the bounds): each state or control component with two f
 is mapped affinely onto [-1, 1]; one with an infinite bound is divided by its typical size (the
 largest of its boundary values, guess and finite bound; 1 if all are zero).  The final time is
 divided by its guess, defects by their state's scale, and the objective by
-max(1, |objective at the guess|).  Forces of 30 N, positions of 0.1 m and times of 5 s all become
+max(1, |gradient at the guess|_inf / 100) in the scaled variables (IPOPT's gradient-based
+scaling).  Forces of 30 N, positions of 0.1 m and times of 5 s all become
 O(1) numbers.  The
 scaling is computed at the starting point (`_scaling`) and held fixed under differentiation.
 
@@ -731,8 +732,24 @@ def _scaling(ocp: OCP, r, tr: Transcription, X0, U0, T0, p, setup) -> Scaling:
         r.control_lo, r.control_hi, jnp.max(jnp.abs(U0), axis=0), setup.control_scale
     )
     Ts = jnp.where(T0 > 0, T0, 1.0)
-    _, _, f0, _, _, _ = _evaluate_points(ocp, tr, X0, U0, T0, p)
-    f_scale = jnp.maximum(1.0, jnp.where(jnp.isfinite(f0), jnp.abs(f0), 1.0))
+
+    # The objective: IPOPT's gradient-based rule (Waechter & Biegler 2006, Sec. 3.8), divided
+    # by max(1, |grad f|_inf / 100) in the scaled variables.  The value's size is no guide: a
+    # division by |f(guess)| ~ 6 makes the barrier weight and the dual tolerance six times
+    # larger relative to the objective, and cost random-64 a median 65.5 iterations against
+    # 60, p99 418 against 261 (benchmarks/RESULTS.md, "Does kdto need more iterations").
+    def objective(X, U, T):
+        return _evaluate_points(ocp, tr, X, U, T, p)[2]
+
+    gX, gU, gT = jax.grad(objective, argnums=(0, 1, 2))(X0, U0, T0)
+    # Fixed boundary values are not variables of the NLP.
+    end = tr.end_point()
+    gX = gX.at[0].multiply(1.0 - jnp.asarray(ocp.x0_fixed, X0.dtype))
+    gX = gX.at[end].multiply(1.0 - jnp.asarray(ocp.xT_fixed, X0.dtype))
+    g_max = jnp.maximum(jnp.max(jnp.abs(gX * xs)), jnp.max(jnp.abs(gU * us), initial=0.0))
+    if not ocp.fixed_time:
+        g_max = jnp.maximum(g_max, jnp.abs(gT * Ts))
+    f_scale = jnp.maximum(1.0, jnp.where(jnp.isfinite(g_max), g_max / 100.0, 1.0))
     # The scaling only conditions the NLP; it is held fixed under differentiation.
     return jax.lax.stop_gradient(Scaling(xc, xs, uc, us, Ts, f_scale))
 

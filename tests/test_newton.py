@@ -8,11 +8,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from problems import MIN_TIME
+from problems import MIN_TIME, integrator
 
 import kdto
 from kdto import OCP, _nlp, _solve
-from kdto._nlp import CollocationNLP, NewtonSystem, Scaling
+from kdto._nlp import CollocationNLP, NewtonSystem
 from kdto.solvers import auglag as _auglag
 from kdto.solvers import barrier as _barrier
 from kdto.solvers import base as _base
@@ -77,21 +77,36 @@ def build_nlp(ocp, num_segments, method, p=None) -> CollocationNLP:
     r = ocp.resolve(p, dtype)
     X0, U0, T0 = _solve._initial_guess(ocp, r, tr, None)
     T0 = jnp.clip(T0, r.T_min, r.T_max)
-    typical_x = jnp.maximum(
-        jnp.maximum(_nlp._finite_abs(r.x0), _nlp._finite_abs(r.xT)),
-        jnp.max(jnp.abs(X0), axis=0),
-    )
-    typical_x = jnp.maximum(
-        typical_x, jnp.maximum(_nlp._finite_abs(r.state_lo), _nlp._finite_abs(r.state_hi))
-    )
-    xc, xs = _nlp._component_scales(r.state_lo, r.state_hi, typical_x, None)
-    uc, us = _nlp._component_scales(r.control_lo, r.control_hi, jnp.max(jnp.abs(U0), axis=0), None)
-    _, _, f0, _, _, _ = _nlp._evaluate_points(ocp, tr, X0, U0, T0, p)
-    f_scale = jnp.maximum(1.0, jnp.where(jnp.isfinite(f0), jnp.abs(f0), 1.0))
-    scaling = Scaling(xc, xs, uc, us, jnp.where(T0 > 0, T0, 1.0), f_scale)
+    scaling = _nlp._scaling(ocp, r, tr, X0, U0, T0, p, _solve._Setup(solver=None))
     nlp = CollocationNLP(ocp, tr, r, scaling, p, jnp.zeros(0, dtype), jnp.zeros(0, dtype))
     lo, hi = _nlp._bounds(nlp)
     return eqx.tree_at(lambda a: (a.lower, a.upper), nlp, (lo, hi))
+
+
+@pytest.mark.parametrize("weight", [1.0, 1e5])
+def test_objective_is_divided_by_ipopts_gradient_scale(weight):
+    """The objective is divided by max(1, |grad f|_inf / 100), the gradient taken at the guess
+    in the NLP's own (scaled) variables: IPOPT's gradient-based scaling.  Checked against
+    jax.grad of the scaled NLP's objective (times its scale) through `pack` and `evaluate`, with
+    the eliminated boundary entries left out.  The value-based rule this replaced (divide by
+    |f(guess)|) gives 1e5 for the heavy objective, not ~1e5 * |grad| / 100."""
+    ocp = OCP(  # the catalogue's LQ with its cost weighted
+        dynamics=integrator,
+        running_cost=lambda t, x, u, p: weight * (x[0] ** 2 + u[0] ** 2),
+        x0=[1.0],
+        xT=None,
+        time_bounds=(1.0, 1.0),
+        num_controls=1,
+    )
+    nlp = build_nlp(ocp, 8, "hermite_simpson")
+    tr = nlp.tr
+    _, z0 = _solve._prepare(ocp, {}, None, tr, _solve._Setup(solver=None))
+    fixed = np.asarray(nlp.fixed_mask()).ravel()  # (a free T, if any, comes after)
+    free = ~np.pad(fixed, (0, z0.size - fixed.size))
+    grad = jax.grad(lambda z: nlp.evaluate(z)[0] * nlp.s.f_scale)(z0)
+    g_max = np.max(np.abs(np.asarray(grad)[free]))
+    assert (g_max > 100) == (weight > 1)
+    np.testing.assert_allclose(float(nlp.s.f_scale), max(1.0, g_max / 100), rtol=1e-12)
 
 
 def interior_z(nlp, rng, margin=0.1):
