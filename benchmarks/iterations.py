@@ -4,7 +4,7 @@
     .venv/bin/python benchmarks/iterations.py [--n 64] [--segments 50] [--label after]
         [--baseline] [--kdto-options '{"max_steps": 500}'] [--members k] [--no-ipopt]
         [--ipopt-monotone] [--ipopt-options '{"kappa_d": 0}'] [--linear-solver riccati]
-        [--dtype float32]
+        [--dtype float32] [--start s] [--out benchmarks/results/iterations.json]
 
 Solves the members of `random-<n>` one at a time with `kdto.solve` (one compile, then one call
 per member, each from `detumble.default_guess`) and, on the same NLP from the same guess, with
@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import pathlib
 import sys
 import tempfile
 import time
@@ -48,7 +49,9 @@ def summary(its, limit=None, ok=None) -> dict:
     return out
 
 
-def run_kdto(jax, kdto, sc, n, segments, options, linear_solver="scan", dtype="float64") -> dict:
+def run_kdto(
+    jax, kdto, sc, members, segments, options, linear_solver="scan", dtype="float64"
+) -> dict:
     import kdto.detumble
     from kdto.detumble import problem as dt
 
@@ -59,7 +62,7 @@ def run_kdto(jax, kdto, sc, n, segments, options, linear_solver="scan", dtype="f
     ocp = dt.detumble_ocp(sc.config)
     rows = []
     t_all = time.perf_counter()
-    for i in range(n):
+    for i in members:
         p = jax.tree_util.tree_map(lambda x: jax.numpy.asarray(x)[i], sc.params)
         t0 = time.perf_counter()
         sol = kdto.solve(ocp, p, num_segments=segments, solver=solver, guess=dt.default_guess(p),
@@ -102,7 +105,7 @@ def run_kdto(jax, kdto, sc, n, segments, options, linear_solver="scan", dtype="f
     }
 
 
-def run_ipopt(sc, n, segments, mu_strategy, mu_init=None, extra=None) -> dict:
+def run_ipopt(sc, n, members, segments, mu_strategy, mu_init=None, extra=None) -> dict:
     import casadi_baseline as cb
     import ipopt_bench as ib
 
@@ -111,7 +114,8 @@ def run_ipopt(sc, n, segments, mu_strategy, mu_init=None, extra=None) -> dict:
     opts = ({} if mu_init is None else {"mu_init": mu_init}) | (extra or {})
     prob = cb.build(segments, "hermite_simpson", mu_strategy=mu_strategy, ipopt_options=opts, **w)
     rows = []
-    for i, (s0, s1) in enumerate(probs):
+    for i in members:
+        s0, s1 = probs[i]
         s = prob.solve(s_ini=s0, s_fin=s1)
         rows.append(dict(member=i, iterations=int(s["iterations"]), success=bool(s["success"]),
                          T=float(s["T"]), cost=float(s["cost"])))  # fmt: skip
@@ -138,24 +142,27 @@ def prob_max_iter(cb):
     return inspect.signature(cb.CasadiDetumble.__init__).parameters["max_iter"].default
 
 
-def write(doc, label):
+def write(doc, label, out=OUT):
     """Merge `doc["runs"][label]` into the file as it is now (another run may have written
     other labels meanwhile), atomically."""
-    OUT.parent.mkdir(parents=True, exist_ok=True)
-    cur = json.loads(OUT.read_text()) if OUT.exists() else {}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cur = json.loads(out.read_text()) if out.exists() else {}
     cur.setdefault("runs", {})[label] = doc["runs"][label]
     doc = {**doc, "runs": cur["runs"]}
-    fd, tmp = tempfile.mkstemp(dir=OUT.parent, prefix=".iterations.", suffix=".json")
+    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=".iterations.", suffix=".json")
     with os.fdopen(fd, "w") as fh:
         json.dump(doc, fh, indent=1)
-    os.replace(tmp, OUT)
+    os.replace(tmp, out)
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--n", type=int, default=64, help="random-<n> members (default 64)")
     ap.add_argument("--segments", type=int, default=50)
+    ap.add_argument("--out", default=str(OUT), help="the JSON (default %(default)s)")
     ap.add_argument("--members", type=int, default=None, help="only the first k (screening)")
+    ap.add_argument("--start", type=int, default=0,
+                    help="skip the first s members (a second sample: --n 128 --start 64)")  # fmt: skip
     ap.add_argument("--label", default="kdto", help="row name under runs (default kdto)")
     ap.add_argument("--kdto-options", default="{}", help="InteriorPoint(**options), JSON")
     ap.add_argument("--baseline", action="store_true",
@@ -174,27 +181,29 @@ def main(argv=None):
                     help="more IPOPT options, JSON (e.g. '{\"kappa_d\": 0}'): the IPOPT rows are "
                          "then named ipopt_<strategy>_<label>")  # fmt: skip
     a = ap.parse_args(argv)
+    members = range(a.start, a.n if a.members is None else a.start + a.members)
     jax = C.setup_jax("float64")
     import kdto
     import kdto.detumble
 
     meta = C.machine(jax)
     sc = kdto.detumble.scenarios.get(f"random-{a.n}")
-    doc = json.loads(OUT.read_text()) if OUT.exists() else {}
+    out = pathlib.Path(a.out)
+    doc = json.loads(out.read_text()) if out.exists() else {}
     doc.setdefault("runs", {})
-    doc["family"] = f"random-{a.n}"
+    doc["family"] = f"random-{a.n}" + (f"[{members.start}:{members.stop}]" if a.start else "")
     doc["segments"] = a.segments
     cmd = "benchmarks/iterations.py " + " ".join(sys.argv[1:] if argv is None else argv)
     if not a.no_kdto:
         options = json.loads(a.kdto_options)
         if a.baseline:
             options = {"inertia_zero_first": False, **options}
-        r = run_kdto(jax, kdto, sc, a.members or a.n, a.segments, options, a.linear_solver,
+        r = run_kdto(jax, kdto, sc, members, a.segments, options, a.linear_solver,
                      a.dtype)  # fmt: skip
         r.update(machine=meta, command=cmd, family=f"random-{a.n}", segments=a.segments)
         doc["runs"][a.label] = r
         print(f"kdto [{a.label}]: {r['summary']}; paper-4.1 {r['paper_4.1']}", flush=True)
-        write(doc, a.label)
+        write(doc, a.label, out)
     if not a.no_ipopt:
         strategies = [("ipopt_adaptive", "adaptive", None)]
         if a.ipopt_monotone:
@@ -203,12 +212,12 @@ def main(argv=None):
         for name, strat, mu0 in strategies:
             name = name if extra is None else f"{name}_{a.label}"
             t0 = time.perf_counter()
-            r = run_ipopt(sc, a.n, a.segments, strat, mu0, extra)
+            r = run_ipopt(sc, a.n, members, a.segments, strat, mu0, extra)
             r.update(machine=C.machine(), command=cmd, family=f"random-{a.n}",
                      segments=a.segments, wall_s=time.perf_counter() - t0)  # fmt: skip
             doc["runs"][name] = r
             print(f"{name}: {r['summary']}; paper-4.1 {r['paper_4.1']}", flush=True)
-            write(doc, name)
+            write(doc, name, out)
 
 
 if __name__ == "__main__":
