@@ -30,7 +30,9 @@ lscpu | grep -E "Model name|^CPU\(s\)" >>"$OUT/nvidia-smi.txt"
 cat "$OUT/nvidia-smi.txt"
 python3 -c "import jax, equinox, optax, casadi, mujoco; print(jax.__version__, jax.devices(), equinox.__version__, optax.__version__, casadi.__version__, mujoco.__version__)" || exit 1
 
-save() { cp benchmarks/results/*.json "$OUT/" 2>/dev/null; }
+# Only what this session wrote goes back (the device returns a limited number of files).
+touch /tmp/gpu_stamp
+save() { find benchmarks/results -name "*.json" -newer /tmp/gpu_stamp -exec cp {} "$OUT/" \; 2>/dev/null; }
 log() { tee -a "$OUT/gpu_log.txt"; }
 quiet() { grep --line-buffered -v -E '^\*|Ipopt|EPL|coin-or|^$'; }
 for arg in "$@"; do
