@@ -127,6 +127,141 @@ class Depth:
         return 1
 
 
+_BYTES = {"f64": 8, "s64": 8, "u64": 8, "c64": 8, "c128": 16, "f32": 4, "s32": 4, "u32": 4,
+          "f16": 2, "bf16": 2, "s16": 2, "u16": 2, "s8": 1, "u8": 1, "pred": 1}  # fmt: skip
+_SHAPE = re.compile(r"\b([a-z]+\d*)\[([\d,]*)\]")
+# Data movement: no arithmetic.
+_MOVE = _ZERO | {
+    "broadcast", "reshape", "slice", "dynamic-slice", "dynamic-update-slice", "transpose",
+    "copy", "concatenate", "pad", "reverse", "gather", "scatter", "convert", "bitcast-convert",
+}  # fmt: skip
+
+
+def _arrays(type_str: str) -> list[tuple[int, int]]:
+    """[(elements, bytes per element)] of an HLO type (an array or a tuple of them)."""
+    out = []
+    for dt, dims in _SHAPE.findall(type_str):
+        if dt in _BYTES:
+            n = 1
+            for d in filter(None, dims.split(",")):
+                n *= int(d)
+            out.append((n, _BYTES[dt]))
+    return out
+
+
+def _nbytes(type_str: str) -> int:
+    return sum(n * b for n, b in _arrays(type_str))
+
+
+class Work:
+    """Arithmetic (flops) and memory traffic (bytes) of a computation, `while` loops counted
+    their trip count times.  Bytes are counted per kernel (a fusion's operands and result,
+    not its insides): an operand of a fusion that slices it (`dynamic-slice`) counts at most
+    the result's size, and a fusion that updates a buffer in place (`dynamic-update-slice`)
+    counts its update, not the buffer.  Flops: 2 M N K per dot, one per element of each other
+    arithmetic op, n^3/3 per Cholesky, n^2 m per triangular solve, 2n^3/3 per LU; other custom
+    calls count zero and are listed.  A rough count: XLA fuses differently per backend."""
+
+    def __init__(self, text: str):
+        self.comps, self.entry = parse(text)
+        self.types = {}
+        for line in text.splitlines():
+            m = _INSTR.match(line)
+            if m:
+                op = _OPCODE.search(" " + m.group(3).split(", metadata=")[0])
+                if op:
+                    self.types[m.group(2)] = m.group(3)[: op.start()]
+        self.memo = {}
+        self.unknown = set()
+
+    def of(self, comp: str, fused: bool = False) -> tuple[float, float]:
+        key = (comp, fused)
+        if key not in self.memo:
+            f = b = 0.0
+            for name, opcode, operands, attrs in self.comps.get(comp, []):
+                df, db = self.cost(name, opcode, operands, attrs, fused)
+                f, b = f + df, b + db
+            self.memo[key] = (f, b)
+        return self.memo[key]
+
+    def _ops_in(self, comp: str) -> set[str]:
+        return {op for _, op, _, _ in self.comps.get(comp, [])}
+
+    def cost(self, name, opcode, operands, attrs, fused) -> tuple[float, float]:
+        out_t = self.types.get(name, "")
+        out_n = sum(n for n, _ in _arrays(out_t))
+        io = (
+            0.0 if fused else _nbytes(out_t) + sum(_nbytes(self.types.get(o, "")) for o in operands)
+        )
+        if opcode in _ZERO:
+            return 0.0, 0.0
+        if opcode == "while":
+            inner = [self.of(c) for c in _called(attrs, "body") + _called(attrs, "condition")]
+            m = re.search(r'"known_trip_count":\{"n":"(\d+)"\}', attrs)
+            k = int(m.group(1)) if m else 1
+            return k * sum(f for f, _ in inner), k * sum(b for _, b in inner)
+        if opcode == "conditional":
+            branches = _called(attrs, "branch_computations") or (
+                _called(attrs, "true_computation") + _called(attrs, "false_computation")
+            )
+            return max((self.of(c) for c in branches), default=(0.0, 0.0))
+        if opcode in ("call", "async-start"):
+            parts = [
+                self.of(c, fused) for c in _called(attrs, "to_apply") + _called(attrs, "calls")
+            ]
+            return sum(f for f, _ in parts), sum(b for _, b in parts)
+        if opcode == "fusion":
+            inner = _called(attrs, "calls")
+            flops = sum(self.of(c, True)[0] for c in inner)
+            ops = set().union(*(self._ops_in(c) for c in inner)) if inner else set()
+            sizes = [_nbytes(self.types.get(o, "")) for o in operands]
+            out_b = _nbytes(out_t)
+            if "dynamic-update-slice" in ops and sizes:
+                big = max(sizes)
+                io = 2.0 * (sum(sizes) - big)  # the update is read and written in place
+            elif "dynamic-slice" in ops or "gather" in ops:
+                io = out_b + sum(min(s, out_b) for s in sizes)
+            return flops, 0.0 if fused else io
+        if opcode == "dot":
+            lhs = self.types.get(operands[0], "") if operands else ""
+            dims = [int(d) for d in (_SHAPE.findall(lhs) or [("", "")])[0][1].split(",") if d]
+            m = re.search(r"lhs_contracting_dims=\{([\d,]*)\}", attrs)
+            k = 1
+            for i in (int(x) for x in (m.group(1).split(",") if m and m.group(1) else [])):
+                k *= dims[i]
+            return 2.0 * out_n * k, io
+        if opcode in ("custom-call", "cholesky", "triangular-solve"):
+            target = re.search(r'custom_call_target="([^"]+)"', attrs)
+            target = target.group(1) if target else opcode
+            a = self.types.get(operands[0], "") if operands else ""
+            dims = [int(d) for d in (_SHAPE.findall(a) or [("", "")])[0][1].split(",") if d]
+            if len(dims) >= 2:
+                n = dims[-1]
+                batch = 1
+                for d in dims[:-2]:
+                    batch *= d
+                if "potrf" in target or opcode == "cholesky":
+                    return batch * n**3 / 3.0, io
+                if "trsm" in target or opcode == "triangular-solve":
+                    rhs = self.types.get(operands[1], "") if len(operands) > 1 else ""
+                    rn = sum(x for x, _ in _arrays(rhs)) / max(batch, 1)
+                    return batch * n * rn, io
+                if "getrf" in target:
+                    return batch * 2.0 * n**3 / 3.0, io
+            self.unknown.add(target)
+            return 0.0, io
+        if opcode in _MOVE:
+            return 0.0, io
+        if opcode == "reduce":
+            arr = _arrays(self.types.get(operands[0], "")) if operands else []
+            return float(arr[0][0] if arr else 0), io
+        return float(out_n), io
+
+    def total(self) -> dict:
+        f, b = self.of(self.entry)
+        return {"flops": f, "bytes": b, "uncounted_custom_calls": sorted(self.unknown)}
+
+
 def depth_of_hlo(text: str) -> dict:
     comps, entry = parse(text)
     dp = Depth(comps)
@@ -222,6 +357,7 @@ def main(argv=None) -> int:
                 "dtype": args.dtype,
                 "xla_pipeline": "XLA's defaults (xla_cpu_use_fusion_emitters=true for this compile)",
                 **depth_of_hlo(compiled.as_text()),
+                **{k: v for k, v in Work(compiled.as_text()).total().items()},
                 "compile_s": round(seconds, 2),
             }
             print(json.dumps(row), flush=True)

@@ -2,7 +2,7 @@
 # The GPU benchmark session (one `run` call of the device tool; see benchmarks/RESULTS.md).
 #
 #   bash benchmarks/run_gpu.sh STEP:SECONDS...
-#     STEP: batch64 batchcr batch32 roofline sharded simulate stream (batchcr: batch64's problems with
+#     STEP: batch64 batchcr batch32 sharded simulate stream (batchcr: batch64's problems with
 #     the cyclic-reduction KKT factorization, BATCHES_CR, BATCH_ARGS_CR, no IPOPT; stream:
 #     bench_stream.py, SPROBLEMS, SSLOTS, STREAM_ARGS); each gets at most SECONDS and at most
 #     what is left of DEADLINE (default 560 s from the start).  BATCH_ARGS: extra flags for the
@@ -52,8 +52,6 @@ for arg in "$@"; do
     batch32)
       timeout "$t" python3 benchmarks/bench_batch.py --dtype float32 --batches ${BATCHES32:-4096} \
         --family ${FAMILY:-random} --repeats ${REPEATS:-1} --no-check --ipopt-problems 16 ${BATCH32_ARGS:-} 2>&1 | quiet | log ;;
-    roofline)
-      timeout "$t" python3 benchmarks/roofline.py --batches ${RBATCHES:-64 4096} 2>&1 | log ;;
     sharded)
       timeout "$t" python3 benchmarks/bench_sharded.py --counts 1 --per-device ${PERDEV:-512} 2>&1 | log ;;
     stream)

@@ -108,3 +108,30 @@ def test_cyclic_reduction_deepens_by_less_than_the_scan(tmp_path):
     scan_growth = d[8, "scan"] - d[4, "scan"]
     assert d[8, "cyclic"] - d[4, "cyclic"] < scan_growth / 2
     assert d[8, "cyclic"] < d[8, "scan"]
+
+
+def test_work_counts_loop_trips_dots_and_factorizations():
+    """`hlo_depth.Work` on a compiled program: a 7-trip loop of 48 x 48 matmuls (+ tanh), one
+    Cholesky factor and a triangular solve with 3 right-hand sides: 7 (2 n^3 + n^2) + n^3/3 +
+    3 n^2 flops, within 5 % (the few elementwise ops around them); XLA's own cost analysis
+    visits the loop body once, so it counts several times fewer."""
+    import jax
+    import jax.numpy as jnp
+
+    def f(a, b):
+        spd = a @ a.T + 10.0 * jnp.eye(48)
+        x = jax.scipy.linalg.solve_triangular(jnp.linalg.cholesky(spd), b[:, :3], lower=True)
+        return jax.lax.fori_loop(0, 7, lambda i, c: jnp.tanh(c @ b), a), x
+
+    a = jnp.ones((48, 48), jnp.float32)
+    compiled = jax.jit(f).lower(a, a).compile()
+    n = 48
+    want = 7 * (2 * n**3 + n**2) + 2 * n**3 + n**3 / 3 + 3 * n**2
+    got = hlo_depth.Work(compiled.as_text()).total()
+    assert got["uncounted_custom_calls"] == []
+    assert want <= got["flops"] <= 1.05 * want, (got, want)
+    # every byte it moves: at least the loop's 7 reads of b and writes of c
+    assert got["bytes"] >= 7 * 2 * n * n * 4
+    xla = compiled.cost_analysis()
+    xla = xla[0] if isinstance(xla, list) else xla
+    assert xla["flops"] < 0.5 * got["flops"]

@@ -127,6 +127,23 @@ def test_paper_41_continuous_cost_is_within_1_percent_of_its_bound(single):
 
 
 @pytest.mark.xdist_group("plans")
+def test_each_paper_41_plan_is_the_cheaper_in_its_own_objective(single):
+    """`costs_under`: a plan under its own weights gives its checks' costs; the eq. 31 plan and
+    ref. [21]'s min-force plan (same problem, other weights) each cost less than the other's
+    trajectory in their own objective, on the grid and in continuous time."""
+    a, b = single["paper-4.1"], single["paper-4.1-min-force"]
+    for pl in (a, b):
+        own = P.costs_under(pl, pl.params)
+        assert own["cost_grid"] == pytest.approx(pl.checks.cost_grid, rel=1e-12)
+        assert own["cost_continuous"] == pytest.approx(pl.checks.cost_continuous, rel=1e-12)
+    for pl, other in ((a, b), (b, a)):
+        mine, theirs = P.costs_under(pl, pl.params), P.costs_under(other, pl.params)
+        print(f"{pl.label}: own {mine['cost_grid']:.6f}, the other plan {theirs['cost_grid']:.6f}")
+        assert mine["cost_grid"] < theirs["cost_grid"]
+        assert mine["cost_continuous"] < theirs["cost_continuous"]
+
+
+@pytest.mark.xdist_group("plans")
 def test_min_force_matches_its_closed_form(single):
     """paper-4.1-min-force: with the target's attitude at rest the torques vanish and the
     minimum-norm split gives |F_l|^2 + |F_r|^2 = m^2 |a|^2 / 2, so for a fixed T each axis is
@@ -311,19 +328,48 @@ def sec42(model):
     ]
 
 
+def _paper_costs(pl, p):
+    """(eq. 31 on the plan's grid, continuous-time eq. 31, the singularity term on the grid) of
+    `pl`'s trajectory under the weights of `p` (the same problem but for w3)."""
+    c = P.costs_under(pl, p)
+    return c["cost_grid"], c["cost_continuous"], c["grid"]["singularity"]
+
+
 @pytest.mark.slow
 @pytest.mark.xdist_group("sec42")
-def test_singularity_avoidance_raises_the_minimum_manipulability(sec42):
-    """Sec. 4.2, Figs. 11-16: with w3 = 1 the smallest generalized-Jacobian manipulability along
-    the trajectory is clearly higher than with w3 = 0; both converge with the chain closed."""
-    m0, m1 = (float(np.min(np.asarray(pl.analysis.manipulability))) for pl in sec42)
-    print(f"min manipulability: w3=0 {m0:.5f}, w3=1 {m1:.5f}")
+def test_singularity_avoidance_raises_the_manipulability_integral(sec42, model):
+    """Sec. 4.2, Figs. 11-16, on eq. 31's own terms.  Each plan is evaluated under both
+    objectives (w3 = 0 and w3 = 1): each must be the cheaper of the two in its own objective
+    (neither stopped in an optimum worse than the other plan), which forces the w3 = 1 plan's
+    manipulability integral above the w3 = 0 plan's; here by >= 5 %, paid for in time.  Both
+    converge with the chain closed and re-simulate.
+
+    The paper's figures show the w3 = 0 plan passing near a singularity; this problem's best
+    w3 = 0 optimum found (benchmarks/RESULTS.md, Sec. 4.2) keeps about the same *minimum*
+    manipulability as w3 = 1's, so the minimum is printed, not asserted."""
     for pl in sec42:
         c = pl.checks
         assert c.converged and c.max_defect < 1e-6, (pl.label, c)
         assert c.closure_ok and c.resim_ok, (pl.label, c.failed)
-    assert m1 > 1.1 * m0
-    # the w3 = 0 case obeys its bound; the w3 = 1 case pays in time and disturbance
+    sc = scenarios.get("paper-4.2", model)
+    p0, p1 = sc.case(0), sc.case(1)
+    assert float(p0.w3) == 0.0 and float(p1.w3) == 1.0
+    # Under w3 = 1; the w3 = 0 objective is the same less the singularity term.
+    (j1_0, jc1_0, s_0), (j1_1, jc1_1, s_1) = (_paper_costs(pl, p1) for pl in sec42)
+    j0_0, j0_1 = j1_0 - s_0, j1_1 - s_1
+    m0, m1 = (float(np.min(np.asarray(pl.analysis.manipulability))) for pl in sec42)
+    print(
+        f"w3=0 plan: T {float(sec42[0].solution.T):.5f}, J(w3=0) {j0_0:.6f}, J(w3=1) {j1_0:.6f}, "
+        f"singularity term {s_0:.5f}, min manipulability {m0:.4e}\n"
+        f"w3=1 plan: T {float(sec42[1].solution.T):.5f}, J(w3=0) {j0_1:.6f}, J(w3=1) {j1_1:.6f}, "
+        f"singularity term {s_1:.5f}, min manipulability {m1:.4e}; "
+        f"continuous J(w3=1) {jc1_0:.6f} / {jc1_1:.6f}"
+    )
+    assert j0_0 < j0_1, "the w3 = 0 plan is not the better one in its own objective"
+    assert j1_1 < j1_0, "the w3 = 1 plan is not the better one in its own objective"
+    assert s_1 < 1.05 * s_0 < 0  # the term is -w3 * int M / unit dt: more manipulability
+    assert sec42[1].solution.T > sec42[0].solution.T
+    # the w3 = 0 case obeys its bound
     lb = float(dt.lower_bound(sec42[0].params))
     assert lb <= sec42[0].checks.cost_continuous
 

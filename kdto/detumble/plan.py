@@ -67,6 +67,7 @@ __all__ = [
     "record",
     "compact",
     "make_checks",
+    "costs_under",
     "DEFAULT_SOLVER",
     "replay",
     "validate_params",
@@ -133,6 +134,18 @@ def _costs(A: an.PlanAnalysis, sol: Solution, p: dt.DetumbleParams):
     tc["time"] = float(p.w1 * sol.T)
     paper = ("time", "disturbance", "singularity", "force")
     return tg, tc, sum(tg[k] for k in paper), sum(tc[k] for k in paper)
+
+
+def costs_under(pl: Plan, params: dt.DetumbleParams, per_segment: int = 20) -> dict:
+    """Eq. 31 for `pl`'s trajectory under the weights of `params` (the same problem with, e.g.,
+    another w3): {"grid": terms, "continuous": terms, "cost_grid", "cost_continuous"}, the
+    costs summing the paper's terms (regularization left out).  Comparing two plans in each
+    other's objective tells whether either stopped in an optimum worse than the other's
+    trajectory (Sec. 4.2: `tests/test_plan.py`)."""
+    ocp = dt.detumble_ocp(pl.config)
+    A = an.analyze_jit(pl.config, ocp, params, pl.solution, per_segment)
+    tg, tc, jg, jc = _costs(A, pl.solution, params)
+    return {"grid": tg, "continuous": tc, "cost_grid": jg, "cost_continuous": jc}
 
 
 def make_checks(

@@ -29,9 +29,10 @@ and changes nothing (measured: the minimum along the manoeuvre stays at 4.1e-5).
 its initial value the term rewards time itself ($w_1 T + w_3\int -M/M_0\,dt$ falls with T
 while $M > M_0 w_1/w_3$): with w3 = 1 the final time runs to T_max = 60 s.  So `paper-4.2`
 measures $M_{J_g}$ in units of `MANIP_UNIT` = 10 times its initial value (`manip_scale`), where
-the manipulability term can never pay for a longer manoeuvre on its own and w3 = 1 raised the
-minimum manipulability 1.6-4-fold; that plan is fragile (one of its optima fails the plan
-checks; benchmarks/RESULTS.md, "Section 4.2").
+the manipulability term can never pay for a longer manoeuvre on its own: w3 = 1 raises the
+integrated manipulability 13 % for 0.47 s more time (its minimum, unlike the paper's w3 = 0
+case, stays about the same); both cases need the plan's mesh recovery (benchmarks/RESULTS.md,
+Sec. 4.2).
 """
 
 from __future__ import annotations
