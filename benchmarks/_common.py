@@ -247,6 +247,10 @@ def violation_stats(sol) -> dict:
         "worst_bound_violation": float(np.nanmax(b)) if np.isfinite(b).any() else None,
         "inner_iterations_median": float(np.median(inner)),
         "inner_iterations_max": int(inner.max()),
+        "inner_iterations_p90": float(np.percentile(inner, 90)),
+        "inner_iterations_p99": float(np.percentile(inner, 99)),
+        # what a lower step limit would keep: members converged within k steps
+        "converged_within": {k: int((conv & (inner <= k)).sum()) for k in (100, 200, 300, 400)},
         "outer_iterations_max": int(outer.max()),
     }
 
