@@ -184,6 +184,11 @@ class Work:
             self.memo[key] = (f, b)
         return self.memo[key]
 
+    def _dims(self, name: str) -> list[int]:
+        """The dimensions of an instruction's (first) array result."""
+        found = _SHAPE.findall(self.types.get(name, ""))
+        return [int(d) for d in found[0][1].split(",") if d] if found else []
+
     def _ops_in(self, comp: str) -> set[str]:
         return {op for _, op, _, _ in self.comps.get(comp, [])}
 
@@ -223,8 +228,7 @@ class Work:
                 io = out_b + sum(min(s, out_b) for s in sizes)
             return flops, 0.0 if fused else io
         if opcode == "dot":
-            lhs = self.types.get(operands[0], "") if operands else ""
-            dims = [int(d) for d in (_SHAPE.findall(lhs) or [("", "")])[0][1].split(",") if d]
+            dims = self._dims(operands[0]) if operands else []
             m = re.search(r"lhs_contracting_dims=\{([\d,]*)\}", attrs)
             k = 1
             for i in (int(x) for x in (m.group(1).split(",") if m and m.group(1) else [])):
@@ -233,8 +237,7 @@ class Work:
         if opcode in ("custom-call", "cholesky", "triangular-solve"):
             target = re.search(r'custom_call_target="([^"]+)"', attrs)
             target = target.group(1) if target else opcode
-            a = self.types.get(operands[0], "") if operands else ""
-            dims = [int(d) for d in (_SHAPE.findall(a) or [("", "")])[0][1].split(",") if d]
+            dims = self._dims(operands[0]) if operands else []
             if len(dims) >= 2:
                 n = dims[-1]
                 batch = 1
@@ -356,8 +359,8 @@ def main(argv=None) -> int:
                 "linear_solver": linear_solver,
                 "dtype": args.dtype,
                 "xla_pipeline": "XLA's defaults (xla_cpu_use_fusion_emitters=true for this compile)",
-                **depth_of_hlo(compiled.as_text()),
-                **{k: v for k, v in Work(compiled.as_text()).total().items()},
+                **depth_of_hlo(text := compiled.as_text()),
+                **Work(text).total(),
                 "compile_s": round(seconds, 2),
             }
             print(json.dumps(row), flush=True)
