@@ -56,11 +56,13 @@ def make_solver(
     constraint_tol: float | None = None,
     optimality_tol: float | None = None,
     barrier_min: float | None = None,
+    ipm_options: dict | None = None,
 ):
     """The kdto solver object of an `--inner` name with the benchmark's options (None: the
     solver's default).  `max_iterations` caps the interior point's steps (the augmented
     Lagrangian keeps its own limits); `linear_solver` applies where a Newton system is
-    factored (interior point, barrier Newton); `barrier_min` where there is a barrier."""
+    factored (interior point, barrier Newton); `barrier_min` where there is a barrier;
+    `ipm_options`: more `InteriorPoint` fields (e.g. `{"bound_multiplier_init": 1.0}`)."""
     import kdto
 
     if inner not in INNER:
@@ -79,7 +81,7 @@ def make_solver(
     barrier = {} if barrier_min is None else {"barrier_min": barrier_min}
     if inner == "ipm":
         steps = {} if max_iterations is None else {"max_steps": max_iterations}
-        return kdto.InteriorPoint(**lin, **steps, **barrier, **tols)
+        return kdto.InteriorPoint(**lin, **steps, **barrier, **tols, **(ipm_options or {}))
     if inner == "newton":
         return kdto.AugmentedLagrangian(inner=kdto.BarrierNewton(**lin, **barrier), **tols)
     return kdto.AugmentedLagrangian(inner=kdto.LBFGS(), **tols)

@@ -31,6 +31,7 @@ dtype, inner, batch mode, segments and method is replaced), written atomically.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import time
 
@@ -39,7 +40,7 @@ import numpy as np
 
 KEYS = (
     "batch", "device", "dtype", "inner", "batch_mode", "max_iterations", "linear_solver",
-    "segments", "method", "family",
+    "segments", "method", "family", "solver_repr",
 )  # fmt: skip
 
 
@@ -51,6 +52,7 @@ def make_solver(a):
         max_iterations=getattr(a, "max_iterations", None),
         constraint_tol=a.constraint_tol,
         optimality_tol=a.optimality_tol,
+        ipm_options=json.loads(getattr(a, "ipm_options", None) or "{}"),
     )
     if a.dtype == "float32":
         # float64's 1e-7 / 1e-6 are at or below float32 rounding (eps 1.2e-7): loosen them.
@@ -201,6 +203,8 @@ def main(argv=None):
         choices=C.LINEAR_SOLVERS,
         help="the KKT factorization: kdto.BlockCholesky (scan) or kdto.CyclicReduction (cyclic)",
     )
+    ap.add_argument("--ipm-options", default=None,
+                    help='more InteriorPoint fields, JSON (e.g. \'{"bound_multiplier_init": 1}\')')  # fmt: skip
     ap.add_argument("--constraint-tol", type=float, default=None)
     ap.add_argument("--optimality-tol", type=float, default=None)
     ap.add_argument("--repeats", type=int, default=None, help="timed calls (default 1 CPU, 2 GPU)")

@@ -4,7 +4,7 @@
     .venv/bin/python benchmarks/iterations.py [--n 64] [--segments 50] [--label after]
         [--baseline] [--kdto-options '{"max_steps": 500}'] [--members k] [--no-ipopt]
         [--ipopt-monotone] [--ipopt-options '{"kappa_d": 0}'] [--linear-solver riccati]
-        [--dtype float32] [--start s] [--out benchmarks/results/iterations.json]
+        [--dtype float32] [--start s] [--only i,j,...] [--out benchmarks/results/iterations.json]
 
 Solves the members of `random-<n>` one at a time with `kdto.solve` (one compile, then one call
 per member, each from `detumble.default_guess`) and, on the same NLP from the same guess, with
@@ -163,6 +163,8 @@ def main(argv=None):
     ap.add_argument("--members", type=int, default=None, help="only the first k (screening)")
     ap.add_argument("--start", type=int, default=0,
                     help="skip the first s members (a second sample: --n 128 --start 64)")  # fmt: skip
+    ap.add_argument("--only", default=None,
+                    help="only these members, comma-separated (e.g. another run's failures)")  # fmt: skip
     ap.add_argument("--label", default="kdto", help="row name under runs (default kdto)")
     ap.add_argument("--kdto-options", default="{}", help="InteriorPoint(**options), JSON")
     ap.add_argument("--baseline", action="store_true",
@@ -182,6 +184,8 @@ def main(argv=None):
                          "then named ipopt_<strategy>_<label>")  # fmt: skip
     a = ap.parse_args(argv)
     members = range(a.start, a.n if a.members is None else a.start + a.members)
+    if a.only:
+        members = [int(m) for m in a.only.split(",")]
     jax = C.setup_jax("float64")
     import kdto
     import kdto.detumble
@@ -191,7 +195,7 @@ def main(argv=None):
     out = pathlib.Path(a.out)
     doc = json.loads(out.read_text()) if out.exists() else {}
     doc.setdefault("runs", {})
-    doc["family"] = f"random-{a.n}" + (f"[{members.start}:{members.stop}]" if a.start else "")
+    doc["family"] = f"random-{a.n}" + (f"[{members.start}:{members.stop}]" if a.start and not a.only else "")
     doc["segments"] = a.segments
     cmd = "benchmarks/iterations.py " + " ".join(sys.argv[1:] if argv is None else argv)
     if not a.no_kdto:

@@ -2,7 +2,8 @@
 # The GPU benchmark session (one `run` call of the device tool; see benchmarks/RESULTS.md).
 #
 #   bash benchmarks/run_gpu.sh STEP:SECONDS...
-#     STEP: batch64 batchcr batch32 sharded simulate stream (batchcr: batch64's problems with
+#     STEP: batch64 batchopt batchcr batch32 sharded simulate stream (batchopt: BATCHES_OPT
+#     with the InteriorPoint fields IPM_OPTIONS, JSON, default bound_multiplier_init 1; batchcr: batch64's problems with
 #     the cyclic-reduction KKT factorization, BATCHES_CR, BATCH_ARGS_CR, no IPOPT; stream:
 #     bench_stream.py, SPROBLEMS, SSLOTS, STREAM_ARGS); each gets at most SECONDS and at most
 #     what is left of DEADLINE (default 560 s from the start).  BATCH_ARGS: extra flags for the
@@ -17,6 +18,7 @@
 set -u
 START=$(date +%s)
 DEADLINE=${DEADLINE:-560}
+IPM_OPTIONS=${IPM_OPTIONS:-'{"bound_multiplier_init": 1.0}'}
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT" /tmp/site
@@ -46,6 +48,10 @@ for arg in "$@"; do
     batch64)
       timeout "$t" python3 benchmarks/bench_batch.py --batches ${BATCHES:-1 64 512 4096} \
         --family ${FAMILY:-random} --repeats ${REPEATS:-1} --ipopt-problems ${IPN:-32} ${BATCH_ARGS:-} 2>&1 | quiet | log ;;
+    batchopt)
+      timeout "$t" python3 benchmarks/bench_batch.py --batches ${BATCHES_OPT:-1024} \
+        --family ${FAMILY:-random} --repeats ${REPEATS:-1} --no-ipopt --no-check \
+        --ipm-options "$IPM_OPTIONS" 2>&1 | quiet | log ;;
     batchcr)
       timeout "$t" python3 benchmarks/bench_batch.py --batches ${BATCHES_CR:-1 64 1024} --linear-solver cyclic \
         --family ${FAMILY:-random} --repeats ${REPEATS:-1} --no-ipopt --no-check ${BATCH_ARGS_CR:-} 2>&1 | quiet | log ;;

@@ -306,3 +306,26 @@ def test_unknown_solver_is_refused():
         kdto.solve(BLOCK, num_segments=N_SEG, solver="sqp")
     with pytest.raises(ValueError, match="AugmentedLagrangian.inner"):
         kdto.AugmentedLagrangian(inner="sqp")
+
+
+def test_constant_bound_multiplier_start_is_ipopts_and_reaches_the_same_optimum():
+    """`bound_multiplier_init` starts every bound multiplier (of z's bounds and of the path
+    slacks) at the given constant, as IPOPT's `bound_mult_init_val`, instead of centring it on
+    the barrier weight (the default); the optimum is the same: the closed-form cost of the
+    block move under a path inequality, and `RICH` (every term) against the default start."""
+    one = kdto.InteriorPoint(bound_multiplier_init=1.0, constraint_tol=1e-10, optimality_tol=1e-9)
+    nlp, _, z = _rich_newton_system(jnp.zeros)
+    st, centred = one.init(nlp, z), IPM.init(nlp, z)
+    flo, fhi, _ = one._masks(nlp, st.z)
+    np.testing.assert_array_equal(np.asarray(st.mult.nu_lo), np.where(np.asarray(flo), 1.0, 0.0))
+    np.testing.assert_array_equal(np.asarray(st.mult.nu_hi), np.where(np.asarray(fhi), 1.0, 0.0))
+    assert not np.allclose(np.asarray(centred.mult.nu_lo)[np.asarray(flo)], 1.0)
+    path = kdto.solve(BLOCK_PATH, num_segments=N_SEG, solver=one)
+    assert int(path.status) == RESULTS.converged
+    np.testing.assert_allclose(float(path.cost), BLOCK_PATH_COST, rtol=1e-3)
+    rich, ref = _solved("rich", one), _solved("rich", IPM_TIGHT)
+    assert int(rich.status) == RESULTS.converged == int(ref.status)
+    np.testing.assert_allclose(float(rich.cost), float(ref.cost), rtol=1e-8)
+    np.testing.assert_allclose(np.asarray(rich.x), np.asarray(ref.x), atol=1e-5)
+    with pytest.raises(ValueError, match="InteriorPoint.bound_multiplier_init"):
+        kdto.InteriorPoint(bound_multiplier_init=0.0)

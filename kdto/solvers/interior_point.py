@@ -152,6 +152,14 @@ class InteriorPoint(AbstractSolver):
     - `inertia_zero_first`: each step first tries no inertia-correction shift ($\\delta = 0$,
       IPOPT's IC-1; module docstring); `False`: the step starts from a third of the last
       step's shift, so a shift once needed decays over several iterations;
+    - `bound_multiplier_init`: the bound multipliers (of $z$'s bounds and of the path
+      slacks) of a cold start: `None` (default) centres each on the barrier weight, $\\nu =
+      \\beta/(z - l)$, so the first barrier problem is solved at once and $\\beta$ falls in
+      the first steps; a number is IPOPT's `bound_mult_init_val` (a constant, IPOPT's default
+      1), and the barrier weight then stays up until the iterate is centred.  On random
+      detumbling states 1.0 shortens the tail and converges more members, but doubles
+      paper-4.1's steps (`benchmarks/RESULTS.md`, "Does kdto need more iterations than
+      IPOPT?");
     - `linear_solver`: the factorization of the step's KKT system: `BlockCholesky()` (default)
       or `CyclicReduction()` of the condensed matrix, or `Riccati()`, the stage-wise
       factorization of the augmented matrix with the defects exact (`kdto.solvers.riccati`);
@@ -173,6 +181,7 @@ class InteriorPoint(AbstractSolver):
     max_linesearch: int = eqx.field(static=True, default=25)
     warm_barrier: float = eqx.field(static=True, default=1e-6)
     inertia_zero_first: bool = eqx.field(static=True, default=True)
+    bound_multiplier_init: float | None = eqx.field(static=True, default=None)
     linear_solver: AbstractLinearSolver | Riccati = eqx.field(static=True, default=BlockCholesky())
     verbose: bool = eqx.field(static=True, default=False)
 
@@ -184,6 +193,8 @@ class InteriorPoint(AbstractSolver):
             "warm_barrier",
         )  # fmt: skip
         check_count(self, "time_hold")
+        if self.bound_multiplier_init is not None:
+            check_positive(self, "bound_multiplier_init")
         if not isinstance(self.linear_solver, (AbstractLinearSolver, Riccati)):
             raise ValueError(
                 "InteriorPoint.linear_solver must be a kdto linear solver (BlockCholesky(), "
@@ -210,11 +221,15 @@ class InteriorPoint(AbstractSolver):
         if warm is None:
             # Slacks start at the constraint values, pushed inside (IPOPT's bound push).
             s0 = jnp.maximum(-g, _SLACK_PUSH * jnp.maximum(1.0, jnp.abs(g)))
+            if self.bound_multiplier_init is None:
+                v_s, v_lo, v_hi = beta / s0, beta / slo, beta / shi
+            else:
+                v_s = v_lo = v_hi = jnp.asarray(self.bound_multiplier_init, dtype)
             mult = KKTMultipliers(
                 lam=jnp.zeros_like(c),
-                nu=beta / s0,
-                nu_lo=jnp.where(flo, beta / slo, 0.0),
-                nu_hi=jnp.where(fhi, beta / shi, 0.0),
+                nu=v_s * jnp.ones_like(s0),
+                nu_lo=jnp.where(flo, v_lo, 0.0),
+                nu_hi=jnp.where(fhi, v_hi, 0.0),
             )
             # lam: IPOPT's least-squares estimate, computed by the first `step` (`pending`).
         else:
@@ -235,7 +250,7 @@ class InteriorPoint(AbstractSolver):
             z=z0,
             mult=mult,
             slack=s0,
-            nu_s=mult.nu if warm is not None else beta / s0,
+            nu_s=mult.nu,
             rho=rho,
             barrier=beta,
             delta=jnp.zeros((), dtype),
