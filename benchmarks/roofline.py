@@ -61,6 +61,8 @@ def rows_for(batch_rows: list[dict], work: dict) -> list[dict]:
             continue
         if r.get("dtype") != "float64" or r.get("segments") != 50:
             continue
+        if r.get("linear_solver", "scan") != "scan":  # the work is counted for the scan's step
+            continue
         steps = r["inner_iterations_max"]
         step_s = r["wall_s"] / steps
         flops = work["flops"] * r["batch"] / step_s
