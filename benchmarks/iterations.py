@@ -195,7 +195,9 @@ def main(argv=None):
     out = pathlib.Path(a.out)
     doc = json.loads(out.read_text()) if out.exists() else {}
     doc.setdefault("runs", {})
-    doc["family"] = f"random-{a.n}" + (f"[{members.start}:{members.stop}]" if a.start and not a.only else "")
+    doc["family"] = f"random-{a.n}" + (
+        f"[{members.start}:{members.stop}]" if a.start and not a.only else ""
+    )
     doc["segments"] = a.segments
     cmd = "benchmarks/iterations.py " + " ".join(sys.argv[1:] if argv is None else argv)
     if not a.no_kdto:
