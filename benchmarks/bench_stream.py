@@ -3,10 +3,15 @@
     .venv/bin/python benchmarks/bench_stream.py --problems 64 --slots 8 16 [--batch-baseline]
 
 For `random-N` (50 Hermite-Simpson segments, the detumbling default solver): per slot count,
-the wall time of a second call (the first one compiles; its excess is reported as compile),
-solves per second, fraction converged and per-member iterations; with `--batch-baseline` also
+the wall time of a call after a warm-up that compiles, solves per second, fraction converged and per-member iterations; with `--batch-baseline` also
 one `solve_batch` over all N problems (vmap: the batch runs until its slowest member is done),
 and with `--ipopt-problems K` IPOPT's one-core rate on the first K (the `ratio` column).
+
+The warm-up (`--warmup`): `copies` (default) solves N copies of member `--warmup-member` (0,
+30 steps on the CPU): every jitted program of the stream is keyed on shapes only, so this
+compiles all of them at a fraction of a full run's cost (`warmup_s`; N = 4,096 in 1,024 slots
+fits one 9-minute GPU call this way); `same` runs the timed call twice and reports the first
+call's excess as `compile_s`.
 Rows go to benchmarks/results/bench_stream.json (merged on problems, slots, chunk, device,
 dtype, max_iterations, linear_solver, kind).
 """
@@ -38,6 +43,13 @@ def main(argv=None):
         help="the KKT factorization: kdto.BlockCholesky (scan) or kdto.CyclicReduction (cyclic)",
     )
     ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument(
+        "--warmup",
+        default="copies",
+        choices=("copies", "same"),
+        help="compile on N copies of one member (default) or on the timed problems themselves",
+    )
+    ap.add_argument("--warmup-member", type=int, default=0)
     ap.add_argument("--batch-baseline", action="store_true", help="also one solve_batch of all")
     ap.add_argument(
         "--ipopt-problems", type=int, default=0, help="IPOPT (one core) on the first K problems"
@@ -68,9 +80,11 @@ def main(argv=None):
     )
     sc = kdto.detumble.scenarios.get(f"random-{a.problems}")
     ocp = kdto.detumble.problem.detumble_ocp(sc.config)
-    guess = jax.vmap(kdto.detumble.problem.default_guess)(sc.params)
-    common = dict(
-        num_segments=a.segments, guess=guess, guess_batched=True, solver=solver, dtype=a.dtype
+    default_guess = jax.vmap(kdto.detumble.problem.default_guess)
+    common = dict(num_segments=a.segments, guess_batched=True, solver=solver, dtype=a.dtype)
+    # Copies of one member: the same shapes and dtypes, so the same compiled programs.
+    copies = jax.tree_util.tree_map(
+        lambda x: jax.numpy.broadcast_to(x[a.warmup_member], x.shape), sc.params
     )
     ipopt = None
     if a.ipopt_problems:
@@ -88,11 +102,24 @@ def main(argv=None):
         runs.append(("batch", a.problems))
     rows = []
     for kind, slots in runs:
-        if kind == "stream":
-            fn = lambda s=slots: kdto.solve_stream(ocp, sc.params, slots=s, chunk=a.chunk, **common)
+
+        def fn(p, kind=kind, slots=slots):
+            if kind == "stream":
+                return kdto.solve_stream(
+                    ocp, p, slots=slots, chunk=a.chunk, guess=default_guess(p), **common
+                )
+            return kdto.solve_batch(ocp, p, guess=default_guess(p), **common)
+
+        if a.warmup == "same":
+            sol, first, times = C.timed(lambda: fn(sc.params), a.repeats)
+            warmup = None
         else:
-            fn = lambda: kdto.solve_batch(ocp, sc.params, **common)
-        sol, first, times = C.timed(fn, a.repeats)
+            with C.Timer() as tw:
+                jax.block_until_ready(fn(copies))
+            warmup, first = tw.s, None
+            # (no compilation left, so the "first call" is a timed call too)
+            sol, t1, times = C.timed(lambda: fn(sc.params), a.repeats - 1)
+            times = [t1] + times
         wall = min(times)
         it = np.asarray(sol.iterations.outer)
         st = C.violation_stats(sol)
@@ -108,8 +135,10 @@ def main(argv=None):
             "solver_repr": C.solver_repr(solver),
             "segments": a.segments,
             "wall_s": wall,
+            "warmup": "same" if a.warmup == "same" else f"copies of member {a.warmup_member}",
+            "warmup_s": warmup,
             "first_call_s": first,
-            "compile_s": max(first - wall, 0.0),
+            "compile_s": None if first is None else max(first - wall, 0.0),
             "solves_per_s": a.problems / wall,
             "converged_solves_per_s": st["converged"] / wall,
             **st,
@@ -131,7 +160,9 @@ def main(argv=None):
             )
         rows.append(row)
         print(
-            f"  {kind:6s} slots={slots:5d}: {wall:8.2f} s ({row['compile_s']:.1f} s compile), "
+            f"  {kind:6s} slots={slots:5d}: {wall:8.2f} s "
+            f"({'warm-up' if warmup is not None else 'compile'} "
+            f"{warmup if warmup is not None else row['compile_s']:.1f} s), "
             f"{row['solves_per_s']:.3f} solves/s, converged {st['converged']}/{a.problems}, "
             f"iterations median {row['iterations_median']:.0f} max {row['iterations_max']}, "
             f"{row['member_iterations_per_s']:.0f} member-iterations/s",
