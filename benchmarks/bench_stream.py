@@ -12,6 +12,11 @@ The warm-up (`--warmup`): `copies` (default) solves N copies of member `--warmup
 compiles all of them at a fraction of a full run's cost (`warmup_s`; N = 4,096 in 1,024 slots
 fits one 9-minute GPU call this way); `same` runs the timed call twice and reports the first
 call's excess as `compile_s`.
+
+`--members i,j,...` streams only those members of random-N (e.g. the failures listed in
+iterations.json); `--fallbacks '[{"bound_multiplier_init": 1.0}, ...]'` passes
+`solve_stream(fallbacks=...)`, each the solver with those InteriorPoint fields replaced (the row
+counts how many members each pass rescued, `rescued`).
 Rows go to benchmarks/results/bench_stream.json (merged on problems, slots, chunk, device,
 dtype, max_iterations, linear_solver, kind).
 """
@@ -19,11 +24,26 @@ dtype, max_iterations, linear_solver, kind).
 from __future__ import annotations
 
 import argparse
+import json
+import logging
 
 import _common as C
 import numpy as np
 
-KEYS = ("problems", "slots", "chunk", "device", "dtype", "max_iterations", "linear_solver", "kind")
+KEYS = ("problems", "slots", "chunk", "device", "dtype", "max_iterations", "linear_solver", "kind",
+        "members", "fallbacks")  # fmt: skip
+
+
+class _Passes(logging.Handler):
+    """Collects `solve_stream`'s per-fallback-pass records."""
+
+    def __init__(self):
+        super().__init__()
+        self.records = []
+
+    def emit(self, record):
+        if "fallbacks[" in record.msg:
+            self.records.append(record)
 
 
 def main(argv=None):
@@ -50,6 +70,8 @@ def main(argv=None):
         help="compile on N copies of one member (default) or on the timed problems themselves",
     )
     ap.add_argument("--warmup-member", type=int, default=0)
+    ap.add_argument("--members", default=None, help="only these members of random-N: i,j,...")
+    ap.add_argument("--fallbacks", default="[]", help="JSON list of InteriorPoint field dicts")
     ap.add_argument("--batch-baseline", action="store_true", help="also one solve_batch of all")
     ap.add_argument(
         "--ipopt-problems", type=int, default=0, help="IPOPT (one core) on the first K problems"
@@ -71,6 +93,8 @@ def main(argv=None):
     if a.max_iterations:
         kw["max_steps"] = a.max_iterations
     solver = dataclasses.replace(kdto.detumble.plan.DEFAULT_SOLVER, **kw)
+    fb_options = json.loads(a.fallbacks)
+    fallbacks = tuple(dataclasses.replace(solver, **o) for o in fb_options)
     print(
         f"bench_stream on {meta['device']}; jax {meta['jax']}; {meta['date']}; "
         f"random-{a.problems}, {a.segments} segments, {a.dtype}, "
@@ -79,53 +103,70 @@ def main(argv=None):
         flush=True,
     )
     sc = kdto.detumble.scenarios.get(f"random-{a.problems}")
+    params = sc.params
+    if a.members:
+        idx = np.array([int(i) for i in a.members.split(",")])
+        params = jax.tree_util.tree_map(lambda x: x[idx], params)
+    n = len(idx) if a.members else a.problems
     ocp = kdto.detumble.problem.detumble_ocp(sc.config)
     default_guess = jax.vmap(kdto.detumble.problem.default_guess)
     common = dict(num_segments=a.segments, guess_batched=True, solver=solver, dtype=a.dtype)
     # Copies of one member: the same shapes and dtypes, so the same compiled programs.
     copies = jax.tree_util.tree_map(
-        lambda x: jax.numpy.broadcast_to(x[a.warmup_member], x.shape), sc.params
+        lambda x: jax.numpy.broadcast_to(x[a.warmup_member], x.shape), params
     )
     ipopt = None
     if a.ipopt_problems:
         from bench_batch import ipopt_throughput
 
-        ipopt, _ = ipopt_throughput(sc.params, a.ipopt_problems, a.segments, "hermite_simpson",
+        ipopt, _ = ipopt_throughput(params, a.ipopt_problems, a.segments, "hermite_simpson",
                                     None, parallel=False)  # fmt: skip
         print(
             f"  IPOPT (one core) on {ipopt['problems']} problems: {ipopt['solves_per_s']:.3f} "
             f"solves/s, success {ipopt['success_fraction']:.2f}",
             flush=True,
         )
+    passes = _Passes()
+    logging.getLogger("kdto").addHandler(passes)
+    logging.getLogger("kdto").setLevel(logging.INFO)
     runs = [("stream", s) for s in a.slots]
     if a.batch_baseline:
-        runs.append(("batch", a.problems))
+        runs.append(("batch", n))
     rows = []
     for kind, slots in runs:
 
         def fn(p, kind=kind, slots=slots):
             if kind == "stream":
                 return kdto.solve_stream(
-                    ocp, p, slots=slots, chunk=a.chunk, guess=default_guess(p), **common
-                )
+                    ocp, p, slots=slots, chunk=a.chunk, guess=default_guess(p),
+                    fallbacks=fallbacks, **common,
+                )  # fmt: skip
             return kdto.solve_batch(ocp, p, guess=default_guess(p), **common)
 
         if a.warmup == "same":
-            sol, first, times = C.timed(lambda: fn(sc.params), a.repeats)
+            sol, first, times = C.timed(lambda: fn(params), a.repeats)
             warmup = None
         else:
             with C.Timer() as tw:
                 jax.block_until_ready(fn(copies))
             warmup, first = tw.s, None
             # (no compilation left, so the "first call" is a timed call too)
-            sol, t1, times = C.timed(lambda: fn(sc.params), a.repeats - 1)
+            sol, t1, times = C.timed(lambda: fn(params), a.repeats - 1)
             times = [t1] + times
         wall = min(times)
+        # Each fallback pass's (rescued, failed), from the log record solve_stream writes per pass.
+        rescued = (
+            [tuple(r.args[1:]) for r in passes.records[-len(fallbacks) :]] if fallbacks else []
+        )
+        passes.records.clear()
         it = np.asarray(sol.iterations.outer)
         st = C.violation_stats(sol)
         row = {
             "kind": kind,
             "problems": a.problems,
+            "members": a.members,
+            "fallbacks": json.dumps(fb_options) if fb_options else None,
+            "rescued_of_failed": rescued,
             "slots": slots,
             "chunk": a.chunk if kind == "stream" else None,
             "device": meta["device"],
@@ -139,7 +180,7 @@ def main(argv=None):
             "warmup_s": warmup,
             "first_call_s": first,
             "compile_s": None if first is None else max(first - wall, 0.0),
-            "solves_per_s": a.problems / wall,
+            "solves_per_s": n / wall,
             "converged_solves_per_s": st["converged"] / wall,
             **st,
             "iterations_median": float(np.median(it)),
@@ -158,12 +199,19 @@ def main(argv=None):
                 ipopt_success_fraction=ipopt["success_fraction"],
                 ratio=row["solves_per_s"] / ipopt["solves_per_s"],
             )
+        if a.members:  # a short list: each member's outcome, to set beside IPOPT's
+            row.update(
+                member_status=np.asarray(sol.status).tolist(),
+                member_cost=np.asarray(sol.cost).tolist(),
+                member_T=np.asarray(sol.T).tolist(),
+                member_iterations=it.tolist(),
+            )
         rows.append(row)
         print(
             f"  {kind:6s} slots={slots:5d}: {wall:8.2f} s "
             f"({'warm-up' if warmup is not None else 'compile'} "
             f"{warmup if warmup is not None else row['compile_s']:.1f} s), "
-            f"{row['solves_per_s']:.3f} solves/s, converged {st['converged']}/{a.problems}, "
+            f"{row['solves_per_s']:.3f} solves/s, converged {st['converged']}/{n}, "
             f"iterations median {row['iterations_median']:.0f} max {row['iterations_max']}, "
             f"{row['member_iterations_per_s']:.0f} member-iterations/s",
             flush=True,

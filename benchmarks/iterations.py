@@ -195,9 +195,8 @@ def main(argv=None):
     out = pathlib.Path(a.out)
     doc = json.loads(out.read_text()) if out.exists() else {}
     doc.setdefault("runs", {})
-    doc["family"] = f"random-{a.n}" + (
-        f"[{members.start}:{members.stop}]" if a.start and not a.only else ""
-    )
+    # Each run records its own family; the file's top level says so (runs of several sit here).
+    doc["family"] = "random-64 (each run names its own family)"
     doc["segments"] = a.segments
     cmd = "benchmarks/iterations.py " + " ".join(sys.argv[1:] if argv is None else argv)
     if not a.no_kdto:

@@ -293,6 +293,40 @@ def test_solve_stream_rejects_bad_arguments():
         jax.jit(lambda q: kdto.solve_stream(BLOCK_P, q, num_segments=N_SEG).cost)(p)
     with pytest.raises(ValueError, match="needs a guess"):
         kdto.solve_stream(BLOCK_P, p, guess_batched=True, num_segments=N_SEG)
+    with pytest.raises(ValueError, match=r"fallbacks\[1\] must be a kdto solver.*got str"):
+        kdto.solve_stream(BLOCK_P, p, fallbacks=(kdto.InteriorPoint(), "ipm"))
+
+
+def test_solve_stream_fallbacks_rescue_failed_members_only():
+    """`fallbacks`: the members the primary solver leaves unconverged (here: a 5-step limit)
+        are re-solved by each fallback in turn from the same guess (the first, that same limit,
+    rescues none).  A rescued member carries the
+        solution `solve_batch` gives with the rescuing solver and the steps of every attempt; the
+        converged members are the primary stream's, bit for bit; a member no fallback rescues
+        (member 5, infeasible) keeps the primary's status."""
+    k = 6
+    p = _batch_params()
+    p_bad = {"xf": p["xf"], "umax": p["umax"].at[5].set(3.0)}
+    kw = dict(num_segments=N_SEG, slots=4, chunk=2)
+    short, full = kdto.InteriorPoint(max_steps=k), kdto.InteriorPoint()
+    ref = kdto.solve_batch(BLOCK_P, p_bad, num_segments=N_SEG, solver=full)
+    plain = kdto.solve_stream(BLOCK_P, p_bad, solver=short, **kw)
+    sol = kdto.solve_stream(BLOCK_P, p_bad, solver=short, fallbacks=(short, full), **kw)
+    n_ref = np.asarray(ref.iterations.outer)
+    failed = np.flatnonzero(~np.asarray(plain.converged))
+    assert 5 in failed and 2 <= failed.size < 16 and np.all(n_ref[failed] >= k)
+    rescued = failed[failed != 5]
+    np.testing.assert_array_equal(np.asarray(sol.converged), np.arange(16) != 5)
+    # Steps: k in the primary, k in the first fallback, then the full solve's own count.
+    expected = n_ref + np.isin(np.arange(16), failed) * 2 * k
+    np.testing.assert_array_equal(np.asarray(sol.iterations.outer), expected)
+    for field in ("cost", "T", "x", "u", "kkt_residual"):
+        got, want, first = (np.asarray(getattr(s, field)) for s in (sol, ref, plain))
+        np.testing.assert_allclose(got[rescued], want[rescued], rtol=1e-8, atol=1e-8)
+        ok = np.setdiff1d(np.arange(16), failed)
+        np.testing.assert_array_equal(got[ok], first[ok])
+        np.testing.assert_array_equal(got[5], first[5])
+    assert int(sol.status[5]) == int(plain.status[5]) != RESULTS.converged
 
 
 def test_batch_guess_shapes_are_checked():

@@ -12,11 +12,24 @@ vmapped calls differs.  Differently sized vmapped programs round differently, an
 ill-conditioned problems (random detumbling states) that can change a member's iteration count
 or, rarely, its local optimum, as it does between `solve_batch` sizes.  The loop runs on the host between jitted calls, so the stream is not
 traceable: for gradients through the optimum use `solve` / `solve_batch`.
+
+`fallbacks`: solvers for the members that did not converge.  After the stream, the failed
+members go through another stream with `fallbacks[0]`, from the same guess; those it brings to
+convergence take its result, the rest go on to `fallbacks[1]`, and so on.  A rescued member's
+fields are the fallback's solution, except `iterations`, which counts the steps of every
+attempt (what the member cost); a member no fallback rescues keeps the primary solver's
+result and status.  The passes cost a compile each, and time only for the few failed members.
+On random detumbling states the interior point's failures are mostly a poor start of its bound
+multipliers or a final time held too short (benchmarks/RESULTS.md, "How many members of a
+large batch fail"): `InteriorPoint(bound_multiplier_init=1.0)` and then the same with
+`time_hold=0` rescue 13 of the 18 failures of random-1024[64:1024] solved one at a time (11 at
+IPOPT's optimum, 2 at other local optima within 0.5 % of its cost), and 14 of 18 in one stream.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import logging
+from collections.abc import Callable, Sequence
 
 import equinox as eqx
 import jax
@@ -28,8 +41,11 @@ from kdto._solve import _batch_inputs, _build_nlp, _finish, _prepare
 from kdto.batching.store import progress_bar
 from kdto.ocp import OCP
 from kdto.solvers import driver
+from kdto.solvers.base import AbstractSolver
 
 __all__ = ["solve_stream"]
+
+log = logging.getLogger("kdto")
 
 
 def _init_one(ocp, p, guess, tr, setup):
@@ -127,6 +143,7 @@ def solve_stream(
     state_scale=None,
     control_scale=None,
     progress: bool | Callable[[int, int], None] | None = None,
+    fallbacks: Sequence[AbstractSolver] = (),
 ) -> Solution:
     """Solve every member of `p_batch` (leading axis of every leaf) with at most `slots` in
     flight, refilling finished slots every `chunk` iterations (module docstring).
@@ -134,7 +151,8 @@ def solve_stream(
     Arguments as `solve_batch`, plus `slots` (the vmapped batch size), `chunk` (iterations
     between refills) and `progress`: `True` shows a tqdm bar of the finished members on
     stderr, a callable `progress(finished, total)` is called after each chunk (default `None`:
-    silent; the results do not depend on it).  Returns the batched `Solution` in member order,
+    silent; the results do not depend on it), and `fallbacks` (solvers tried in turn on the
+    members that did not converge; module docstring).  Returns the batched `Solution` in member order,
     as `solve_batch` does (the same member-by-member computation, up to rounding).  Not
     traceable (no `jit` / `grad` around it)."""
     if slots < 1 or chunk < 1:
@@ -144,6 +162,37 @@ def solve_stream(
             "solve_stream runs a host-side loop and cannot be traced (jit, grad, vmap); "
             "use solve_batch"
         )
+    fallbacks = tuple(fallbacks)
+    for i, fb in enumerate(fallbacks):
+        if not isinstance(fb, AbstractSolver):
+            raise ValueError(
+                f"fallbacks[{i}] must be a kdto solver (e.g. kdto.InteriorPoint(...)); "
+                f"got {type(fb).__name__}"
+            )
+    if fallbacks:
+        kw = dict(
+            slots=slots, chunk=chunk, num_segments=num_segments, method=method, mesh=mesh,
+            dtype=dtype, state_scale=state_scale, control_scale=control_scale,
+            progress=progress,
+        )  # fmt: skip
+        sol = solve_stream(
+            ocp, p_batch, guess=guess, guess_batched=guess_batched, solver=solver, **kw
+        )
+        for i, fb in enumerate(fallbacks):
+            failed = np.flatnonzero(~np.asarray(sol.converged))
+            if failed.size == 0:
+                break
+            take = lambda tree, idx=failed: jax.tree_util.tree_map(lambda a: a[idx], tree)
+            again = solve_stream(
+                ocp, take(p_batch), guess=take(guess) if guess_batched else guess,
+                guess_batched=guess_batched, solver=fb, **kw,
+            )  # fmt: skip
+            sol = _merge_rescued(sol, again, failed)
+            log.info(
+                "kdto.solve_stream: fallbacks[%d] rescued %d of %d failed members",
+                i, int(np.sum(np.asarray(again.converged))), failed.size,
+            )  # fmt: skip
+        return sol
     ocp, p_batch, guess, tr, setup = _batch_inputs(
         ocp, p_batch, guess, guess_batched, num_segments, method, mesh, solver, dtype,
         state_scale, control_scale,
@@ -180,3 +229,13 @@ def solve_stream(
             if np.all(member < 0):
                 break
     return _finish_all(ocp, p_batch, buf, tr, setup)
+
+
+def _merge_rescued(sol: Solution, again: Solution, idx) -> Solution:
+    """`sol` with members `idx` replaced by `again`'s where `again` converged, and every
+    member of `idx` charged `again`'s iterations as well (module docstring)."""
+    ok = np.asarray(again.converged)
+    rows, keep = jnp.asarray(idx[ok]), jnp.asarray(np.flatnonzero(ok))
+    spent = jax.tree_util.tree_map(lambda a, b: a.at[idx].add(b), sol.iterations, again.iterations)
+    merged = jax.tree_util.tree_map(lambda a, b: a.at[rows].set(b[keep]), sol, again)
+    return eqx.tree_at(lambda s: s.iterations, merged, spent)
