@@ -15,8 +15,9 @@ call's excess as `compile_s`.
 
 `--members i,j,...` streams only those members of random-N (e.g. the failures listed in
 iterations.json); `--fallbacks '[{"bound_multiplier_init": 1.0}, ...]'` passes
-`solve_stream(fallbacks=...)`, each the solver with those InteriorPoint fields replaced (the row
-counts how many members each pass rescued, `rescued`).
+`solve_stream(fallbacks=...)`, each the solver with those InteriorPoint fields replaced, wrapped
+in `kdto.Restart` with `"restart": true` (the row counts how many members each pass rescued of
+how many failed, `rescued_of_failed`).
 Rows go to benchmarks/results/bench_stream.json (merged on problems, slots, chunk, device,
 dtype, max_iterations, linear_solver, kind).
 """
@@ -94,7 +95,13 @@ def main(argv=None):
         kw["max_steps"] = a.max_iterations
     solver = dataclasses.replace(kdto.detumble.plan.DEFAULT_SOLVER, **kw)
     fb_options = json.loads(a.fallbacks)
-    fallbacks = tuple(dataclasses.replace(solver, **o) for o in fb_options)
+    # {"restart": true, ...}: kdto.Restart of that solver (from the last attempt's solution).
+    fallbacks = tuple(
+        (kdto.Restart if o.get("restart") else lambda x: x)(
+            dataclasses.replace(solver, **{k: v for k, v in o.items() if k != "restart"})
+        )
+        for o in fb_options
+    )
     print(
         f"bench_stream on {meta['device']}; jax {meta['jax']}; {meta['date']}; "
         f"random-{a.problems}, {a.segments} segments, {a.dtype}, "

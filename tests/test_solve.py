@@ -329,6 +329,36 @@ def test_solve_stream_fallbacks_rescue_failed_members_only():
     assert int(sol.status[5]) == int(plain.status[5]) != RESULTS.converged
 
 
+def test_solve_stream_restart_fallback_starts_from_the_failed_attempt():
+    """`kdto.Restart(solver)`: the failed members start again from the primary's own solution;
+    each rescued member is what `solve_batch` gives from that solution as a batched guess, and
+    carries the primary's steps as well."""
+    k = 6
+    p = _batch_params()
+    p_bad = {"xf": p["xf"], "umax": p["umax"].at[5].set(3.0)}
+    kw = dict(num_segments=N_SEG, slots=4, chunk=2)
+    short, full = kdto.InteriorPoint(max_steps=k), kdto.InteriorPoint()
+    plain = kdto.solve_stream(BLOCK_P, p_bad, solver=short, **kw)
+    sol = kdto.solve_stream(BLOCK_P, p_bad, solver=short, fallbacks=(kdto.Restart(full),), **kw)
+    failed = np.flatnonzero(~np.asarray(plain.converged))
+    take = lambda tree: jax.tree_util.tree_map(lambda a: a[failed], tree)
+    ref = kdto.solve_batch(
+        BLOCK_P, take(p_bad), num_segments=N_SEG, guess=take(plain), guess_batched=True,
+        solver=full,
+    )  # fmt: skip
+    ok = np.asarray(ref.converged)
+    assert ok.any()
+    np.testing.assert_array_equal(np.asarray(sol.converged)[failed], ok)
+    np.testing.assert_array_equal(
+        np.asarray(sol.iterations.outer)[failed], k + np.asarray(ref.iterations.outer)
+    )
+    for field in ("cost", "T", "x", "u"):
+        got, want = np.asarray(getattr(sol, field))[failed], np.asarray(getattr(ref, field))
+        np.testing.assert_allclose(got[ok], want[ok], rtol=1e-8, atol=1e-8)
+    with pytest.raises(ValueError, match="Restart.solver.: solver must be a kdto solver"):
+        kdto.Restart("ipm")
+
+
 def test_batch_guess_shapes_are_checked():
     """A guess with a batch axis passed as a shared one, a batched guess whose axis does not
     match the batch, or guess_batched without a guess: a ValueError before anything compiles."""

@@ -14,16 +14,20 @@ or, rarely, its local optimum, as it does between `solve_batch` sizes.  The loop
 traceable: for gradients through the optimum use `solve` / `solve_batch`.
 
 `fallbacks`: solvers for the members that did not converge.  After the stream, the failed
-members go through another stream with `fallbacks[0]`, from the same guess; those it brings to
-convergence take its result, the rest go on to `fallbacks[1]`, and so on.  A rescued member's
-fields are the fallback's solution, except `iterations`, which counts the steps of every
-attempt (what the member cost); a member no fallback rescues keeps the primary solver's
-result and status.  The passes cost a compile each, and time only for the few failed members.
-On random detumbling states the interior point's failures are mostly a poor start of its bound
-multipliers or a final time held too short (benchmarks/RESULTS.md, "How many members of a
-large batch fail"): `InteriorPoint(bound_multiplier_init=1.0)` and then the same with
-`time_hold=0` rescue 13 of the 18 failures of random-1024[64:1024] solved one at a time (11 at
-IPOPT's optimum, 2 at other local optima within 0.5 % of its cost), and 14 of 18 in one stream.
+members go through another stream with `fallbacks[0]`; those it brings to convergence take its
+result, the rest go on to `fallbacks[1]`, and so on.  A plain solver starts from the members'
+own guess; `Restart(solver)` starts from the last attempt's solution (a fresh barrier sequence
+from where it stopped, as `kdto.detumble.plan` restarts a plan stopped at the iteration limit).
+A rescued member's fields are the fallback's solution, except `iterations`, which counts the
+steps of every attempt (what the member cost); a member no fallback rescues keeps the primary
+solver's result and status.  The passes cost a compile each, and time only for the failed
+members.
+
+On random detumbling states the primary's failures are mostly members that crawl near an
+optimum until the iteration limit, a poor start of the bound multipliers, or a final time held
+too short (benchmarks/RESULTS.md, "How many members of a large batch fail"); the chain
+`Restart(InteriorPoint())`, `InteriorPoint(bound_multiplier_init=1.0)`, the same with
+`time_hold=0` is measured there.
 """
 
 from __future__ import annotations
@@ -37,21 +41,37 @@ import jax.numpy as jnp
 import numpy as np
 
 from kdto._solution import Solution
-from kdto._solve import _batch_inputs, _build_nlp, _finish, _prepare
+from kdto._solve import _batch_inputs, _build_nlp, _finish, _prepare, _warm_multipliers
 from kdto.batching.store import progress_bar
 from kdto.ocp import OCP
 from kdto.solvers import driver
 from kdto.solvers.base import AbstractSolver
 
-__all__ = ["solve_stream"]
+__all__ = ["solve_stream", "Restart"]
 
 log = logging.getLogger("kdto")
+
+
+class Restart(eqx.Module):
+    """A fallback of `solve_stream` that starts from the last attempt's own solution, not from
+    the guess (module docstring): `solve_stream(..., fallbacks=(Restart(InteriorPoint()),))`."""
+
+    solver: AbstractSolver
+
+    def __check_init__(self):
+        if not isinstance(self.solver, AbstractSolver):
+            raise ValueError(
+                f"Restart(solver): solver must be a kdto solver (e.g. kdto.InteriorPoint()); "
+                f"got {type(self.solver).__name__}"
+            )
 
 
 def _init_one(ocp, p, guess, tr, setup):
     scaling, z0 = _prepare(ocp, p, guess, tr, setup)
     nlp = _build_nlp(ocp, tr, p, scaling, setup.solver.linear_solver)
-    return scaling, setup.solver.init(nlp, z0)
+    # A `Solution` as the guess also brings its multipliers, as in `solve` (`_solve_impl`).
+    warm = _warm_multipliers(ocp, guess, scaling, z0, nlp) if setup.warm_multipliers else None
+    return scaling, setup.solver.init(nlp, z0) if warm is None else setup.solver.init(nlp, z0, warm)
 
 
 def _run_one(ocp, p, scaling, st, tr, setup, k):
@@ -164,10 +184,10 @@ def solve_stream(
         )
     fallbacks = tuple(fallbacks)
     for i, fb in enumerate(fallbacks):
-        if not isinstance(fb, AbstractSolver):
+        if not isinstance(fb, AbstractSolver | Restart):
             raise ValueError(
-                f"fallbacks[{i}] must be a kdto solver (e.g. kdto.InteriorPoint(...)); "
-                f"got {type(fb).__name__}"
+                f"fallbacks[{i}] must be a kdto solver (e.g. kdto.InteriorPoint(...)) or a "
+                f"kdto.Restart(solver); got {type(fb).__name__}"
             )
     if fallbacks:
         kw = dict(
@@ -178,16 +198,21 @@ def solve_stream(
         sol = solve_stream(
             ocp, p_batch, guess=guess, guess_batched=guess_batched, solver=solver, **kw
         )
+        last = sol  # each member's latest attempt (what a Restart starts from)
         for i, fb in enumerate(fallbacks):
             failed = np.flatnonzero(~np.asarray(sol.converged))
             if failed.size == 0:
                 break
             take = lambda tree, idx=failed: jax.tree_util.tree_map(lambda a: a[idx], tree)
+            if isinstance(fb, Restart):
+                start, batched, fb = take(last), True, fb.solver
+            else:
+                start, batched = (take(guess) if guess_batched else guess), guess_batched
             again = solve_stream(
-                ocp, take(p_batch), guess=take(guess) if guess_batched else guess,
-                guess_batched=guess_batched, solver=fb, **kw,
-            )  # fmt: skip
+                ocp, take(p_batch), guess=start, guess_batched=batched, solver=fb, **kw
+            )
             sol = _merge_rescued(sol, again, failed)
+            last = jax.tree_util.tree_map(lambda a, b: a.at[failed].set(b), last, again)
             log.info(
                 "kdto.solve_stream: fallbacks[%d] rescued %d of %d failed members",
                 i, int(np.sum(np.asarray(again.converged))), failed.size,
