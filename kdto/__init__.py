@@ -4,7 +4,8 @@
   collocation (`method="hermite_simpson"` or `"trapezoidal"`).
 - Solving: `solve`, `solve_batch` (vmap, or sharded / chunked / resumable over devices),
   `solve_stream` (a stream of problems through fixed batch slots; `Restart` for its
-  fallbacks), `solve_refined` (mesh refinement); `Guess`, `Solution` (`Solution.save` / `load`), `RESULTS`.
+  fallbacks), `solve_refined` (mesh refinement); `Guess`, `Solution` (`Solution.save` /
+  `load`), `RESULTS`.
 - Solvers (`kdto.solvers`, one protocol: `init / step / terminate / postprocess`):
   `InteriorPoint` (the default), `AugmentedLagrangian` with an `LBFGS`, `LBFGSB` or
   `BarrierNewton` inner solver; linear solvers `BlockCholesky`, `CyclicReduction`, `Riccati`.

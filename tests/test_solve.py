@@ -295,6 +295,8 @@ def test_solve_stream_rejects_bad_arguments():
         kdto.solve_stream(BLOCK_P, p, guess_batched=True, num_segments=N_SEG)
     with pytest.raises(ValueError, match=r"fallbacks\[1\] must be a kdto solver.*got str"):
         kdto.solve_stream(BLOCK_P, p, fallbacks=(kdto.InteriorPoint(), "ipm"))
+    with pytest.raises(ValueError, match="fallbacks must be a sequence of solvers"):
+        kdto.solve_stream(BLOCK_P, p, fallbacks=kdto.InteriorPoint())
 
 
 def test_solve_stream_fallbacks_rescue_failed_members_only():

@@ -71,7 +71,8 @@ def _init_one(ocp, p, guess, tr, setup):
     nlp = _build_nlp(ocp, tr, p, scaling, setup.solver.linear_solver)
     # A `Solution` as the guess also brings its multipliers, as in `solve` (`_solve_impl`).
     warm = _warm_multipliers(ocp, guess, scaling, z0, nlp) if setup.warm_multipliers else None
-    return scaling, setup.solver.init(nlp, z0) if warm is None else setup.solver.init(nlp, z0, warm)
+    st = setup.solver.init(nlp, z0) if warm is None else setup.solver.init(nlp, z0, warm)
+    return scaling, st
 
 
 def _run_one(ocp, p, scaling, st, tr, setup, k):
@@ -163,7 +164,7 @@ def solve_stream(
     state_scale=None,
     control_scale=None,
     progress: bool | Callable[[int, int], None] | None = None,
-    fallbacks: Sequence[AbstractSolver] = (),
+    fallbacks: Sequence[AbstractSolver | Restart] = (),
 ) -> Solution:
     """Solve every member of `p_batch` (leading axis of every leaf) with at most `slots` in
     flight, refilling finished slots every `chunk` iterations (module docstring).
@@ -171,9 +172,9 @@ def solve_stream(
     Arguments as `solve_batch`, plus `slots` (the vmapped batch size), `chunk` (iterations
     between refills) and `progress`: `True` shows a tqdm bar of the finished members on
     stderr, a callable `progress(finished, total)` is called after each chunk (default `None`:
-    silent; the results do not depend on it), and `fallbacks` (solvers tried in turn on the
-    members that did not converge; module docstring).  Returns the batched `Solution` in member order,
-    as `solve_batch` does (the same member-by-member computation, up to rounding).  Not
+    silent; the results do not depend on it), and `fallbacks` (solvers, or `Restart`s, tried in
+    turn on the members that did not converge; module docstring).  Returns the batched
+    `Solution` in member order, as `solve_batch` does (the same member-by-member computation, up to rounding).  Not
     traceable (no `jit` / `grad` around it)."""
     if slots < 1 or chunk < 1:
         raise ValueError(f"slots and chunk must be >= 1; got slots={slots}, chunk={chunk}")
@@ -181,6 +182,11 @@ def solve_stream(
         raise ValueError(
             "solve_stream runs a host-side loop and cannot be traced (jit, grad, vmap); "
             "use solve_batch"
+        )
+    if isinstance(fallbacks, AbstractSolver | Restart):
+        raise ValueError(
+            "fallbacks must be a sequence of solvers, e.g. fallbacks=(kdto.InteriorPoint(...),); "
+            f"got one {type(fallbacks).__name__}"
         )
     fallbacks = tuple(fallbacks)
     for i, fb in enumerate(fallbacks):
