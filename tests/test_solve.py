@@ -299,6 +299,7 @@ def test_solve_stream_rejects_bad_arguments():
         kdto.solve_stream(BLOCK_P, p, fallbacks=kdto.InteriorPoint())
 
 
+@pytest.mark.slow  # ~35 s idle (four stream compiles); the Restart test below stays fast
 def test_solve_stream_fallbacks_rescue_failed_members_only():
     """`fallbacks`: the members the primary solver leaves unconverged (here: a 5-step limit)
         are re-solved by each fallback in turn from the same guess (the first, that same limit,
