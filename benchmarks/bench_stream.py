@@ -19,7 +19,7 @@ iterations.json); `--fallbacks '[{"bound_multiplier_init": 1.0}, ...]'` passes
 in `kdto.Restart` with `"restart": true` (the row counts how many members each pass rescued of
 how many failed, `rescued_of_failed`).
 Rows go to benchmarks/results/bench_stream.json (merged on problems, slots, chunk, device,
-dtype, max_iterations, linear_solver, kind).
+dtype, max_iterations, linear_solver, kind, members, fallbacks).
 """
 
 from __future__ import annotations
