@@ -6,6 +6,7 @@ and path inequalities (slacks) against the same limit as a state bound."""
 
 import functools
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -29,6 +30,7 @@ import kdto
 from kdto import OCP, RESULTS, _solve
 from kdto.solvers import barrier
 from kdto.solvers.base import KKTMultipliers
+from kdto.solvers.interior_point import _Watched
 
 IPM = kdto.InteriorPoint()
 # The defaults stop the block move at J - 12 = -2.6e-5 (scaled defects below 1e-7 summed with
@@ -329,3 +331,55 @@ def test_constant_bound_multiplier_start_is_ipopts_and_reaches_the_same_optimum(
     np.testing.assert_allclose(np.asarray(rich.x), np.asarray(ref.x), atol=1e-5)
     with pytest.raises(ValueError, match="InteriorPoint.bound_multiplier_init"):
         kdto.InteriorPoint(bound_multiplier_init=0.0)
+
+
+def test_watchdog_forces_full_steps_and_goes_back_to_where_it_started():
+    """IPOPT's watchdog (`watchdog_trigger`, `watchdog_trials`), step by step on `RICH` (whose
+    own steps 3 and 4 are full steps at one barrier weight): a full step the filter test
+    rejects against the watched iterate is taken anyway while trials are left (the plain
+    solver's full step); with none left the solver returns to the watched iterate, and its
+    next step is the plain solver's step from there; a full step acceptable against the
+    watched iterate ends the watchdog.  Off (0), the state holds no copy."""
+    nlp, _, z = _rich_newton_system(jnp.zeros)
+    wd = kdto.InteriorPoint(watchdog_trigger=2, watchdog_trials=2)
+    off = kdto.InteriorPoint(watchdog_trigger=0)
+    assert IPM.watchdog_trigger > 0  # the default has it
+    plain_step = jax.jit(lambda s: off.step(nlp, s))
+    wd_step = jax.jit(lambda s: wd.step(nlp, s))
+    plain, st = [off.init(nlp, z)], [wd.init(nlp, z)]
+    assert plain[0].watched is None and st[0].watched is not None
+    for _ in range(5):
+        plain.append(plain_step(plain[-1]))
+        st.append(wd_step(st[-1]))
+    np.testing.assert_array_equal(np.asarray(st[4].z), np.asarray(plain[4].z))
+    assert float(plain[5].step_size) == float(plain[5].max_step) > 0  # a full step ...
+    assert float(plain[3].barrier) == float(plain[5].barrier)  # ... at one barrier weight
+
+    def watching(state, trials, of, theta, phi):
+        w = _Watched(
+            z=of.z, mult=of.mult, slack=of.slack, nu_s=of.nu_s, delta=of.delta,
+            filter_theta=of.filter_theta, filter_phi=of.filter_phi,
+            filter_count=of.filter_count, viol=of.viol, best_viol=of.best_viol,
+            stall=of.stall, kkt=of.kkt, theta=jnp.float64(theta), phi=jnp.float64(phi),
+            gphi=jnp.float64(-1.0), f_type=jnp.bool_(False),
+        )  # fmt: skip
+        return eqx.tree_at(lambda s: (s.trials, s.watched), state, (jnp.int32(trials), w))
+
+    # A reference no trial beats: the full step is forced while trials are left ...
+    forced = wd_step(watching(st[4], 1, st[3], 0.0, -1e300))
+    np.testing.assert_allclose(np.asarray(forced.z), np.asarray(plain[5].z), rtol=0, atol=1e-14)
+    assert int(forced.trials) == 2 and int(forced.short) == 0
+    # ... and with none left, back to the watched iterate (step 3's).
+    back = wd_step(watching(st[4], 2, st[3], 0.0, -1e300))
+    np.testing.assert_array_equal(np.asarray(back.z), np.asarray(st[3].z))
+    np.testing.assert_array_equal(np.asarray(back.mult.lam), np.asarray(st[3].mult.lam))
+    assert int(back.trials) == 0 == int(back.short) and not bool(back.done)
+    np.testing.assert_allclose(
+        np.asarray(wd_step(back).z), np.asarray(plain[4].z), rtol=0, atol=1e-14
+    )
+    # A reference the full step beats ends the watchdog at the full step.
+    beaten = wd_step(watching(st[4], 1, st[3], 1e300, 1e300))
+    np.testing.assert_allclose(np.asarray(beaten.z), np.asarray(plain[5].z), rtol=0, atol=1e-14)
+    assert int(beaten.trials) == 0
+    with pytest.raises(ValueError, match="InteriorPoint.watchdog_trials"):
+        kdto.InteriorPoint(watchdog_trigger=5, watchdog_trials=0)

@@ -542,3 +542,28 @@ def test_float32_paper_41_with_the_exact_defect_factorization_gives_the_float64_
     polished = kdto.solve(ocp, sc.params, num_segments=50, guess=f32)
     assert int(polished.status) == kdto.RESULTS.converged, polished.message()
     assert abs(float(polished.T) / float(ref.T) - 1) < 1e-6
+
+
+@pytest.mark.slow
+def test_watchdog_brings_in_a_member_that_crawls_to_the_step_limit():
+    """IPOPT's watchdog (`InteriorPoint(watchdog_trigger=5)`) on random-1024's member 868, which
+    the interior point without it leaves at its 500-step limit, crawling with shortened steps
+    (benchmarks/RESULTS.md, "Does kdto need more iterations than IPOPT?"): it converges, to
+    the optimum that a restart from the stopped attempt (a `Solution` as the guess, another
+    path) reaches: cost within 1e-6, T* within 1e-5 (the optimality tolerance leaves T* a few
+    1e-6 of play on this flat optimum)."""
+    import jax
+
+    sc = scenarios.get("random-1024")
+    p = jax.tree_util.tree_map(lambda x: np.asarray(x)[868], sc.params)
+    ocp = dt.detumble_ocp(sc.config)
+    guess = dt.default_guess(p)
+    plain = kdto.InteriorPoint(watchdog_trigger=0)
+    watched = kdto.solve(ocp, p, num_segments=50, guess=guess,
+                         solver=kdto.InteriorPoint(watchdog_trigger=5))  # fmt: skip
+    assert int(watched.status) == kdto.RESULTS.converged, watched.message()
+    stopped = kdto.solve(ocp, p, num_segments=50, guess=guess, solver=plain)
+    restarted = kdto.solve(ocp, p, num_segments=50, guess=stopped, solver=plain)
+    assert int(restarted.status) == kdto.RESULTS.converged, restarted.message()
+    np.testing.assert_allclose(float(watched.cost), float(restarted.cost), rtol=1e-6)
+    np.testing.assert_allclose(float(watched.T), float(restarted.T), rtol=1e-5)

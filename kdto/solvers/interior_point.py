@@ -41,7 +41,9 @@ Globalization: IPOPT's filter line search (Sec. 2.3) on $\theta = |c|_1 + |g + s
 barrier objective $\varphi_\beta$ (its barrier includes $-\beta\sum\log s$), with one second-order correction (Sec. 2.4) when the full step is
 rejected for its infeasibility (same factor, constraint term $\alpha_{max} c(z) + c(z +
 \alpha_{max} d_z)$); a failed line search raises the regularization $\delta$ of the next step,
-which then does not try $\delta = 0$ (there is no restoration phase).  The step is first cut
+which then does not try $\delta = 0$ (there is no restoration phase).  IPOPT's watchdog
+(Sec. 3.2, `watchdog_trigger`): after a run of shortened steps, a few full steps are taken on
+trial and kept only if one of them is acceptable against where they started.  The step is first cut
 by the fraction-to-boundary rule ($\tau = 0.995$).  The bound multipliers take
 their own primal-dual step (IPOPT eq. 11) and safeguard (eq. 16).  The barrier weight falls
 superlinearly, $\beta \leftarrow \max(\beta_{min}, \min(0.2\beta, \beta^{1.5}))$, once the barrier
@@ -99,10 +101,34 @@ _S_PHI = 2.3
 _ETA_PHI = 1e-8
 
 
+class _Watched(eqx.Module):
+    """The iterate the line-search watchdog started from (IPOPT's $x^W$), with its filter
+    and the reference values its trial points are tested against: $\theta$, $\varphi$,
+    $\nabla\varphi^T d$ and whether it was a switching-condition candidate."""
+
+    z: Float[Array, " nz"]
+    mult: KKTMultipliers
+    slack: Float[Array, " ng"]
+    nu_s: Float[Array, " ng"]
+    delta: Float[Array, ""]
+    filter_theta: Float[Array, " K"]
+    filter_phi: Float[Array, " K"]
+    filter_count: Int[Array, ""]
+    viol: Violation
+    best_viol: Float[Array, ""]
+    stall: Int[Array, ""]
+    kkt: Float[Array, ""]
+    theta: Float[Array, ""]
+    phi: Float[Array, ""]
+    gphi: Float[Array, ""]
+    f_type: Bool[Array, ""]
+
+
 class IPState(eqx.Module):
     """The interior-point iterate and its bookkeeping (`rho`: the condensing weight;
     `pending`: a cold start's equality multipliers are still to be estimated, which the next
-    `step` does instead of moving)."""
+    `step` does instead of moving; `short`: consecutive steps the line search shortened;
+    `trials`: steps the watchdog has taken tentatively, from `watched`)."""
 
     z: Float[Array, " nz"]
     mult: KKTMultipliers
@@ -129,6 +155,9 @@ class IPState(eqx.Module):
     done: Bool[Array, ""]
     frozen: Bool[Array, ""]
     pending: Bool[Array, ""]
+    short: Int[Array, ""]
+    trials: Int[Array, ""]
+    watched: _Watched | None
 
 
 class InteriorPoint(AbstractSolver):
@@ -160,6 +189,15 @@ class InteriorPoint(AbstractSolver):
       detumbling states 1.0 shortens the tail and converges more members, but doubles
       paper-4.1's steps (`benchmarks/RESULTS.md`, "Does kdto need more iterations than
       IPOPT?");
+    - `watchdog_trigger`, `watchdog_trials`: IPOPT's watchdog (Wächter & Biegler 2006, Sec.
+      3.2; its `watchdog_shortened_iter_trigger` and `watchdog_trial_iter_max`): after
+      `watchdog_trigger` consecutive steps shortened by the line search, the full step is
+      taken without the filter's test, and so for up to `watchdog_trials` steps, until a
+      full step is acceptable against the iterate the watchdog started from; if none is,
+      the solver goes back to that iterate and backtracks from it as before.  Default 5
+      (IPOPT's is 10, which did worse on random detumbling states), 3 trials; 0: no
+      watchdog.  On random-1024's members 64-1023 it converges 946 of 960 against 942, in
+      0.5 % fewer steps (`benchmarks/RESULTS.md`, "Does IPOPT's watchdog help?");
     - `linear_solver`: the factorization of the step's KKT system: `BlockCholesky()` (default)
       or `CyclicReduction()` of the condensed matrix, or `Riccati()`, the stage-wise
       factorization of the augmented matrix with the defects exact (`kdto.solvers.riccati`);
@@ -182,6 +220,8 @@ class InteriorPoint(AbstractSolver):
     warm_barrier: float = eqx.field(static=True, default=1e-6)
     inertia_zero_first: bool = eqx.field(static=True, default=True)
     bound_multiplier_init: float | None = eqx.field(static=True, default=None)
+    watchdog_trigger: int = eqx.field(static=True, default=5)
+    watchdog_trials: int = eqx.field(static=True, default=3)
     linear_solver: AbstractLinearSolver | Riccati = eqx.field(static=True, default=BlockCholesky())
     verbose: bool = eqx.field(static=True, default=False)
 
@@ -192,7 +232,8 @@ class InteriorPoint(AbstractSolver):
             self, "barrier_init", "barrier_min", "dual_penalty", "time_release_violation",
             "warm_barrier",
         )  # fmt: skip
-        check_count(self, "time_hold")
+        check_count(self, "time_hold", "watchdog_trigger")
+        check_positive(self, "watchdog_trials", integer=True)
         if self.bound_multiplier_init is not None:
             check_positive(self, "bound_multiplier_init")
         if not isinstance(self.linear_solver, (AbstractLinearSolver, Riccati)):
@@ -246,6 +287,14 @@ class InteriorPoint(AbstractSolver):
         finite = jnp.isfinite(f) & jnp.all(jnp.isfinite(c)) & jnp.all(jnp.isfinite(g))
         zero = jnp.zeros((), jnp.int32)
         theta0 = jnp.maximum(1.0, jnp.sum(jnp.abs(c)) + jnp.sum(jnp.abs(g + s0)))
+        inf = jnp.asarray(jnp.inf, dtype)
+        filter_theta = jnp.full((_FILTER_SIZE,), jnp.inf, dtype)
+        watched = _Watched(  # the first watched iterate: a placeholder, never returned to
+            z=z0, mult=mult, slack=s0, nu_s=mult.nu, delta=jnp.zeros((), dtype),
+            filter_theta=filter_theta, filter_phi=filter_theta, filter_count=zero, viol=viol,
+            best_viol=viol.total, stall=zero, kkt=inf, theta=inf, phi=inf, gphi=inf,
+            f_type=jnp.bool_(False),
+        )  # fmt: skip
         return IPState(
             z=z0,
             mult=mult,
@@ -256,8 +305,8 @@ class InteriorPoint(AbstractSolver):
             delta=jnp.zeros((), dtype),
             step_size=jnp.zeros((), dtype),
             max_step=jnp.zeros((), dtype),
-            filter_theta=jnp.full((_FILTER_SIZE,), jnp.inf, dtype),
-            filter_phi=jnp.full((_FILTER_SIZE,), jnp.inf, dtype),
+            filter_theta=filter_theta,
+            filter_phi=filter_theta,
             filter_count=zero,
             theta_min=1e-4 * theta0,
             theta_max=1e4 * theta0,
@@ -267,12 +316,16 @@ class InteriorPoint(AbstractSolver):
             fails=zero,
             outer=zero,
             inner=zero,
-            kkt=jnp.asarray(jnp.inf, dtype),
+            kkt=inf,
             status=jnp.where(finite, RESULTS.max_iterations, RESULTS.diverged).astype(jnp.int32),
             done=~finite,
             # A warm start's final time is already an estimate of the optimum's: not held.
             frozen=jnp.asarray(self.time_hold > 0 and nlp.free_time and warm is None),
             pending=jnp.asarray(warm is None),
+            short=zero,
+            trials=zero,
+            # Without a watchdog the state carries no copy of the iterate.
+            watched=watched if self.watchdog_trigger else None,
         )
 
     def _errors(self, nlp, z, mult, st, grad_lag, beta, flo, fhi, hold):
@@ -434,26 +487,48 @@ class InteriorPoint(AbstractSolver):
         phi0 = phi_of(f, z, s)
         gphi = jnp.dot(jnp.where(held, 0.0, grad_f) + bgrad, dz) - beta * jnp.sum(ds / s)
         reset = beta != st.barrier
-        f_theta = jnp.where(reset, jnp.inf, st.filter_theta)
-        f_phi = jnp.where(reset, jnp.inf, st.filter_phi)
+        f_theta = f_theta_in = jnp.where(reset, jnp.inf, st.filter_theta)
+        f_phi = f_phi_in = jnp.where(reset, jnp.inf, st.filter_phi)
         f_type = (gphi < 0) & (theta0 <= st.theta_min)
+        here = (theta0, phi0, gphi, f_type)
+        # The watchdog (IPOPT Sec. 3.2): `watching`, its tentative steps are under way and
+        # their full steps are tested against the iterate it started from (`st.watched`); a
+        # change of the barrier problem (a new barrier weight, the final time released) ends
+        # it where it is.  `start`: this step begins it.
+        trials = self.watchdog_trials
+        if self.watchdog_trigger:
+            watching = (st.trials > 0) & ~reset
+            start = (st.short >= self.watchdog_trigger) & ~watching & ~pending
+            w = st.watched
+            ref = jax.tree_util.tree_map(
+                lambda a, b: jnp.where(watching, a, b), (w.theta, w.phi, w.gphi, w.f_type), here
+            )
+        else:
+            watching = start = jnp.bool_(False)
+            ref = here
 
-        def acceptable(zt, st_, alpha):
+        def acceptable(zt, st_, alpha, ref=here):
+            theta_r, phi_r, gphi_r, f_type_r = ref
             ft, ct, gt = nlp.evaluate(zt)
             rgt = gt + st_
             th = jnp.sum(jnp.abs(ct)) + jnp.sum(jnp.abs(rgt))
             ph = phi_of(ft, zt, st_)
             blocked = jnp.any((th >= f_theta) & (ph >= f_phi)) | ~(th <= st.theta_max)
-            switching = f_type & (alpha * (-gphi) ** _S_PHI > theta0**_S_THETA)
-            armijo = ph <= phi0 + _ETA_PHI * alpha * gphi
-            progress = (th <= (1 - _GAMMA_THETA) * theta0) | (ph <= phi0 - _GAMMA_PHI * theta0)
+            switching = f_type_r & (alpha * (-gphi_r) ** _S_PHI > theta_r**_S_THETA)
+            armijo = ph <= phi_r + _ETA_PHI * alpha * gphi_r
+            progress = (th <= (1 - _GAMMA_THETA) * theta_r) | (ph <= phi_r - _GAMMA_PHI * theta_r)
             ok = jnp.isfinite(ph) & ~blocked & jnp.where(switching, armijo, progress)
             return ok, switching, ct, rgt, th, (ft, ct, gt)
 
         amax = jnp.minimum(max_step(z, dz, lo, hi, flo, fhi), slack_step(ds))
         ok_full, sw_full, c_full, rg_full, th_full, v_full = acceptable(
-            z + amax * dz, s + amax * ds, amax
+            z + amax * dz, s + amax * ds, amax, ref
         )
+        # A full step the test rejects is taken anyway while the watchdog has trials left
+        # (`force`); with none left it goes back to where it started (`back`).
+        finite_full = jnp.all(jnp.array([jnp.all(jnp.isfinite(v)) for v in v_full]))
+        force = (watching | start) & ~ok_full & finite_full & (st.trials < trials)
+        back = watching & ~ok_full & ~force & ~converged
         # Second-order correction (IPOPT Sec. 2.4) when the full step is rejected for its
         # infeasibility: same matrix, constraint right-hand sides amax c(z) + c(z + amax dz)
         # (and likewise for g + s).
@@ -482,16 +557,19 @@ class InteriorPoint(AbstractSolver):
         alpha, _, ok_ls, switched, v_trial, use_soc = jax.lax.while_loop(
             lambda t: ~t[2] & (t[1] < self.max_linesearch + try_soc.astype(jnp.int32)),
             ls_body,
-            (amax, jnp.zeros((), jnp.int32), ok_full | pending, sw_full, v_full, jnp.bool_(False)),
-        )
+            (
+                amax, jnp.zeros((), jnp.int32), ok_full | pending | force | back, sw_full,
+                v_full, jnp.bool_(False),
+            ),
+        )  # fmt: skip
         d_used = jnp.where(use_soc, d_soc, dz)
         ds_used = jnp.where(use_soc, ds_soc, ds)
         dy = jnp.where(use_soc, dy_soc, dy)
         alpha = jnp.where(use_soc, a_soc, alpha)
         dlam = jnp.where(use_soc, dlam_soc, dlam)
-        ok = ok_ls & ~converged
-        # An h-type step (not a switching/Armijo one) enters the filter.
-        grow = ok & ~switched
+        ok = ok_ls & ~converged & ~back
+        # An h-type step (not a switching/Armijo one) enters the filter; a forced one does not.
+        grow = ok & ~switched & ~force
         slot = st.filter_count % _FILTER_SIZE
         f_theta = jnp.where(grow, f_theta.at[slot].set((1 - _GAMMA_THETA) * theta0), f_theta)
         f_phi = jnp.where(grow, f_phi.at[slot].set(phi0 - _GAMMA_PHI * theta0), f_phi)
@@ -578,7 +656,42 @@ class InteriorPoint(AbstractSolver):
             done=done,
             frozen=frozen,
             pending=jnp.bool_(False),
+            # Consecutive shortened steps (a second-order correction is a full step).
+            short=jnp.where(ok & ~use_soc & (alpha < amax) & ~force, st.short + 1, 0),
+            trials=jnp.where(force & ~converged & (frozen == st.frozen), st.trials + 1, 0),
+            watched=st.watched,
         )
+        if self.watchdog_trigger:
+            began = force & (st.trials == 0)
+            here_w = _Watched(
+                z=z, mult=st.mult, slack=s, nu_s=st.nu_s, delta=st.delta,
+                filter_theta=f_theta_in, filter_phi=f_phi_in, filter_count=st.filter_count,
+                viol=st.viol, best_viol=st.best_viol, stall=st.stall, kkt=st.kkt,
+                theta=theta0, phi=phi0, gphi=gphi, f_type=f_type,
+            )  # fmt: skip
+            new = eqx.tree_at(
+                lambda n: n.watched, new,
+                jax.tree_util.tree_map(lambda a, b: jnp.where(began, a, b), here_w, st.watched),
+            )  # fmt: skip
+            # Back to the watched iterate: its next step backtracks from there.
+            w = st.watched
+            returned = eqx.tree_at(
+                lambda n: (
+                    n.z, n.mult, n.slack, n.nu_s, n.delta, n.filter_theta, n.filter_phi,
+                    n.filter_count, n.viol, n.best_viol, n.stall, n.kkt, n.step_size,
+                ),
+                new,
+                (
+                    w.z, w.mult, w.slack, w.nu_s, w.delta, w.filter_theta, w.filter_phi,
+                    w.filter_count, w.viol, w.best_viol, w.stall, w.kkt,
+                    jnp.zeros_like(new.step_size),
+                ),
+            )  # fmt: skip
+            returned = eqx.tree_at(
+                lambda n: (n.status, n.done, n.fails), returned,
+                (jnp.int32(RESULTS.max_iterations), outer >= self.max_steps, jnp.int32(0)),
+            )  # fmt: skip
+            new = jax.tree_util.tree_map(lambda a, b: jnp.where(back, a, b), returned, new)
         # A non-finite trial keeps the last finite iterate for inspection.
         keep = eqx.tree_at(
             lambda s: (s.status, s.done, s.outer, s.inner), st, (status, done, outer, outer)
