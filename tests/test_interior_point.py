@@ -30,7 +30,7 @@ import kdto
 from kdto import OCP, RESULTS, _solve
 from kdto.solvers import barrier
 from kdto.solvers.base import KKTMultipliers
-from kdto.solvers.interior_point import _Watched
+from kdto.solvers.interior_point import _SAVED, _Watched
 
 IPM = kdto.InteriorPoint()
 # The defaults stop the block move at J - 12 = -2.6e-5 (scaled defects below 1e-7 summed with
@@ -357,11 +357,8 @@ def test_watchdog_forces_full_steps_and_goes_back_to_where_it_started():
 
     def watching(state, trials, of, theta, phi):
         w = _Watched(
-            z=of.z, mult=of.mult, slack=of.slack, nu_s=of.nu_s, delta=of.delta,
-            filter_theta=of.filter_theta, filter_phi=of.filter_phi,
-            filter_count=of.filter_count, viol=of.viol, best_viol=of.best_viol,
-            stall=of.stall, kkt=of.kkt, theta=jnp.float64(theta), phi=jnp.float64(phi),
-            gphi=jnp.float64(-1.0), f_type=jnp.bool_(False),
+            **{k: getattr(of, k) for k in _SAVED}, theta=jnp.float64(theta),
+            phi=jnp.float64(phi), gphi=jnp.float64(-1.0), f_type=jnp.bool_(False),
         )  # fmt: skip
         return eqx.tree_at(lambda s: (s.trials, s.watched), state, (jnp.int32(trials), w))
 

@@ -124,6 +124,13 @@ class _Watched(eqx.Module):
     f_type: Bool[Array, ""]
 
 
+# The fields of `IPState` that `_Watched` saves and the watchdog restores.
+_SAVED = (
+    "z", "mult", "slack", "nu_s", "delta", "filter_theta", "filter_phi", "filter_count", "viol",
+    "best_viol", "stall", "kkt",
+)  # fmt: skip
+
+
 class IPState(eqx.Module):
     """The interior-point iterate and its bookkeeping (`rho`: the condensing weight;
     `pending`: a cold start's equality multipliers are still to be estimated, which the next
@@ -663,12 +670,9 @@ class InteriorPoint(AbstractSolver):
         )
         if self.watchdog_trigger:
             began = force & (st.trials == 0)
-            here_w = _Watched(
-                z=z, mult=st.mult, slack=s, nu_s=st.nu_s, delta=st.delta,
-                filter_theta=f_theta_in, filter_phi=f_phi_in, filter_count=st.filter_count,
-                viol=st.viol, best_viol=st.best_viol, stall=st.stall, kkt=st.kkt,
-                theta=theta0, phi=phi0, gphi=gphi, f_type=f_type,
-            )  # fmt: skip
+            saved = {k: getattr(st, k) for k in _SAVED}
+            saved.update(filter_theta=f_theta_in, filter_phi=f_phi_in)  # after a reset
+            here_w = _Watched(**saved, theta=theta0, phi=phi0, gphi=gphi, f_type=f_type)
             new = eqx.tree_at(
                 lambda n: n.watched, new,
                 jax.tree_util.tree_map(lambda a, b: jnp.where(began, a, b), here_w, st.watched),
@@ -676,16 +680,8 @@ class InteriorPoint(AbstractSolver):
             # Back to the watched iterate: its next step backtracks from there.
             w = st.watched
             returned = eqx.tree_at(
-                lambda n: (
-                    n.z, n.mult, n.slack, n.nu_s, n.delta, n.filter_theta, n.filter_phi,
-                    n.filter_count, n.viol, n.best_viol, n.stall, n.kkt, n.step_size,
-                ),
-                new,
-                (
-                    w.z, w.mult, w.slack, w.nu_s, w.delta, w.filter_theta, w.filter_phi,
-                    w.filter_count, w.viol, w.best_viol, w.stall, w.kkt,
-                    jnp.zeros_like(new.step_size),
-                ),
+                lambda n: tuple(getattr(n, k) for k in _SAVED) + (n.step_size,), new,
+                tuple(getattr(w, k) for k in _SAVED) + (jnp.zeros_like(new.step_size),),
             )  # fmt: skip
             returned = eqx.tree_at(
                 lambda n: (n.status, n.done, n.fails), returned,
