@@ -65,10 +65,12 @@ import kdto
 from kdto import OCP
 
 #: The solvers of `kdto.solve` with their default options, by a readable name (test ids):
-#: the interior point (the default; and with the augmented KKT system's stage-wise
-#: factorization, `Riccati()`) and the augmented Lagrangian with each inner solver.
+#: the interior point (the default, IPOPT's adaptive barrier; with IPOPT's monotone barrier;
+#: and with the augmented KKT system's stage-wise factorization, `Riccati()`) and the
+#: augmented Lagrangian with each inner solver.
 SOLVERS = {
     "ipm": kdto.InteriorPoint(),
+    "ipm-monotone": kdto.InteriorPoint(barrier_update="monotone", bound_multiplier_init=None),
     "ipm-riccati": kdto.InteriorPoint(linear_solver=kdto.Riccati(refinement_steps=1)),
     "al-newton": kdto.AugmentedLagrangian(inner=kdto.BarrierNewton()),
     "al-lbfgs": kdto.AugmentedLagrangian(inner=kdto.LBFGS()),

@@ -33,6 +33,9 @@ from kdto.solvers.base import KKTMultipliers
 from kdto.solvers.interior_point import _SAVED, _Watched
 
 IPM = kdto.InteriorPoint()
+# The solver before the adaptive barrier became the default: IPOPT's monotone rule, the bound
+# multipliers centred on the barrier weight (the step-by-step tests below follow its path).
+MONOTONE = dict(barrier_update="monotone", bound_multiplier_init=None)
 # The defaults stop the block move at J - 12 = -2.6e-5 (scaled defects below 1e-7 summed with
 # their multipliers); three more digits in both tolerances make it exact to 1e-8.
 IPM_TIGHT = kdto.InteriorPoint(constraint_tol=1e-10, optimality_tol=1e-9)
@@ -317,7 +320,7 @@ def test_constant_bound_multiplier_start_is_ipopts_and_reaches_the_same_optimum(
     block move under a path inequality, and `RICH` (every term) against the default start."""
     one = kdto.InteriorPoint(bound_multiplier_init=1.0, constraint_tol=1e-10, optimality_tol=1e-9)
     nlp, _, z = _rich_newton_system(jnp.zeros)
-    st, centred = one.init(nlp, z), IPM.init(nlp, z)
+    st, centred = one.init(nlp, z), kdto.InteriorPoint(**MONOTONE).init(nlp, z)
     flo, fhi, _ = one._masks(nlp, st.z)
     np.testing.assert_array_equal(np.asarray(st.mult.nu_lo), np.where(np.asarray(flo), 1.0, 0.0))
     np.testing.assert_array_equal(np.asarray(st.mult.nu_hi), np.where(np.asarray(fhi), 1.0, 0.0))
@@ -341,8 +344,8 @@ def test_watchdog_forces_full_steps_and_goes_back_to_where_it_started():
     next step is the plain solver's step from there; a full step acceptable against the
     watched iterate ends the watchdog.  Off (0), the state holds no copy."""
     nlp, _, z = _rich_newton_system(jnp.zeros)
-    wd = kdto.InteriorPoint(watchdog_trigger=2, watchdog_trials=2)
-    off = kdto.InteriorPoint(watchdog_trigger=0)
+    wd = kdto.InteriorPoint(watchdog_trigger=2, watchdog_trials=2, **MONOTONE)
+    off = kdto.InteriorPoint(watchdog_trigger=0, **MONOTONE)
     assert IPM.watchdog_trigger > 0  # the default has it
     plain_step = jax.jit(lambda s: off.step(nlp, s))
     wd_step = jax.jit(lambda s: wd.step(nlp, s))
@@ -380,3 +383,50 @@ def test_watchdog_forces_full_steps_and_goes_back_to_where_it_started():
     assert int(beaten.trials) == 0
     with pytest.raises(ValueError, match="InteriorPoint.watchdog_trials"):
         kdto.InteriorPoint(watchdog_trigger=5, watchdog_trials=0)
+
+
+def _nlp_at_guess(ocp, segments=10):
+    """The NLP of `ocp` and its starting point (the solver's own construction)."""
+    setup = _solve._Setup(IPM)
+    tr = _solve._transcription(segments, "hermite_simpson", None, jnp.float64)
+    r = ocp.resolve({}, jnp.float64)
+    X0, U0, T0 = _solve._initial_guess(ocp, r, tr, None)
+    T0 = jnp.clip(T0, r.T_min, r.T_max)
+    nlp = _solve._build_nlp(ocp, tr, {}, _solve._scaling(ocp, r, tr, X0, U0, T0, {}, setup))
+    return nlp, barrier.interior_point(nlp.pack(X0, U0, T0), nlp.lower, nlp.upper)
+
+
+@pytest.mark.parametrize("name", ["rich", "block_path"])
+def test_adaptive_barrier_in_fixed_mode_takes_the_monotone_step(name):
+    """`barrier_update="adaptive"` factors the matrix once and takes $d_{aff} + \\mu d_1$
+    (`kdto.solvers.adaptive_barrier`): in its fixed mode (a filter no iterate passes) that is
+    the monotone solver's step at the monotone rule's weight, to rounding, iterate by iterate
+    along the monotone solver's path (`RICH`: bounds and a free final time; `BLOCK_PATH`:
+    path inequalities, their slacks and slack multipliers)."""
+    nlp, z = _nlp_at_guess({"rich": RICH, "block_path": BLOCK_PATH}[name])
+    mono = kdto.InteriorPoint(watchdog_trigger=0, **MONOTONE)
+    ada = kdto.InteriorPoint(
+        watchdog_trigger=0, barrier_update="adaptive", bound_multiplier_init=None
+    )
+    mono_step = jax.jit(lambda s: mono.step(nlp, s))
+    ada_step = jax.jit(lambda s: ada.step(nlp, s))
+    path = [mono.init(nlp, z)]
+    for _ in range(6):
+        path.append(mono_step(path[-1]))
+
+    def fixed(s):
+        return eqx.tree_at(
+            lambda s: (s.free, s.refs), s, (jnp.bool_(False), jnp.full_like(s.refs, -jnp.inf))
+        )
+
+    moved = 0
+    for k in range(1, 6):
+        a, m = ada_step(fixed(path[k])), path[k + 1]
+        assert not bool(a.free) and float(a.barrier) == float(m.barrier)
+        for got, want in [(a.z, m.z), (a.slack, m.slack), (a.mult.lam, m.mult.lam),
+                          (a.mult.nu, m.mult.nu), (a.mult.nu_lo, m.mult.nu_lo)]:  # fmt: skip
+            np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-8, atol=1e-10)
+        moved += float(m.step_size) != 0.0
+    assert moved >= 3  # the comparison covers steps that move
+    with pytest.raises(ValueError, match="InteriorPoint.barrier_update"):
+        kdto.InteriorPoint(barrier_update="mehrotra")

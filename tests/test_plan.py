@@ -546,8 +546,8 @@ def test_float32_paper_41_with_the_exact_defect_factorization_gives_the_float64_
 
 @pytest.mark.slow
 def test_watchdog_brings_in_a_member_that_crawls_to_the_step_limit():
-    """IPOPT's watchdog (`InteriorPoint(watchdog_trigger=5)`) on random-1024's member 868, which
-    the interior point without it leaves at its 500-step limit, crawling with shortened steps
+    """IPOPT's watchdog (`InteriorPoint(watchdog_trigger=5)`, monotone barrier) on random-1024's
+    member 868, which the interior point without it leaves at its 500-step limit, crawling with shortened steps
     (benchmarks/RESULTS.md, "Does kdto need more iterations than IPOPT?"): it converges, to
     the optimum that a restart from the stopped attempt (a `Solution` as the guess, another
     path) reaches: cost within 1e-6, T* within 1e-5 (the optimality tolerance leaves T* a few
@@ -558,9 +558,11 @@ def test_watchdog_brings_in_a_member_that_crawls_to_the_step_limit():
     p = jax.tree_util.tree_map(lambda x: np.asarray(x)[868], sc.params)
     ocp = dt.detumble_ocp(sc.config)
     guess = dt.default_guess(p)
-    plain = kdto.InteriorPoint(watchdog_trigger=0)
+    # The monotone barrier (the default until 2026-12-24) is where member 868 crawls.
+    monotone = dict(barrier_update="monotone", bound_multiplier_init=None)
+    plain = kdto.InteriorPoint(watchdog_trigger=0, **monotone)
     watched = kdto.solve(ocp, p, num_segments=50, guess=guess,
-                         solver=kdto.InteriorPoint(watchdog_trigger=5))  # fmt: skip
+                         solver=kdto.InteriorPoint(watchdog_trigger=5, **monotone))  # fmt: skip
     assert int(watched.status) == kdto.RESULTS.converged, watched.message()
     stopped = kdto.solve(ocp, p, num_segments=50, guess=guess, solver=plain)
     restarted = kdto.solve(ocp, p, num_segments=50, guess=stopped, solver=plain)

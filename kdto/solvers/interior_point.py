@@ -45,9 +45,13 @@ which then does not try $\delta = 0$ (there is no restoration phase).  IPOPT's w
 (Sec. 3.2, `watchdog_trigger`): after a run of shortened steps, a few full steps are taken on
 trial and kept only if one of them is acceptable against where they started.  The step is first cut
 by the fraction-to-boundary rule ($\tau = 0.995$).  The bound multipliers take
-their own primal-dual step (IPOPT eq. 11) and safeguard (eq. 16).  The barrier weight falls
-superlinearly, $\beta \leftarrow \max(\beta_{min}, \min(0.2\beta, \beta^{1.5}))$, once the barrier
-problem's optimality error is below $10\beta$ (IPOPT's monotone rule).  Convergence: scaled dual
+their own primal-dual step (IPOPT eq. 11) and safeguard (eq. 16).  The barrier weight is
+IPOPT's adaptive one by default (`barrier_update`, `kdto.solvers.adaptive_barrier`): each step
+solves with the previous weight's matrix for the affine-scaling step and the step's derivative
+in $\beta$, and picks $\beta$ from a linear model of the KKT error after the step; or, with
+`barrier_update="monotone"` (and in the adaptive update's fixed mode), it falls superlinearly,
+$\beta \leftarrow \max(\beta_{min}, \min(0.2\beta, \beta^{1.5}))$, once the barrier problem's
+optimality error is below $10\beta$ (IPOPT's monotone rule).  Convergence: scaled dual
 residual, complementarity and constraint violation below their tolerances (IPOPT eq. 5-6).
 
 Each batch element carries its own status; a finished element is frozen.
@@ -61,6 +65,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from kdto._solution import RESULTS
+from kdto.solvers import adaptive_barrier
 from kdto.solvers.barrier import (
     _TAU,
     barrier_masks,
@@ -135,7 +140,8 @@ class IPState(eqx.Module):
     """The interior-point iterate and its bookkeeping (`rho`: the condensing weight;
     `pending`: a cold start's equality multipliers are still to be estimated, which the next
     `step` does instead of moving; `short`: consecutive steps the line search shortened;
-    `trials`: steps the watchdog has taken tentatively, from `watched`)."""
+    `trials`: steps the watchdog has taken tentatively, from `watched`; `free`, `refs`:
+    the adaptive barrier update's mode and its filter of free-mode iterates, +inf where none)."""
 
     z: Float[Array, " nz"]
     mult: KKTMultipliers
@@ -165,6 +171,8 @@ class IPState(eqx.Module):
     short: Int[Array, ""]
     trials: Int[Array, ""]
     watched: _Watched | None
+    free: Bool[Array, ""]
+    refs: Float[Array, "R 2"]
 
 
 class InteriorPoint(AbstractSolver):
@@ -189,13 +197,10 @@ class InteriorPoint(AbstractSolver):
       IPOPT's IC-1; module docstring); `False`: the step starts from a third of the last
       step's shift, so a shift once needed decays over several iterations;
     - `bound_multiplier_init`: the bound multipliers (of $z$'s bounds and of the path
-      slacks) of a cold start: `None` (default) centres each on the barrier weight, $\\nu =
-      \\beta/(z - l)$, so the first barrier problem is solved at once and $\\beta$ falls in
-      the first steps; a number is IPOPT's `bound_mult_init_val` (a constant, IPOPT's default
-      1), and the barrier weight then stays up until the iterate is centred.  On random
-      detumbling states 1.0 shortens the tail and converges more members, but doubles
-      paper-4.1's steps (`benchmarks/RESULTS.md`, "Does kdto need more iterations than
-      IPOPT?");
+      slacks) of a cold start: a number (default 1.0) is IPOPT's `bound_mult_init_val`;
+      `None` centres each on the barrier weight, $\\nu = \\beta/(z - l)$, so the first
+      barrier problem is solved at once (with the monotone barrier, $\\beta$ then falls in
+      the first steps: paper-4.1 in 29 steps against 59 with 1.0);
     - `watchdog_trigger`, `watchdog_trials`: IPOPT's watchdog (Wächter & Biegler 2006, Sec.
       3.2; its `watchdog_shortened_iter_trigger` and `watchdog_trial_iter_max`): after
       `watchdog_trigger` consecutive steps shortened by the line search, the full step is
@@ -203,8 +208,22 @@ class InteriorPoint(AbstractSolver):
       full step is acceptable against the iterate the watchdog started from; if none is,
       the solver goes back to that iterate and backtracks from it as before.  Default 5
       (IPOPT's is 10, which did worse on random detumbling states), 3 trials; 0: no
-      watchdog.  On random-1024's members 64-1023 it converges 946 of 960 against 942, in
-      0.5 % fewer steps (`benchmarks/RESULTS.md`, "Does IPOPT's watchdog help?");
+      watchdog.  With the monotone barrier, on random-1024's members 64-1023 it converges 946
+      of 960 against 942, in 0.5 % fewer steps (`benchmarks/RESULTS.md`, "Does IPOPT's
+      watchdog help?"); the adaptive barrier's free mode changes the weight every step, and a
+      new barrier problem ends a watchdog, so there it acts in the fixed mode only;
+    - `barrier_update`: `"adaptive"` (default): IPOPT's `mu_strategy adaptive`
+      (`kdto.solvers.adaptive_barrier`; Nocedal, Wächter & Waltz 2009): each step sets
+      $\\beta = \\sigma\\bar\\xi$, $\\bar\\xi$ the mean complementarity and $\\sigma$ the
+      minimizer of a linear model of the KKT error after the step (IPOPT's quality-function
+      oracle; the matrix is factored once, the step is affine in $\\beta$), capped at
+      `barrier_init`, while each iterate lowers the objective or the violation against the
+      earlier ones; else the monotone rule from $0.8\\bar\\xi$ until one does.  `"monotone"`:
+      the barrier weight falls once the barrier problem is solved to $10\\beta$ (IPOPT's
+      monotone rule, module docstring).  With `bound_multiplier_init=1.0`, on random
+      detumbling states: median 43 steps against the monotone rule's 58.5 and IPOPT's 49,
+      paper-4.1 in 22 against 29 (`benchmarks/RESULTS.md`, "Does kdto need more iterations
+      than IPOPT?");
     - `linear_solver`: the factorization of the step's KKT system: `BlockCholesky()` (default)
       or `CyclicReduction()` of the condensed matrix, or `Riccati()`, the stage-wise
       factorization of the augmented matrix with the defects exact (`kdto.solvers.riccati`);
@@ -226,9 +245,10 @@ class InteriorPoint(AbstractSolver):
     max_linesearch: int = eqx.field(static=True, default=25)
     warm_barrier: float = eqx.field(static=True, default=1e-6)
     inertia_zero_first: bool = eqx.field(static=True, default=True)
-    bound_multiplier_init: float | None = eqx.field(static=True, default=None)
+    bound_multiplier_init: float | None = eqx.field(static=True, default=1.0)
     watchdog_trigger: int = eqx.field(static=True, default=5)
     watchdog_trials: int = eqx.field(static=True, default=3)
+    barrier_update: str = eqx.field(static=True, default="adaptive")
     linear_solver: AbstractLinearSolver | Riccati = eqx.field(static=True, default=BlockCholesky())
     verbose: bool = eqx.field(static=True, default=False)
 
@@ -243,6 +263,11 @@ class InteriorPoint(AbstractSolver):
         check_positive(self, "watchdog_trials", integer=True)
         if self.bound_multiplier_init is not None:
             check_positive(self, "bound_multiplier_init")
+        if self.barrier_update not in ("monotone", "adaptive"):
+            raise ValueError(
+                "InteriorPoint.barrier_update must be 'monotone' or 'adaptive'; got "
+                f"{self.barrier_update!r}"
+            )
         if not isinstance(self.linear_solver, (AbstractLinearSolver, Riccati)):
             raise ValueError(
                 "InteriorPoint.linear_solver must be a kdto linear solver (BlockCholesky(), "
@@ -333,6 +358,8 @@ class InteriorPoint(AbstractSolver):
             trials=zero,
             # Without a watchdog the state carries no copy of the iterate.
             watched=watched if self.watchdog_trigger else None,
+            free=jnp.bool_(True),
+            refs=jnp.full((adaptive_barrier.REFS, 2), jnp.inf, dtype),
         )
 
     def _errors(self, nlp, z, mult, st, grad_lag, beta, flo, fhi, hold):
@@ -357,6 +384,54 @@ class InteriorPoint(AbstractSolver):
             _maxabs(st.nu_s * st.slack - beta),
         )
         return rd / s_d, comp / s_d
+
+    def _adaptive_step(
+        self, nlp, lin, vjp, resolve, z, s, y, f, c, rg, grad_lag, rhs0, dz0, dy_def0, ok_dir,
+        free, pending, held, hold, slo, shi, nu_lo, nu_hi, nu_s, mean_c, beta_fixed, beta_min,
+        mu_max, flo, fhi, slack_step,
+    ):  # fmt: skip
+        r"""`barrier_update="adaptive"`: the step for the barrier weight of this iteration,
+        $d(\mu) = d_{aff} + \mu d_1$ (`kdto.solvers.adaptive_barrier`), and that weight: the
+        quality-function oracle's in free mode, else `beta_fixed`.  Returns (d_z, the defect
+        multipliers' step or None, mu)."""
+        lo, hi = nlp.lower, nlp.upper
+        # The right-hand side's derivative in mu: the barrier gradients of the bounds and the
+        # slacks' beta / s.
+        _, bgrad1, _ = barrier_terms(z, lo, hi, jnp.ones((), z.dtype), flo, fhi)
+        rhs1 = jnp.where(held, 0.0, vjp((jnp.zeros_like(f), jnp.zeros_like(c), 1.0 / s)) + bgrad1)
+        d1, d1_def = resolve(rhs1, jnp.zeros_like(c))
+        gd0, gd1 = lin.jvp(dz0)[2], lin.jvp(d1)[2]
+        ones_s = jnp.ones(s.shape, bool)
+        n_d = z.size + s.size
+        n_p = max(c.size + s.size, 1)
+        n_c = jnp.maximum(jnp.sum(flo) + jnp.sum(fhi) + s.size, 1)
+        dual2 = jnp.sum(jnp.where(hold, 0.0, grad_lag - nu_lo + nu_hi) ** 2) + jnp.sum(
+            (y - nu_s) ** 2
+        )
+        primal2 = jnp.sum(c**2) + jnp.sum(rg**2)
+
+        def quality(sigma):
+            mu = sigma * mean_c
+            d = dz0 + mu * d1
+            ds = -(rg + gd0 + mu * gd1)
+            a_p = jnp.minimum(max_step(z, d, lo, hi, flo, fhi), slack_step(ds))
+            dnu_lo, dnu_hi, a_nu = multiplier_step(slo, shi, d, nu_lo, nu_hi, mu, flo, fhi)
+            dnu_s, _, a_s = multiplier_step(s, s, ds, nu_s, nu_s, mu, ones_s, ~ones_s)
+            a_d = jnp.minimum(a_nu, a_s)
+            comp = (
+                jnp.sum(jnp.where(flo, ((slo + a_p * d) * (nu_lo + a_d * dnu_lo)) ** 2, 0.0))
+                + jnp.sum(jnp.where(fhi, ((shi - a_p * d) * (nu_hi + a_d * dnu_hi)) ** 2, 0.0))
+                + jnp.sum(((s + a_p * ds) * (nu_s + a_d * dnu_s)) ** 2)
+            )  # fmt: skip
+            return (1 - a_d) ** 2 * dual2 / n_d + (1 - a_p) ** 2 * primal2 / n_p + comp / n_c
+
+        sigma = adaptive_barrier.golden_sigma(quality, beta_min / mean_c, mu_max / mean_c)
+        oracle = jnp.clip(sigma * mean_c, beta_min, mu_max)
+        mu = jnp.where(free & ok_dir & ~pending, oracle, beta_fixed)
+        mu_step = jnp.where(pending, 0.0, mu)
+        dz = jnp.where(ok_dir, dz0 + mu_step * d1, -(rhs0 + mu_step * rhs1))
+        dy_def = None if dy_def0 is None else dy_def0 + mu_step * d1_def
+        return dz, dy_def, mu
 
     def step(self, nlp: AbstractNLP, st: IPState) -> IPState:
         ctol, otol = self.tolerances(st.z.dtype)
@@ -398,14 +473,32 @@ class InteriorPoint(AbstractSolver):
             jnp.maximum(beta_min, jnp.minimum(0.2 * st.barrier, st.barrier**1.5)),
             st.barrier,
         )
+        slo, shi = slacks(z, lo, hi, flo, fhi)
+        ones_s = jnp.ones(s.shape, bool)
+        free, refs = st.free, st.refs
+        adaptive = self.barrier_update == "adaptive"
+        if adaptive:
+            # The mode is chosen here, the oracle's weight after the factorization (below); the
+            # matrix is the previous weight's, so the step is affine in the new one.
+            pairs = jnp.concatenate([
+                jnp.where(flo, st.mult.nu_lo * slo, jnp.nan),
+                jnp.where(fhi, st.mult.nu_hi * shi, jnp.nan), st.nu_s * s,
+            ])  # fmt: skip
+            mean_c = jnp.nanmean(pairs) if pairs.size else jnp.asarray(jnp.nan, z.dtype)
+            mean_c = jnp.where(jnp.isfinite(mean_c) & (mean_c > 0), mean_c, beta_min)
+            free, refs, beta = adaptive_barrier.mode(
+                st.free, st.refs, f, jnp.sum(jnp.abs(c)) + jnp.sum(jnp.abs(rg)),
+                jnp.maximum(jnp.maximum(e_d, e_c), e_p), mean_c, beta, beta_min, self.barrier_init,
+            )  # fmt: skip
+            beta_new, beta = beta, st.barrier
 
         # The condensed Newton step (module docstring).
-        slo, shi = slacks(z, lo, hi, flo, fhi)
         nu_lo = safeguard(st.mult.nu_lo, slo, flo, beta)
         nu_hi = safeguard(st.mult.nu_hi, shi, fhi, beta)
-        ones_s = jnp.ones(s.shape, bool)
         nu_s = safeguard(st.nu_s, s, ones_s, beta)
         sig_s = nu_s / s
+        if adaptive:
+            beta = jnp.zeros_like(beta)  # the affine-scaling step first
         _, bgrad, _ = barrier_terms(z, lo, hi, beta, flo, fhi)
         bgrad = jnp.where(held, 0.0, bgrad)
 
@@ -478,6 +571,15 @@ class InteriorPoint(AbstractSolver):
         def slack_step(ds):
             a = jnp.where(ds < 0, -_TAU * s / jnp.where(ds < 0, ds, -1.0), jnp.inf)
             return jnp.minimum(1.0, jnp.min(a, initial=jnp.inf))
+
+        if adaptive:
+            dz, dy_def, beta = self._adaptive_step(
+                nlp, lin, vjp, resolve, z, s, y, f, c, rg, grad_lag, rhs, dz, dy_def, ok_dir,
+                free, pending, held, hold, slo, shi, nu_lo, nu_hi, nu_s, mean_c, beta_new,
+                beta_min, self.barrier_init, flo, fhi, slack_step,
+            )  # fmt: skip
+            _, bgrad1, _ = barrier_terms(z, lo, hi, jnp.ones_like(beta), flo, fhi)
+            bgrad = beta * jnp.where(held, 0.0, bgrad1)
 
         dlam, ds, dy = duals(dz, c_k, rg, dy_def)
         dlam = jnp.where(ok_dir, dlam, 0.0)
@@ -667,6 +769,9 @@ class InteriorPoint(AbstractSolver):
             short=jnp.where(ok & ~use_soc & (alpha < amax) & ~force, st.short + 1, 0),
             trials=jnp.where(force & ~converged & (frozen == st.frozen), st.trials + 1, 0),
             watched=st.watched,
+            free=free,
+            # Releasing the final time changes the problem: no reference errors from before.
+            refs=jnp.where(frozen != st.frozen, jnp.inf, refs),
         )
         if self.watchdog_trigger:
             began = force & (st.trials == 0)
