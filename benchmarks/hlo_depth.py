@@ -309,7 +309,9 @@ def _problem(name: str):
     return ocp, sc.params, kdto.detumble.problem.default_guess(sc.params)
 
 
-def _step_program(segments: int, linear_solver: str, dtype: str, problem: str = "paper-4.1"):
+def _step_program(
+    segments: int, linear_solver: str, dtype: str, problem: str = "paper-4.1", options=None
+):
     """The compiled program of one interior-point step (from the problem's first iterate)."""
     import equinox as eqx
     import jax
@@ -323,7 +325,7 @@ def _step_program(segments: int, linear_solver: str, dtype: str, problem: str = 
     lin = {"cyclic": kdto.CyclicReduction(), "riccati": kdto.Riccati(refinement_steps=1)}.get(
         linear_solver, kdto.BlockCholesky()
     )
-    solver = kdto.InteriorPoint(linear_solver=lin)
+    solver = kdto.InteriorPoint(linear_solver=lin, **(options or {}))
     jdt = jnp.float64 if dtype == "float64" else jnp.float32
     tr = S._transcription(segments, "hermite_simpson", None, jdt, ocp)
     setup = S._Setup(solver)
@@ -347,17 +349,23 @@ def main(argv=None) -> int:
     ap.add_argument("--linear-solver", choices=["scan", "cyclic", "riccati"], nargs="+",
                     default=["scan"])  # fmt: skip
     ap.add_argument("--dtype", choices=["float64", "float32"], default="float64")
+    ap.add_argument("--ipm-options", default="{}",
+                    help='more InteriorPoint fields, JSON (e.g. \'{"barrier_update": "monotone"}\')')  # fmt: skip
     ap.add_argument("--out", type=Path, help="write the rows to this JSON file (a list of rows)")
     args = ap.parse_args(argv)
+    options = json.loads(args.ipm_options)
     rows = []
     for segments in args.segments:
         for linear_solver in args.linear_solver:
-            compiled, seconds = _step_program(segments, linear_solver, args.dtype, args.problem)
+            compiled, seconds = _step_program(
+                segments, linear_solver, args.dtype, args.problem, options
+            )
             row = {
                 "what": f"one kdto.InteriorPoint step, {args.problem}, Hermite-Simpson",
                 "segments": segments,
                 "linear_solver": linear_solver,
                 "dtype": args.dtype,
+                **({"ipm_options": options} if options else {}),
                 "xla_pipeline": "XLA's defaults (xla_cpu_use_fusion_emitters=true for this compile)",
                 **depth_of_hlo(text := compiled.as_text()),
                 **Work(text).total(),
@@ -368,7 +376,8 @@ def main(argv=None) -> int:
     if args.out is not None:
         from kdto import io
 
-        key = lambda r: (r.get("what"), r.get("segments"), r.get("linear_solver"), r.get("dtype"))
+        key = lambda r: (r.get("what"), r.get("segments"), r.get("linear_solver"), r.get("dtype"),
+                         json.dumps(r.get("ipm_options", {}), sort_keys=True))  # fmt: skip
         old = io.read_json(args.out) if args.out.exists() else []
         new = {key(r) for r in rows}
         io.write_json(args.out, [r for r in old if key(r) not in new] + rows)

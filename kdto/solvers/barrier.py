@@ -121,7 +121,9 @@ def next_shift(delta, delta_prev, try_zero=None):
     return jnp.where(delta == 0, first, jnp.maximum(grow, _DELTA_MIN))
 
 
-def regularized_step(nlp, system, sigma, hold, g, delta_prev, return_factor=False, try_zero=None):
+def regularized_step(
+    nlp, system, sigma, hold, g, delta_prev, return_factor=False, try_zero=None, extra=None
+):
     r"""Solve $(H + \Sigma + \delta I) d = -g$ on the stage-structured `system` with the smallest
     shift $\delta$ (tried upwards eightfold from a third of `delta_prev`) for which the factor is
     finite and $d$ a descent direction; `hold` marks variables kept fixed ($d = 0$ there).
@@ -132,7 +134,11 @@ def regularized_step(nlp, system, sigma, hold, g, delta_prev, return_factor=Fals
     IC-1 to IC-5) instead: where true, $\delta = 0$ is tried first; then $\delta_{last}/3$
     ($\delta_{last}$ = `delta_prev`, the last nonzero shift), or $10^{-4}$ when there is none;
     then eightfold increases (hundredfold without a $\delta_{last}$).  Where false, the
-    schedule above (a failed line search's forced shift)."""
+    schedule above (a failed line search's forced shift).
+
+    `extra`: a second right-hand side solved with the same factor in the same substitution
+    sweeps (the adaptive barrier's derivative of the step, `kdto.solvers.adaptive_barrier`):
+    then also returns $-(H + \Sigma + \delta I)^{-1}$ `extra` after `ok`, at no extra depth."""
     bZ, bT = nlp.split(sigma)
     hZ, hT = nlp.split(hold)
     system = eqx.tree_at(
@@ -144,14 +150,19 @@ def regularized_step(nlp, system, sigma, hold, g, delta_prev, return_factor=Fals
     # under x64 and promoted a float32 solve's step to float64).
     one = jnp.ones((), bZ.dtype)
     system = system.restricted(hZ, hT if nlp.free_time else True, jnp.ones_like(bZ), one)
-    gZ, gT = nlp.split(g)
+    rhs = g if extra is None else jnp.stack([g, extra])
+    gZ, gT = jax.vmap(nlp.split)(rhs) if extra is not None else nlp.split(g)
 
     def body(t):
         delta, _, _, k, _ = t
         fac = system.factor(delta)
-        dZ, dT = fac.solve(-gZ, -gT)
-        d = jnp.where(hold, 0.0, nlp.join(dZ, dT))
-        ok = jnp.all(jnp.isfinite(d)) & (jnp.dot(g, d) < 0)
+        if extra is None:
+            dZ, dT = fac.solve(-gZ, -gT)
+        else:
+            dZ, dT = jax.vmap(fac.solve)(-gZ, -gT)
+        d = jnp.where(hold, 0.0, nlp.join(dZ, dT) if extra is None else jax.vmap(nlp.join)(dZ, dT))
+        d_g = d if extra is None else d[0]
+        ok = jnp.all(jnp.isfinite(d_g)) & (jnp.dot(g, d_g) < 0)
         return jnp.where(ok, delta, next_shift(delta, delta_prev, try_zero)), d, ok, k + 1, fac
 
     delta0 = first_shift(delta_prev, try_zero)
@@ -161,8 +172,10 @@ def regularized_step(nlp, system, sigma, hold, g, delta_prev, return_factor=Fals
     delta, d, ok, _, fac = jax.lax.while_loop(
         lambda t: ~t[2] & (t[3] < _TRIES),
         body,
-        (delta0, jnp.zeros_like(g), jnp.bool_(False), jnp.zeros((), jnp.int32), fac0),
+        (delta0, jnp.zeros_like(rhs), jnp.bool_(False), jnp.zeros((), jnp.int32), fac0),
     )
+    if extra is not None:
+        d, d_extra = d[0], d[1]
 
     def resolve(r):
         """Solve the same regularized system for another right-hand side: returns -K^-1 r."""
@@ -170,6 +183,9 @@ def regularized_step(nlp, system, sigma, hold, g, delta_prev, return_factor=Fals
         xZ, xT = fac.solve(-rZ, -rT)
         return jnp.where(hold, 0.0, nlp.join(xZ, xT))
 
+    out = (jnp.where(ok, d, -g), delta, ok)
     if return_factor:
-        return jnp.where(ok, d, -g), delta, ok, resolve
-    return jnp.where(ok, d, -g), delta, ok
+        out = out + (resolve,)
+    if extra is not None:
+        out = out + (d_extra,)
+    return out

@@ -46,7 +46,7 @@ which then does not try $\delta = 0$ (there is no restoration phase).  IPOPT's w
 trial and kept only if one of them is acceptable against where they started.  The step is first cut
 by the fraction-to-boundary rule ($\tau = 0.995$).  The bound multipliers take
 their own primal-dual step (IPOPT eq. 11) and safeguard (eq. 16).  The barrier weight is
-IPOPT's adaptive one by default (`barrier_update`, `kdto.solvers.adaptive_barrier`): each step
+IPOPT's adaptive one by default in float64 (`barrier_update`, `kdto.solvers.adaptive_barrier`): each step
 solves with the previous weight's matrix for the affine-scaling step and the step's derivative
 in $\beta$, and picks $\beta$ from a linear model of the KKT error after the step; or, with
 `barrier_update="monotone"` (and in the adaptive update's fixed mode), it falls superlinearly,
@@ -197,10 +197,11 @@ class InteriorPoint(AbstractSolver):
       IPOPT's IC-1; module docstring); `False`: the step starts from a third of the last
       step's shift, so a shift once needed decays over several iterations;
     - `bound_multiplier_init`: the bound multipliers (of $z$'s bounds and of the path
-      slacks) of a cold start: a number (default 1.0) is IPOPT's `bound_mult_init_val`;
+      slacks) of a cold start: a number is IPOPT's `bound_mult_init_val` (IPOPT's default 1);
       `None` centres each on the barrier weight, $\\nu = \\beta/(z - l)$, so the first
       barrier problem is solved at once (with the monotone barrier, $\\beta$ then falls in
-      the first steps: paper-4.1 in 29 steps against 59 with 1.0);
+      the first steps: paper-4.1 in 29 steps against 59 with 1.0); `"auto"` (default): 1.0
+      with the adaptive barrier, `None` with the monotone one;
     - `watchdog_trigger`, `watchdog_trials`: IPOPT's watchdog (Wächter & Biegler 2006, Sec.
       3.2; its `watchdog_shortened_iter_trigger` and `watchdog_trial_iter_max`): after
       `watchdog_trigger` consecutive steps shortened by the line search, the full step is
@@ -212,7 +213,9 @@ class InteriorPoint(AbstractSolver):
       of 960 against 942, in 0.5 % fewer steps (`benchmarks/RESULTS.md`, "Does IPOPT's
       watchdog help?"); the adaptive barrier's free mode changes the weight every step, and a
       new barrier problem ends a watchdog, so there it acts in the fixed mode only;
-    - `barrier_update`: `"adaptive"` (default): IPOPT's `mu_strategy adaptive`
+    - `barrier_update`: `None` (default): `"adaptive"` in float64, `"monotone"` in float32
+      (`barrier_update_of`; in float32 the adaptive barrier converged 1 of random-64's first
+      9 members).  `"adaptive"`: IPOPT's `mu_strategy adaptive`
       (`kdto.solvers.adaptive_barrier`; Nocedal, Wächter & Waltz 2009): each step sets
       $\\beta = \\sigma\\bar\\xi$, $\\bar\\xi$ the mean complementarity and $\\sigma$ the
       minimizer of a linear model of the KKT error after the step (IPOPT's quality-function
@@ -221,7 +224,7 @@ class InteriorPoint(AbstractSolver):
       earlier ones; else the monotone rule from $0.8\\bar\\xi$ until one does.  `"monotone"`:
       the barrier weight falls once the barrier problem is solved to $10\\beta$ (IPOPT's
       monotone rule, module docstring).  With `bound_multiplier_init=1.0`, on random
-      detumbling states: median 43 steps against the monotone rule's 58.5 and IPOPT's 49,
+      detumbling states: median 42.5 steps against the monotone rule's 58.5 and IPOPT's 49,
       paper-4.1 in 22 against 29 (`benchmarks/RESULTS.md`, "Does kdto need more iterations
       than IPOPT?");
     - `linear_solver`: the factorization of the step's KKT system: `BlockCholesky()` (default)
@@ -245,10 +248,10 @@ class InteriorPoint(AbstractSolver):
     max_linesearch: int = eqx.field(static=True, default=25)
     warm_barrier: float = eqx.field(static=True, default=1e-6)
     inertia_zero_first: bool = eqx.field(static=True, default=True)
-    bound_multiplier_init: float | None = eqx.field(static=True, default=1.0)
+    bound_multiplier_init: float | None | str = eqx.field(static=True, default="auto")
     watchdog_trigger: int = eqx.field(static=True, default=5)
     watchdog_trials: int = eqx.field(static=True, default=3)
-    barrier_update: str = eqx.field(static=True, default="adaptive")
+    barrier_update: str | None = eqx.field(static=True, default=None)
     linear_solver: AbstractLinearSolver | Riccati = eqx.field(static=True, default=BlockCholesky())
     verbose: bool = eqx.field(static=True, default=False)
 
@@ -261,13 +264,28 @@ class InteriorPoint(AbstractSolver):
         )  # fmt: skip
         check_count(self, "time_hold", "watchdog_trigger")
         check_positive(self, "watchdog_trials", integer=True)
-        if self.bound_multiplier_init is not None:
+        if self.bound_multiplier_init not in (None, "auto"):
             check_positive(self, "bound_multiplier_init")
-        if self.barrier_update not in ("monotone", "adaptive"):
+        if self.barrier_update not in (None, "monotone", "adaptive"):
             raise ValueError(
-                "InteriorPoint.barrier_update must be 'monotone' or 'adaptive'; got "
+                "InteriorPoint.barrier_update must be None, 'monotone' or 'adaptive'; got "
                 f"{self.barrier_update!r}"
             )
+
+    def barrier_update_of(self, dtype) -> str:
+        """The barrier update in `dtype`: `barrier_update`, or by default "adaptive" in float64
+        and "monotone" in float32 (where the adaptive one converged 1 of random-64's first 9
+        members; `benchmarks/RESULTS.md`, "What does float32 give?")."""
+        if self.barrier_update is not None:
+            return self.barrier_update
+        return "monotone" if jnp.dtype(dtype) == jnp.float32 else "adaptive"
+
+    def bound_multiplier_init_of(self, dtype) -> float | None:
+        """The bound multipliers' cold start in `dtype`: `bound_multiplier_init`, or by default
+        ("auto") 1.0 with the adaptive barrier and `None` (centred) with the monotone one."""
+        if self.bound_multiplier_init != "auto":
+            return self.bound_multiplier_init
+        return 1.0 if self.barrier_update_of(dtype) == "adaptive" else None
         if not isinstance(self.linear_solver, (AbstractLinearSolver, Riccati)):
             raise ValueError(
                 "InteriorPoint.linear_solver must be a kdto linear solver (BlockCholesky(), "
@@ -294,10 +312,11 @@ class InteriorPoint(AbstractSolver):
         if warm is None:
             # Slacks start at the constraint values, pushed inside (IPOPT's bound push).
             s0 = jnp.maximum(-g, _SLACK_PUSH * jnp.maximum(1.0, jnp.abs(g)))
-            if self.bound_multiplier_init is None:
+            b_init = self.bound_multiplier_init_of(dtype)
+            if b_init is None:
                 v_s, v_lo, v_hi = beta / s0, beta / slo, beta / shi
             else:
-                v_s = v_lo = v_hi = jnp.asarray(self.bound_multiplier_init, dtype)
+                v_s = v_lo = v_hi = jnp.asarray(b_init, dtype)
             mult = KKTMultipliers(
                 lam=jnp.zeros_like(c),
                 nu=v_s * jnp.ones_like(s0),
@@ -385,21 +404,25 @@ class InteriorPoint(AbstractSolver):
         )
         return rd / s_d, comp / s_d
 
+    def _rhs_per_barrier(self, nlp, vjp, z, s, f, c, held, flo, fhi):
+        r"""The step's right-hand side's derivative in the barrier weight: the barrier gradients
+        of the bounds and the slacks' $\beta / s$ term (`_adaptive_step`)."""
+        _, bgrad1, _ = barrier_terms(z, nlp.lower, nlp.upper, jnp.ones((), z.dtype), flo, fhi)
+        return jnp.where(held, 0.0, vjp((jnp.zeros_like(f), jnp.zeros_like(c), 1.0 / s)) + bgrad1)
+
     def _adaptive_step(
-        self, nlp, lin, vjp, resolve, z, s, y, f, c, rg, grad_lag, rhs0, dz0, dy_def0, ok_dir,
-        free, pending, held, hold, slo, shi, nu_lo, nu_hi, nu_s, mean_c, beta_fixed, beta_min,
-        mu_max, flo, fhi, slack_step,
+        self, nlp, lin, vjp, resolve, d1, rhs1, z, s, y, f, c, rg, grad_lag, rhs0, dz0, dy_def0,
+        ok_dir, free, pending, held, hold, slo, shi, nu_lo, nu_hi, nu_s, mean_c, beta_fixed,
+        beta_min, mu_max, flo, fhi, slack_step,
     ):  # fmt: skip
         r"""`barrier_update="adaptive"`: the step for the barrier weight of this iteration,
         $d(\mu) = d_{aff} + \mu d_1$ (`kdto.solvers.adaptive_barrier`), and that weight: the
         quality-function oracle's in free mode, else `beta_fixed`.  Returns (d_z, the defect
         multipliers' step or None, mu)."""
         lo, hi = nlp.lower, nlp.upper
-        # The right-hand side's derivative in mu: the barrier gradients of the bounds and the
-        # slacks' beta / s.
-        _, bgrad1, _ = barrier_terms(z, lo, hi, jnp.ones((), z.dtype), flo, fhi)
-        rhs1 = jnp.where(held, 0.0, vjp((jnp.zeros_like(f), jnp.zeros_like(c), 1.0 / s)) + bgrad1)
-        d1, d1_def = resolve(rhs1, jnp.zeros_like(c))
+        # `d1`: solved with the step's own right-hand side (the condensed factorization); the
+        # augmented one solves it afterwards.
+        d1, d1_def = (d1, None) if d1 is not None else resolve(rhs1, jnp.zeros_like(c))
         gd0, gd1 = lin.jvp(dz0)[2], lin.jvp(d1)[2]
         ones_s = jnp.ones(s.shape, bool)
         n_d = z.size + s.size
@@ -476,7 +499,7 @@ class InteriorPoint(AbstractSolver):
         slo, shi = slacks(z, lo, hi, flo, fhi)
         ones_s = jnp.ones(s.shape, bool)
         free, refs = st.free, st.refs
-        adaptive = self.barrier_update == "adaptive"
+        adaptive = self.barrier_update_of(z.dtype) == "adaptive"
         if adaptive:
             # The mode is chosen here, the oracle's weight after the factorization (below); the
             # matrix is the previous weight's, so the step is affine in the new one.
@@ -537,6 +560,8 @@ class InteriorPoint(AbstractSolver):
         )  # fmt: skip
         r_ls = jnp.where(hold, 0.0, grad_f - st.mult.nu_lo + st.mult.nu_hi)
         rhs = jnp.where(pending, r_ls, kkt_rhs(c_k, rg))
+        # The adaptive barrier's step is affine in the weight: its right-hand side's derivative.
+        rhs1 = self._rhs_per_barrier(nlp, vjp, z, s, f, c, held, flo, fhi) if adaptive else None
         # IPOPT's inertia correction tries delta = 0 first (`regularized_step`); after a failed
         # line search the next step starts from the raised shift instead.
         try_zero = (st.fails == 0) if self.inertia_zero_first else None
@@ -549,10 +574,13 @@ class InteriorPoint(AbstractSolver):
             def resolve(r, c_vec):
                 return resolve_kkt(r, defect_rows(c_vec))
         else:
-            dz, delta, ok_dir, resolve_cond = regularized_step(
-                nlp, system, sig, held, rhs, st.delta, return_factor=True,
-                try_zero=try_zero,
+            # The adaptive barrier's second right-hand side rides in the same sweeps.
+            d1 = regularized_step(
+                nlp, system, sig, held, rhs, st.delta, return_factor=True, try_zero=try_zero,
+                extra=rhs1,
             )  # fmt: skip
+            dz, delta, ok_dir, resolve_cond = d1[:4]
+            d1 = d1[4] if adaptive else None
             dy_def = None
 
             def resolve(r, c_vec):
@@ -574,7 +602,8 @@ class InteriorPoint(AbstractSolver):
 
         if adaptive:
             dz, dy_def, beta = self._adaptive_step(
-                nlp, lin, vjp, resolve, z, s, y, f, c, rg, grad_lag, rhs, dz, dy_def, ok_dir,
+                nlp, lin, vjp, resolve, d1 if not exact else None, rhs1, z, s, y, f, c, rg,
+                grad_lag, rhs, dz, dy_def, ok_dir,
                 free, pending, held, hold, slo, shi, nu_lo, nu_hi, nu_s, mean_c, beta_new,
                 beta_min, self.barrier_init, flo, fhi, slack_step,
             )  # fmt: skip
