@@ -271,6 +271,11 @@ class InteriorPoint(AbstractSolver):
                 "InteriorPoint.barrier_update must be None, 'monotone' or 'adaptive'; got "
                 f"{self.barrier_update!r}"
             )
+        if not isinstance(self.linear_solver, (AbstractLinearSolver, Riccati)):
+            raise ValueError(
+                "InteriorPoint.linear_solver must be a kdto linear solver (BlockCholesky(), "
+                f"CyclicReduction() or Riccati()); got {self.linear_solver!r}"
+            )
 
     def barrier_update_of(self, dtype) -> str:
         """The barrier update in `dtype`: `barrier_update`, or by default "adaptive" in float64
@@ -286,11 +291,6 @@ class InteriorPoint(AbstractSolver):
         if self.bound_multiplier_init != "auto":
             return self.bound_multiplier_init
         return 1.0 if self.barrier_update_of(dtype) == "adaptive" else None
-        if not isinstance(self.linear_solver, (AbstractLinearSolver, Riccati)):
-            raise ValueError(
-                "InteriorPoint.linear_solver must be a kdto linear solver (BlockCholesky(), "
-                f"CyclicReduction() or Riccati()); got {self.linear_solver!r}"
-            )
 
     def _masks(self, nlp: AbstractNLP, z):
         hold = jnp.zeros(z.shape, bool)
