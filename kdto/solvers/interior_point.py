@@ -607,8 +607,8 @@ class InteriorPoint(AbstractSolver):
                 free, pending, held, hold, slo, shi, nu_lo, nu_hi, nu_s, mean_c, beta_new,
                 beta_min, self.barrier_init, flo, fhi, slack_step,
             )  # fmt: skip
-            _, bgrad1, _ = barrier_terms(z, lo, hi, jnp.ones_like(beta), flo, fhi)
-            bgrad = beta * jnp.where(held, 0.0, bgrad1)
+            # The barrier gradient at the chosen weight (linear in it).
+            bgrad = beta * jnp.where(held, 0.0, barrier_terms(z, lo, hi, 1.0, flo, fhi)[1])
 
         dlam, ds, dy = duals(dz, c_k, rg, dy_def)
         dlam = jnp.where(ok_dir, dlam, 0.0)
