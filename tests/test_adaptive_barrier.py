@@ -13,24 +13,24 @@ from kdto.solvers import adaptive_barrier as ab
 
 @pytest.mark.parametrize("best", [1e-3, 0.05, 0.4, 0.9, 3.0, 40.0])
 def test_the_section_search_finds_the_minimizer_of_a_unimodal_quality_function(best):
-    """q(sigma) = (sigma - best)^2: the search starts on the side of 1 that q falls towards
-    ([1e-6, 0.99] or [1, 100]) and ends within its section tolerance of `best` (8 sections of
-    the golden ratio: within 0.618^8 of the starting interval)."""
-    sigma = jax.jit(lambda: ab.golden_sigma(lambda s: (s - best) ** 2, 1e-12, 1e12))()
+    """q(sigma) = (sigma - best)^2: the search keeps to the side of 1 that q falls towards
+    ([1e-6, 0.99] or [1, 100]) and ends within half its finer grid's spacing of `best`
+    (2 / GRID^2 of the interval; IPOPT's 8 golden sections: 0.618^8)."""
+    sigma = jax.jit(lambda: ab.grid_sigma(lambda s: (s - best) ** 2, 1e-12, 1e12))()
     width = (0.99 - 1e-6) if best < 1 else (100.0 - 1.0)
-    assert abs(float(sigma) - best) <= 0.618**ab.SECTIONS * width
+    assert abs(float(sigma) - best) <= width / ab.GRID**2 * (1 + 1e-9)
 
 
 def test_the_section_search_keeps_to_the_barrier_bounds_and_to_an_end_that_is_best():
     # The minimizer outside [sigma_lo_min, sigma_up_max]: an end of the interval.
-    assert float(ab.golden_sigma(lambda s: (s - 50.0) ** 2, 1e-12, 5.0)) == pytest.approx(
-        5.0, rel=0.05
+    assert float(ab.grid_sigma(lambda s: (s - 50.0) ** 2, 1e-12, 5.0)) == pytest.approx(
+        5.0, rel=1e-12
     )
-    # q increasing everywhere: the lower end itself (never a midpoint above it).
-    lo = float(ab.golden_sigma(lambda s: s, 1e-3, 1e12))
+    # q increasing everywhere: the lower end itself (never a grid point above it).
+    lo = float(ab.grid_sigma(lambda s: s, 1e-3, 1e12))
     assert lo == pytest.approx(1e-3, rel=1e-12)
     # An interval that is empty (lower bound above 0.99): the lower bound.
-    assert float(ab.golden_sigma(lambda s: (s - 0.5) ** 2, 2.0, 1e12)) == pytest.approx(2.0)
+    assert float(ab.grid_sigma(lambda s: (s - 0.5) ** 2, 2.0, 1e12)) == pytest.approx(2.0)
 
 
 def test_the_free_mode_filter_asks_each_iterate_to_improve_the_objective_or_the_violation():

@@ -11,9 +11,9 @@ $$q(\sigma) = (1-\alpha_d)^2\frac{|r_d|^2}{n_d} + (1-\alpha_p)^2\frac{|r_p|^2}{n
 \frac{|(s + \alpha_p d_s)\circ(\nu + \alpha_d d_\nu)|^2}{n_c},$$
 
 $\alpha_p$, $\alpha_d$ the fraction-to-boundary step lengths of $d(\sigma\bar\xi)$ (IPOPT's
-`CalculateQualityFunction`, 2-norm-squared), by IPOPT's golden-section search: over $[1,
-\sigma_{max}]$ when $q(1 - 0.01) > q(1)$, else over $[\sigma_{min}, 0.99]$, 8 sections at
-most (`golden_sigma`).  The weight is capped at `InteriorPoint.barrier_init` (IPOPT's cap,
+`CalculateQualityFunction`, 2-norm-squared), over $[1, \sigma_{max}]$ when $q(1 - 0.01) >
+q(1)$, else over $[\sigma_{min}, 0.99]$ (IPOPT's sides), by a two-level grid search where
+IPOPT takes 8 sequential golden sections (`grid_sigma`).  The weight is capped at `InteriorPoint.barrier_init` (IPOPT's cap,
 $10^3$ times the first mean complementarity, let random-64's member 58 raise it to 61 and
 crawl to the step limit in the fixed mode at 1.1; `benchmarks/RESULTS.md`).
 
@@ -37,8 +37,7 @@ FIXED_INIT = 0.8
 SIGMA_MIN = 1e-6
 SIGMA_MAX = 1e2
 SIGMA_TOL = 1e-2
-SECTIONS = 8
-_GOLD = (3.0 - 5.0**0.5) / 2.0
+GRID = 8
 
 
 def mode(free, refs, f, theta, err, mean, beta_monotone, beta_min, mu_max):
@@ -59,49 +58,37 @@ def mode(free, refs, f, theta, err, mean, beta_monotone, beta_min, mu_max):
     return progress, jnp.where(progress, added, refs), fixed
 
 
-def golden_sigma(q, sigma_lo_min, sigma_up_max):
-    r"""IPOPT's section search for the centering parameter (`PerformGoldenSection`): `q` the
-    quality function of $\sigma$; $\sigma$ in [`sigma_lo_min`, `sigma_up_max`] (the
-    barrier weight's bounds over the mean complementarity, within [1e-6, 100])."""
+def grid_sigma(q, sigma_lo_min, sigma_up_max):
+    r"""The centering parameter that minimizes the quality function `q` of $\sigma$, in
+    [`sigma_lo_min`, `sigma_up_max`] (the barrier weight's bounds over the mean
+    complementarity, within [1e-6, 100]).  IPOPT's rule for the side (`PerformGoldenSection`):
+    $[1, \sigma_{max}]$ when $q(0.99) > q(1)$, else $[\sigma_{min}, 0.99]$; on that side, two
+    levels of a grid instead of IPOPT's 8 sequential golden sections: `GRID` + 1 points
+    over the interval, then `GRID` + 1 over the two cells beside the best of them (spacing
+    $2/$`GRID`$^2$ of the interval, 1/32, against the sections' $0.618^8 \approx 1/47$).
+    Both sides' first grids and the two points at 1 are evaluated at once, so the search is
+    two evaluations of `q` deep instead of 11: paper-4.1's step 129 kernels shallower
+    (`benchmarks/hlo_depth.py`), for 29 evaluations instead of 13 (+6.5 % of the step's
+    flops) and about as many steps per solve (`benchmarks/RESULTS.md`; `GRID` = 16 gave no
+    fewer)."""
     lo_min = jnp.maximum(SIGMA_MIN, sigma_lo_min)
     up_max = jnp.minimum(SIGMA_MAX, sigma_up_max)
     one_minus = 1.0 - SIGMA_TOL
-    q1, q1m = q(jnp.ones_like(lo_min)), q(one_minus * jnp.ones_like(lo_min))
-    upward = q1m > q1
-    lo = jnp.where(upward, 1.0, lo_min)
-    up = jnp.where(upward, up_max, jnp.minimum(jnp.maximum(lo_min, one_minus), up_max))
-    # -1: the end's value is not known yet (IPOPT's -100).
-    q_lo = jnp.where(upward, q1, -1.0)
-    q_up = jnp.where(upward, -1.0, q1m)
-    lo0, up0 = lo, up
-    m1, m2 = lo + _GOLD * (up - lo), lo + (1 - _GOLD) * (up - lo)
-    qm1, qm2 = q(m1), q(m2)
-
-    def body(_, t):
-        lo, up, m1, m2, q_lo, q_up, qm1, qm2 = t
-        go = (up - lo) >= SIGMA_TOL * up
-        right = qm1 > qm2
-        n_lo = jnp.where(right, m1, lo)
-        n_up = jnp.where(right, up, m2)
-        n_m1 = jnp.where(right, m2, n_lo + _GOLD * (n_up - n_lo))
-        n_m2 = jnp.where(right, n_lo + (1 - _GOLD) * (n_up - n_lo), m1)
-        q_new = q(jnp.where(right, n_m2, n_m1))
-        new = (
-            n_lo, n_up, n_m1, n_m2,
-            jnp.where(right, qm1, q_lo), jnp.where(right, q_up, qm2),
-            jnp.where(right, qm2, q_new), jnp.where(right, q_new, qm1),
-        )  # fmt: skip
-        return jax.tree_util.tree_map(lambda a, b: jnp.where(go, a, b), new, t)
-
-    lo, up, m1, m2, q_lo, q_up, qm1, qm2 = jax.lax.fori_loop(
-        0, SECTIONS, body, (lo, up, m1, m2, q_lo, q_up, qm1, qm2)
-    )
-    sigma = jnp.where(qm1 < qm2, m1, m2)
-    qs = jnp.minimum(qm1, qm2)
-    # An end that never moved is a candidate too.
-    end = jnp.where(up == up0, up, lo)
-    q_end = jnp.where(up == up0, q_up, q_lo)
-    q_end = jnp.where(q_end < 0, q(end), q_end)
-    kept = (up == up0) | (lo == lo0)
-    sigma = jnp.where(kept & (q_end < qs), end, sigma)
-    return jnp.where(lo0 >= up0, jnp.where(upward, up0, lo0), sigma)
+    t = jnp.linspace(0.0, 1.0, GRID + 1, dtype=jnp.result_type(lo_min))
+    # The two candidate intervals, as IPOPT bounds them (an empty one is its lower end).
+    down_lo, down_up = lo_min, jnp.minimum(jnp.maximum(lo_min, one_minus), up_max)
+    up_lo, up_up = jnp.ones_like(lo_min), jnp.maximum(up_max, 1.0)
+    ends = jnp.stack([jnp.ones_like(lo_min), one_minus * jnp.ones_like(lo_min)])
+    points = jnp.concatenate([ends, down_lo + t * (down_up - down_lo), up_lo + t * (up_up - up_lo)])
+    values = jax.vmap(q)(points)
+    upward = values[1] > values[0]
+    grid = jnp.where(upward, points[2 + GRID + 1 :], points[2 : 2 + GRID + 1])
+    q_grid = jnp.where(upward, values[2 + GRID + 1 :], values[2 : 2 + GRID + 1])
+    best = jnp.argmin(q_grid)
+    a = grid[jnp.maximum(best - 1, 0)]
+    b = grid[jnp.minimum(best + 1, GRID)]
+    fine = a + t * (b - a)
+    q_fine = jax.vmap(q)(fine)
+    sigma = fine[jnp.argmin(q_fine)]
+    # No room above 1 (sigma_up_max < 1): the upper bound, as IPOPT.
+    return jnp.where(upward & (up_max <= 1.0), up_max, sigma)

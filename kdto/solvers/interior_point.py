@@ -448,7 +448,7 @@ class InteriorPoint(AbstractSolver):
             )  # fmt: skip
             return (1 - a_d) ** 2 * dual2 / n_d + (1 - a_p) ** 2 * primal2 / n_p + comp / n_c
 
-        sigma = adaptive_barrier.golden_sigma(quality, beta_min / mean_c, mu_max / mean_c)
+        sigma = adaptive_barrier.grid_sigma(quality, beta_min / mean_c, mu_max / mean_c)
         oracle = jnp.clip(sigma * mean_c, beta_min, mu_max)
         mu = jnp.where(free & ok_dir & ~pending, oracle, beta_fixed)
         mu_step = jnp.where(pending, 0.0, mu)
