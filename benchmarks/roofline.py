@@ -41,7 +41,9 @@ def _step_work(path) -> dict:
     rows = json.loads(path.read_text()) if path.exists() else []
     for r in rows:
         if (r.get("segments"), r.get("linear_solver"), r.get("dtype")) == (50, "scan", "float64"):
-            if "paper-4.1" in r.get("what", "") and "flops" in r:
+            # The default solver's step (the GPU rows ran it): not an adaptive-barrier row.
+            adaptive = r.get("ipm_options", {}).get("barrier_update") == "adaptive"
+            if "paper-4.1" in r.get("what", "") and "flops" in r and not adaptive:
                 return r
     import hlo_depth
 

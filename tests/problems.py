@@ -70,7 +70,7 @@ from kdto import OCP
 #: augmented Lagrangian with each inner solver.
 SOLVERS = {
     "ipm": kdto.InteriorPoint(),
-    "ipm-monotone": kdto.InteriorPoint(barrier_update="monotone", bound_multiplier_init=None),
+    "ipm-adaptive": kdto.InteriorPoint(barrier_update="adaptive"),
     "ipm-riccati": kdto.InteriorPoint(linear_solver=kdto.Riccati(refinement_steps=1)),
     "al-newton": kdto.AugmentedLagrangian(inner=kdto.BarrierNewton()),
     "al-lbfgs": kdto.AugmentedLagrangian(inner=kdto.LBFGS()),

@@ -432,22 +432,18 @@ def test_adaptive_barrier_in_fixed_mode_takes_the_monotone_step(name):
         kdto.InteriorPoint(barrier_update="mehrotra")
 
 
-def test_the_default_barrier_is_adaptive_in_float64_and_monotone_in_float32():
-    """`InteriorPoint()` picks the barrier update by dtype (as its tolerances): IPOPT's
-    adaptive one with the bound multipliers from 1 in float64, the monotone one with them
-    centred in float32 (where the adaptive one converges far less often, RESULTS); explicit
-    fields win."""
+def test_the_default_barrier_is_monotone_and_the_bound_multipliers_follow_the_barrier():
+    """`InteriorPoint()`: the monotone barrier with the bound multipliers centred in both
+    dtypes (the adaptive one fails paper-4.1 at 12, 20 and 50 segments from the default start,
+    RESULTS); "auto" starts them at 1 with the adaptive barrier; explicit fields win."""
     d = kdto.InteriorPoint()
+    for dtype in (jnp.float64, jnp.float32):
+        assert d.barrier_update_of(dtype) == "monotone"
+        assert d.bound_multiplier_init_of(dtype) is None
+    m = kdto.InteriorPoint(barrier_update="adaptive")
     assert (
-        d.barrier_update_of(jnp.float64) == "adaptive"
-        and d.bound_multiplier_init_of(jnp.float64) == 1.0
-    )
-    assert d.barrier_update_of(jnp.float32) == "monotone"
-    assert d.bound_multiplier_init_of(jnp.float32) is None
-    m = kdto.InteriorPoint(barrier_update="monotone")
-    assert (
-        m.barrier_update_of(jnp.float64) == "monotone"
-        and m.bound_multiplier_init_of(jnp.float64) is None
+        m.barrier_update_of(jnp.float64) == "adaptive"
+        and m.bound_multiplier_init_of(jnp.float64) == 1.0
     )
     a = kdto.InteriorPoint(barrier_update="adaptive", bound_multiplier_init=None)
     assert (
@@ -455,8 +451,8 @@ def test_the_default_barrier_is_adaptive_in_float64_and_monotone_in_float32():
         and a.bound_multiplier_init_of(jnp.float32) is None
     )
     nlp, z = _nlp_at_guess(RICH)
-    flo, fhi, _ = d._masks(nlp, z)
-    st64 = d.init(nlp, z)
+    flo, fhi, _ = m._masks(nlp, z)
+    st64 = m.init(nlp, z)
     np.testing.assert_array_equal(np.asarray(st64.mult.nu_lo), np.where(np.asarray(flo), 1.0, 0.0))
     with pytest.raises(ValueError, match="InteriorPoint.bound_multiplier_init"):
         kdto.InteriorPoint(bound_multiplier_init="centred")

@@ -45,13 +45,13 @@ which then does not try $\delta = 0$ (there is no restoration phase).  IPOPT's w
 (Sec. 3.2, `watchdog_trigger`): after a run of shortened steps, a few full steps are taken on
 trial and kept only if one of them is acceptable against where they started.  The step is first cut
 by the fraction-to-boundary rule ($\tau = 0.995$).  The bound multipliers take
-their own primal-dual step (IPOPT eq. 11) and safeguard (eq. 16).  The barrier weight is
-IPOPT's adaptive one by default in float64 (`barrier_update`, `kdto.solvers.adaptive_barrier`): each step
+their own primal-dual step (IPOPT eq. 11) and safeguard (eq. 16).  The barrier weight
+falls superlinearly, $\beta \leftarrow \max(\beta_{min}, \min(0.2\beta, \beta^{1.5}))$, once
+the barrier problem's optimality error is below $10\beta$ (IPOPT's monotone rule, the
+default); or, with `barrier_update="adaptive"` (`kdto.solvers.adaptive_barrier`), each step
 solves with the previous weight's matrix for the affine-scaling step and the step's derivative
-in $\beta$, and picks $\beta$ from a linear model of the KKT error after the step; or, with
-`barrier_update="monotone"` (and in the adaptive update's fixed mode), it falls superlinearly,
-$\beta \leftarrow \max(\beta_{min}, \min(0.2\beta, \beta^{1.5}))$, once the barrier problem's
-optimality error is below $10\beta$ (IPOPT's monotone rule).  Convergence: scaled dual
+in $\beta$, and picks $\beta$ from a linear model of the KKT error after the step (IPOPT's
+adaptive update; its fixed mode is the monotone rule).  Convergence: scaled dual
 residual, complementarity and constraint violation below their tolerances (IPOPT eq. 5-6).
 
 Each batch element carries its own status; a finished element is frozen.
@@ -213,9 +213,8 @@ class InteriorPoint(AbstractSolver):
       of 960 against 942, in 0.5 % fewer steps (`benchmarks/RESULTS.md`, "Does IPOPT's
       watchdog help?"); the adaptive barrier's free mode changes the weight every step, and a
       new barrier problem ends a watchdog, so there it acts in the fixed mode only;
-    - `barrier_update`: `None` (default): `"adaptive"` in float64, `"monotone"` in float32
-      (`barrier_update_of`; in float32 the adaptive barrier converged 1 of random-64's first
-      9 members).  `"adaptive"`: IPOPT's `mu_strategy adaptive`
+    - `barrier_update`: `None` (default): `"monotone"` (`barrier_update_of`).  `"adaptive"`:
+      IPOPT's `mu_strategy adaptive`
       (`kdto.solvers.adaptive_barrier`; Nocedal, Wächter & Waltz 2009): each step sets
       $\\beta = \\sigma\\bar\\xi$, $\\bar\\xi$ the mean complementarity and $\\sigma$ the
       minimizer of a linear model of the KKT error after the step (IPOPT's quality-function
@@ -223,10 +222,14 @@ class InteriorPoint(AbstractSolver):
       `barrier_init`, while each iterate lowers the objective or the violation against the
       earlier ones; else the monotone rule from $0.8\\bar\\xi$ until one does.  `"monotone"`:
       the barrier weight falls once the barrier problem is solved to $10\\beta$ (IPOPT's
-      monotone rule, module docstring).  With `bound_multiplier_init=1.0`, on random
-      detumbling states: median 42.5 steps against the monotone rule's 58.5 and IPOPT's 49,
-      paper-4.1 in 22 against 29 (`benchmarks/RESULTS.md`, "Does kdto need more iterations
-      than IPOPT?");
+      monotone rule, module docstring).  The adaptive one (with the bound
+      multipliers from 1, "auto") on random detumbling states: median 43.5 steps against the
+      monotone rule's 58.5 and IPOPT's 49, paper-4.1 (50 segments, the planner's guess) in 27
+      against 29; but from `kdto.solve`'s default start it fails paper-4.1 at 12, 20 and 50
+      segments (the monotone rule converges at 12 and 20, in 97 and 41 steps), its solutions stop nearer the
+      tolerances (gradients by finite differences of re-solves agree less), and in float32
+      it converged 1 of 9 (`benchmarks/RESULTS.md`, "Does kdto need more iterations than
+      IPOPT?");
     - `linear_solver`: the factorization of the step's KKT system: `BlockCholesky()` (default)
       or `CyclicReduction()` of the condensed matrix, or `Riccati()`, the stage-wise
       factorization of the augmented matrix with the defects exact (`kdto.solvers.riccati`);
@@ -278,12 +281,13 @@ class InteriorPoint(AbstractSolver):
             )
 
     def barrier_update_of(self, dtype) -> str:
-        """The barrier update in `dtype`: `barrier_update`, or by default "adaptive" in float64
-        and "monotone" in float32 (where the adaptive one converged 1 of random-64's first 9
-        members; `benchmarks/RESULTS.md`, "What does float32 give?")."""
-        if self.barrier_update is not None:
-            return self.barrier_update
-        return "monotone" if jnp.dtype(dtype) == jnp.float32 else "adaptive"
+        """The barrier update in `dtype`: `barrier_update`, by default "monotone" in both
+        dtypes (the adaptive one takes fewer steps on random states but reaches the step limit
+        on paper-4.1 at 12, 20 and 50 segments from `kdto.solve`'s default start, stops less far
+        below its tolerances, and in float32 converged 1 of random-64's first 9 members;
+        `benchmarks/RESULTS.md`, "Does kdto need more iterations than IPOPT?")."""
+        del dtype  # one default for both, kept as a function of the dtype like the tolerances
+        return "monotone" if self.barrier_update is None else self.barrier_update
 
     def bound_multiplier_init_of(self, dtype) -> float | None:
         """The bound multipliers' cold start in `dtype`: `bound_multiplier_init`, or by default
