@@ -26,6 +26,7 @@ class RESULTS(enum.IntEnum):
     max_iterations = 1
     diverged = 2
     infeasible = 3
+    stalled = 4
 
     @property
     def message(self) -> str:
@@ -41,6 +42,10 @@ _MESSAGES = {
     RESULTS.max_iterations: "stopped at the iteration limit before reaching the tolerances",
     RESULTS.diverged: "diverged: a non-finite value appeared",
     RESULTS.infeasible: "infeasible: the constraint violation stalled at the maximum penalty",
+    RESULTS.stalled: (
+        "stalled before the iteration limit: five line searches in a row found no acceptable "
+        "step, near feasibility but not at the tolerances"
+    ),
 }
 
 

@@ -131,7 +131,7 @@ def test_batch_with_an_infeasible_member_leaves_the_others_unchanged():
     np.testing.assert_array_equal(np.asarray(good.status), RESULTS.converged)
     np.testing.assert_allclose(np.asarray(good.cost), 12 * np.asarray(p["xf"]) ** 2, rtol=1e-5)
     status = np.asarray(mixed.status)
-    assert status[bad] in (RESULTS.max_iterations, RESULTS.infeasible)
+    assert status[bad] in (RESULTS.max_iterations, RESULTS.infeasible, RESULTS.stalled)
     assert float(mixed.max_defect[bad]) > 1e-4
     others = np.arange(8) != bad
     np.testing.assert_array_equal(status[others], RESULTS.converged)

@@ -466,14 +466,31 @@ def test_plan_starts_a_failed_first_mesh_again_from_a_converged_coarse_mesh(monk
     assert pl.checks.ok and pl.solution.guess == "warm50"
 
 
-def test_plan_restarts_an_iteration_limit_near_feasibility_from_its_own_iterate(monkeypatch):
+@pytest.mark.parametrize("stop", ["max_iterations", "stalled"])
+def test_plan_restarts_a_stop_near_feasibility_from_its_own_iterate(monkeypatch, stop):
     script = {
-        (50, "default"): (R.max_iterations, False, 1e-5),
+        (50, "default"): (R[stop], False, 1e-5),
         (50, "warm50"): (R.converged, True),
     }
     pl, calls = _scripted_plan(monkeypatch, script, num_segments=50)
     assert calls == [(50, "default"), (50, "warm50")]
-    assert pl.checks.ok and pl.history[0]["status"] == "max_iterations (restarted)"
+    assert pl.checks.ok and pl.history[0]["status"] == f"{stop} (restarted)"
+
+
+@pytest.mark.slow  # paper-4.1 at 50 segments: ~40 s compile, ~100 steps
+def test_failed_line_searches_near_feasibility_report_stalled_not_the_iteration_limit():
+    """From `kdto.solve`'s default start, paper-4.1 at 50 segments stops after five failed line
+    searches in a row, ~100 steps into its 500, with a scaled violation below 1e-3 (so not
+    `infeasible`; benchmarks/RESULTS.md, "Does kdto need more iterations than IPOPT?"). That is `stalled`: before
+    it had its own status the solve said "stopped at the iteration limit" at step ~100, which
+    it was not."""
+    sc = scenarios.get("paper-4.1")
+    ocp = dt.detumble_ocp(sc.config)
+    solver = kdto.InteriorPoint()
+    sol = kdto.solve(ocp, sc.params, num_segments=50, solver=solver)
+    assert int(sol.status) == kdto.RESULTS.stalled, sol.message()
+    assert int(sol.iterations.inner) < solver.max_steps
+    assert "iteration limit" not in kdto.RESULTS.stalled.message
 
 
 def test_make_checks_refuses_a_state_of_another_layout():

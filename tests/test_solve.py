@@ -211,7 +211,7 @@ def test_batch_with_an_infeasible_member_leaves_the_others_unchanged():
     mixed = kdto.solve_batch(BLOCK_P, p_bad, num_segments=N_SEG, solver=NEWTON)
     status = np.asarray(mixed.status)
     assert status[bad] != RESULTS.converged
-    assert status[bad] in (RESULTS.max_iterations, RESULTS.infeasible)
+    assert status[bad] in (RESULTS.max_iterations, RESULTS.infeasible, RESULTS.stalled)
     assert not bool(mixed.converged[bad])
     # ... and it shows: the defects stay open (measured 2.2e-3) with the controls at +-3.
     assert float(mixed.max_defect[bad]) > 1e-4
@@ -534,7 +534,7 @@ def test_continuous_evaluation_reveals_the_trapezoidal_grid_error():
 
 def test_results_codes_are_distinct_ints_with_messages():
     codes = [int(r) for r in RESULTS]
-    assert len(set(codes)) == len(codes) == 4
+    assert len(set(codes)) == len(codes) == 5
     assert RESULTS.converged == 0
     for r in RESULTS:
         assert isinstance(r.message, str) and r.message

@@ -191,7 +191,8 @@ def make_checks(
 
 
 def _restartable(sol) -> bool:
-    return int(sol.status) == RESULTS.max_iterations and float(sol.max_defect) < 1e-3
+    stopped = int(sol.status) in (RESULTS.max_iterations, RESULTS.stalled)
+    return stopped and float(sol.max_defect) < 1e-3
 
 
 def _entry(n, status, sol, elapsed) -> dict:
@@ -316,9 +317,9 @@ def plan(
             sol = sol2
         t_total += elapsed
         if refine and _restartable(sol):
-            # Stopped at the iteration limit close to feasibility: one restart from its own
-            # iterate (a fresh barrier sequence) before refining the mesh.
-            history.append(_entry(n, "max_iterations (restarted)", sol, elapsed))
+            # Stopped (iteration limit, or stalled line searches) close to feasibility: one
+            # restart from its own iterate (a fresh barrier sequence) before refining the mesh.
+            history.append(_entry(n, f"{RESULTS.describe(sol.status)} (restarted)", sol, elapsed))
             sol, elapsed = _solve_logged(
                 ocp, params, n, method, solver, sol, ", restarted from its own iterate", compiled
             )

@@ -54,7 +54,9 @@ in $\beta$, and picks $\beta$ from a linear model of the KKT error after the ste
 adaptive update; its fixed mode is the monotone rule).  Convergence: scaled dual
 residual, complementarity and constraint violation below their tolerances (IPOPT eq. 5-6).
 
-Each batch element carries its own status; a finished element is frozen.
+Each batch element carries its own status; a finished element is frozen.  Five failed line
+searches in a row end an element: `infeasible` if its scaled violation never fell below 1e-3,
+else `stalled` (near feasibility, short of the tolerances, before the iteration limit).
 """
 
 from __future__ import annotations
@@ -746,13 +748,15 @@ class InteriorPoint(AbstractSolver):
         outer = st.outer + jnp.where(converged, 0, 1)
         # Infeasible: stuck far from feasibility (no 10 % decrease of the violation for
         # `stall_limit` iterations, or five failed line searches, and never below 1e-3).  An
-        # iterate that has been nearly feasible runs on (its objective is still improving).
+        # iterate that has been nearly feasible runs on (its objective is still improving);
+        # five failed line searches there end the solve as `stalled`, not `max_iterations`:
+        # the iteration limit was not what stopped it.
         far = jnp.minimum(st.best_viol, v) > jnp.maximum(ctol, _FAR)
         infeasible = ((stall >= self.stall_limit) | (fails >= 5)) & far
         stalled = fails >= 5
         status = jnp.select(
             [~finite, converged, infeasible, stalled],
-            [RESULTS.diverged, RESULTS.converged, RESULTS.infeasible, RESULTS.max_iterations],
+            [RESULTS.diverged, RESULTS.converged, RESULTS.infeasible, RESULTS.stalled],
             RESULTS.max_iterations,
         ).astype(jnp.int32)
         done = ~finite | converged | infeasible | stalled | (outer >= self.max_steps)
