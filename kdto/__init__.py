@@ -3,8 +3,8 @@
 - Problems: `OCP` (dynamics, costs, constraints, bounds; `ocp.py`), solved by direct
   collocation (`method="hermite_simpson"` or `"trapezoidal"`).
 - Solving: `solve`, `solve_batch` (vmap, or sharded / chunked / resumable over devices),
-  `solve_stream` (a stream of problems through fixed batch slots; `Restart` for its
-  fallbacks), `solve_refined` (mesh refinement); `Guess`, `Solution` (`Solution.save` /
+  `solve_stream` (a stream of problems through fixed batch slots; both take `fallbacks` for
+  the members that fail, `Restart` among them), `solve_refined` (mesh refinement); `Guess`, `Solution` (`Solution.save` /
   `load`), `RESULTS`.
 - Solvers (`kdto.solvers`, one protocol: `init / step / terminate / postprocess`):
   `InteriorPoint` (the default), `AugmentedLagrangian` with an `LBFGS`, `LBFGSB` or
@@ -34,7 +34,8 @@ from kdto._solve import Guess, solution_shape, solve, solve_refined
 from kdto._version import __version__
 from kdto._watchdog import Watchdog, beat, watchdog
 from kdto.batching.batch import solve_batch
-from kdto.batching.stream import Restart, solve_stream
+from kdto.batching.fallbacks import Restart
+from kdto.batching.stream import solve_stream
 from kdto.config import setup
 from kdto.multiphase import MultiPhaseOCP, MultiPhaseSolution
 from kdto.ocp import OCP

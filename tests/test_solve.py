@@ -362,6 +362,48 @@ def test_solve_stream_restart_fallback_starts_from_the_failed_attempt():
         kdto.Restart("ipm")
 
 
+def test_solve_batch_fallbacks_rescue_failed_members_only():
+    """`solve_batch(fallbacks=...)`, as `solve_stream`'s: a `Restart` re-solves only the members
+    the primary batch left unconverged (a 6-step limit), from the primary's own solution: each
+    rescued member is `solve_batch` of the failed members from that solution, and carries the
+    primary's steps as well; the converged members and the one no fallback rescues (member 5,
+    infeasible) are the primary's, bit for bit."""
+    k = 6
+    p = _batch_params()
+    p_bad = {"xf": p["xf"], "umax": p["umax"].at[5].set(3.0)}
+    short, full = kdto.InteriorPoint(max_steps=k), kdto.InteriorPoint()
+    plain = kdto.solve_batch(BLOCK_P, p_bad, num_segments=N_SEG, solver=short)
+    sol = kdto.solve_batch(
+        BLOCK_P, p_bad, num_segments=N_SEG, solver=short, fallbacks=(kdto.Restart(full),)
+    )
+    failed = np.flatnonzero(~np.asarray(plain.converged))
+    assert 5 in failed and 2 <= failed.size < 16
+    take = lambda tree: jax.tree_util.tree_map(lambda a: a[failed], tree)
+    ref = kdto.solve_batch(
+        BLOCK_P, take(p_bad), num_segments=N_SEG, guess=take(plain), guess_batched=True,
+        solver=full,
+    )  # fmt: skip
+    np.testing.assert_array_equal(np.asarray(sol.converged), np.arange(16) != 5)
+    np.testing.assert_array_equal(
+        np.asarray(sol.iterations.outer)[failed], k + np.asarray(ref.iterations.outer)
+    )
+    rescued = np.asarray(ref.converged)
+    kept = np.setdiff1d(np.arange(16), failed[rescued])
+    for field in ("cost", "T", "x", "u", "status"):
+        got, want, first = (np.asarray(getattr(s, field)) for s in (sol, ref, plain))
+        np.testing.assert_array_equal(got[failed[rescued]], want[rescued])
+        np.testing.assert_array_equal(got[kept], first[kept])
+    np.testing.assert_allclose(
+        np.asarray(sol.cost)[failed[rescued]], 12 * np.asarray(p["xf"])[failed[rescued]] ** 2,
+        rtol=1e-5,
+    )  # fmt: skip
+    with pytest.raises(ValueError, match=r"fallbacks\[0\] must be a kdto solver.*got str"):
+        kdto.solve_batch(BLOCK_P, p, fallbacks=("ipm",))
+    with pytest.raises(ValueError, match="solve_batch: fallbacks .* cannot be traced"):
+        fb = (kdto.Restart(full),)
+        jax.jit(lambda q: kdto.solve_batch(BLOCK_P, q, num_segments=N_SEG, fallbacks=fb).cost)(p)
+
+
 def test_batch_guess_shapes_are_checked():
     """A guess with a batch axis passed as a shared one, a batched guess whose axis does not
     match the batch, or guess_batched without a guess: a ValueError before anything compiles."""

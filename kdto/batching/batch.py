@@ -3,6 +3,8 @@ over devices in resumable chunks by `kdto.batching.sharded`)."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import equinox as eqx
 
 from kdto._solution import Solution
@@ -13,6 +15,7 @@ from kdto._solve import (
     _compile_log,
     _no_unknown_keywords,
 )
+from kdto.batching.fallbacks import Restart, checked_fallbacks, with_fallbacks
 from kdto.batching.sharded import solve_sharded
 from kdto.ocp import OCP
 from kdto.solvers.base import AbstractSolver
@@ -40,6 +43,7 @@ def solve_batch(
     chunk_size: int | None = None,
     workdir=None,
     progress=None,
+    fallbacks: Sequence[AbstractSolver | Restart] = (),
     **unknown,
 ) -> Solution:
     """`vmap` of `solve` over the leading axis of every leaf of `p_batch`.
@@ -54,10 +58,27 @@ def solve_batch(
 
     `devices` ("all" or a list) shards the batch over several devices, `chunk_size` bounds the
     members per call, `workdir` makes the chunks resumable and `progress(k, n)` is called after
-    each chunk (`True`: a tqdm bar on stderr; see `kdto.batching.sharded`).  Other arguments as
-    `solve`.
+    each chunk (`True`: a tqdm bar on stderr; see `kdto.batching.sharded`).
+
+    `fallbacks`: solvers (or `kdto.Restart(solver)`s) tried in turn on the members that did not
+    converge, each pass a batch of those members only (`kdto.batching.fallbacks`; not
+    traceable; a `workdir` is used for the primary pass only).  Other arguments as `solve`.
     """
     _no_unknown_keywords("kdto.solve_batch", unknown)
+    fallbacks = checked_fallbacks(fallbacks, "kdto.solve_batch", (p_batch, guess))
+    if fallbacks:
+        kw = dict(
+            num_segments=num_segments, method=method, mesh=mesh, dtype=dtype,
+            state_scale=state_scale, control_scale=control_scale, batch=batch, devices=devices,
+            chunk_size=chunk_size, progress=progress,
+        )  # fmt: skip
+        # The passes after the first are other batches: a resumable store is for the first.
+        run = lambda p, g, batched, s: solve_batch(
+            ocp, p, guess=g, guess_batched=batched, solver=s,
+            workdir=workdir if s is solver and p is p_batch else None, **kw,
+        )  # fmt: skip
+        return with_fallbacks(run, p_batch, guess, guess_batched, solver, fallbacks,
+                              "kdto.solve_batch")  # fmt: skip
     if devices is not None or chunk_size is not None or workdir is not None or progress:
         return solve_sharded(
             ocp, p_batch, devices=devices, chunk_size=chunk_size, workdir=workdir, progress=progress,

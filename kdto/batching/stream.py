@@ -13,21 +13,8 @@ ill-conditioned problems (random detumbling states) that can change a member's i
 or, rarely, its local optimum, as it does between `solve_batch` sizes.  The loop runs on the host between jitted calls, so the stream is not
 traceable: for gradients through the optimum use `solve` / `solve_batch`.
 
-`fallbacks`: solvers for the members that did not converge.  After the stream, the failed
-members go through another stream with `fallbacks[0]`; those it brings to convergence take its
-result, the rest go on to `fallbacks[1]`, and so on.  A plain solver starts from the members'
-own guess; `Restart(solver)` starts from the last attempt's solution (a fresh barrier sequence
-from where it stopped, as `kdto.detumble.plan` restarts a plan stopped at the iteration limit).
-A rescued member's fields are the fallback's solution, except `iterations`, which counts the
-steps of every attempt (what the member cost); a member no fallback rescues keeps the primary
-solver's result and status.  The passes cost a compile each, and time only for the failed
-members.
-
-On random detumbling states the primary's failures are mostly members that crawl near an
-optimum until the iteration limit, a poor start of the bound multipliers, or a final time held
-too short (benchmarks/RESULTS.md, "How many members of a large batch fail"); the chain
-`Restart(InteriorPoint())`, `InteriorPoint(bound_multiplier_init=1.0)`, the same with
-`time_hold=0` is measured there.
+`fallbacks`: solvers tried in turn on the members that did not converge, each pass another
+stream of the failed members only (`kdto.batching.fallbacks`, shared with `solve_batch`).
 """
 
 from __future__ import annotations
@@ -42,28 +29,15 @@ import numpy as np
 
 from kdto._solution import Solution
 from kdto._solve import _batch_inputs, _build_nlp, _finish, _prepare, _warm_multipliers
+from kdto.batching.fallbacks import Restart, checked_fallbacks, with_fallbacks
 from kdto.batching.store import progress_bar
 from kdto.ocp import OCP
 from kdto.solvers import driver
 from kdto.solvers.base import AbstractSolver
 
-__all__ = ["solve_stream", "Restart"]
+__all__ = ["solve_stream"]
 
 log = logging.getLogger("kdto")
-
-
-class Restart(eqx.Module):
-    """A fallback of `solve_stream` that starts from the last attempt's own solution, not from
-    the guess (module docstring): `solve_stream(..., fallbacks=(Restart(InteriorPoint()),))`."""
-
-    solver: AbstractSolver
-
-    def __check_init__(self):
-        if not isinstance(self.solver, AbstractSolver):
-            raise ValueError(
-                f"Restart(solver): solver must be a kdto solver (e.g. kdto.InteriorPoint()); "
-                f"got {type(self.solver).__name__}"
-            )
 
 
 def _init_one(ocp, p, guess, tr, setup):
@@ -183,47 +157,18 @@ def solve_stream(
             "solve_stream runs a host-side loop and cannot be traced (jit, grad, vmap); "
             "use solve_batch"
         )
-    if isinstance(fallbacks, AbstractSolver | Restart):
-        raise ValueError(
-            "fallbacks must be a sequence of solvers, e.g. fallbacks=(kdto.InteriorPoint(...),); "
-            f"got one {type(fallbacks).__name__}"
-        )
-    fallbacks = tuple(fallbacks)
-    for i, fb in enumerate(fallbacks):
-        if not isinstance(fb, AbstractSolver | Restart):
-            raise ValueError(
-                f"fallbacks[{i}] must be a kdto solver (e.g. kdto.InteriorPoint(...)) or a "
-                f"kdto.Restart(solver); got {type(fb).__name__}"
-            )
+    fallbacks = checked_fallbacks(fallbacks, "kdto.solve_stream", (p_batch, guess))
     if fallbacks:
         kw = dict(
             slots=slots, chunk=chunk, num_segments=num_segments, method=method, mesh=mesh,
             dtype=dtype, state_scale=state_scale, control_scale=control_scale,
             progress=progress,
         )  # fmt: skip
-        sol = solve_stream(
-            ocp, p_batch, guess=guess, guess_batched=guess_batched, solver=solver, **kw
+        run = lambda p, g, batched, s: solve_stream(
+            ocp, p, guess=g, guess_batched=batched, solver=s, **kw
         )
-        last = sol  # each member's latest attempt (what a Restart starts from)
-        for i, fb in enumerate(fallbacks):
-            failed = np.flatnonzero(~np.asarray(sol.converged))
-            if failed.size == 0:
-                break
-            take = lambda tree, idx=failed: jax.tree_util.tree_map(lambda a: a[idx], tree)
-            if isinstance(fb, Restart):
-                start, batched, fb = take(last), True, fb.solver
-            else:
-                start, batched = (take(guess) if guess_batched else guess), guess_batched
-            again = solve_stream(
-                ocp, take(p_batch), guess=start, guess_batched=batched, solver=fb, **kw
-            )
-            sol = _merge_rescued(sol, again, failed)
-            last = jax.tree_util.tree_map(lambda a, b: a.at[failed].set(b), last, again)
-            log.info(
-                "kdto.solve_stream: fallbacks[%d] rescued %d of %d failed members",
-                i, int(np.sum(np.asarray(again.converged))), failed.size,
-            )  # fmt: skip
-        return sol
+        return with_fallbacks(run, p_batch, guess, guess_batched, solver, fallbacks,
+                              "kdto.solve_stream")  # fmt: skip
     ocp, p_batch, guess, tr, setup = _batch_inputs(
         ocp, p_batch, guess, guess_batched, num_segments, method, mesh, solver, dtype,
         state_scale, control_scale,
@@ -260,13 +205,3 @@ def solve_stream(
             if np.all(member < 0):
                 break
     return _finish_all(ocp, p_batch, buf, tr, setup)
-
-
-def _merge_rescued(sol: Solution, again: Solution, idx) -> Solution:
-    """`sol` with members `idx` replaced by `again`'s where `again` converged, and every
-    member of `idx` charged `again`'s iterations as well (module docstring)."""
-    ok = np.asarray(again.converged)
-    rows, keep = jnp.asarray(idx[ok]), jnp.asarray(np.flatnonzero(ok))
-    spent = jax.tree_util.tree_map(lambda a, b: a.at[idx].add(b), sol.iterations, again.iterations)
-    merged = jax.tree_util.tree_map(lambda a, b: a.at[rows].set(b[keep]), sol, again)
-    return eqx.tree_at(lambda s: s.iterations, merged, spent)
