@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import time
 
 import _common as C
 import numpy as np
@@ -45,6 +46,22 @@ class _Passes(logging.Handler):
     def emit(self, record):
         if "fallbacks[" in record.msg:
             self.records.append(record)
+
+
+class _Progress:
+    """Prints the stream's finished count every ~30 s, so a run cut off by a time limit (a GPU
+    call) still tells how far it got."""
+
+    def __init__(self, what, every_s=30.0):
+        self.what, self.every_s = what, every_s
+        self.t0 = self.last = time.perf_counter()
+
+    def __call__(self, finished, total):
+        now = time.perf_counter()
+        if now - self.last >= self.every_s or finished == total:
+            self.last = now
+            print(f"    {self.what}: {finished} / {total} finished, {now - self.t0:.0f} s",
+                  flush=True)  # fmt: skip
 
 
 def main(argv=None):
@@ -146,7 +163,7 @@ def main(argv=None):
             if kind == "stream":
                 return kdto.solve_stream(
                     ocp, p, slots=slots, chunk=a.chunk, guess=default_guess(p),
-                    fallbacks=fallbacks, **common,
+                    fallbacks=fallbacks, progress=_Progress(f"{slots} slots"), **common,
                 )  # fmt: skip
             return kdto.solve_batch(ocp, p, guess=default_guess(p), **common)
 
@@ -157,13 +174,14 @@ def main(argv=None):
             with C.Timer() as tw:
                 jax.block_until_ready(fn(copies))
             warmup, first = tw.s, None
+            print(f"  {kind} {slots}: warm-up (compiles) {warmup:.1f} s", flush=True)
             # (no compilation left, so the "first call" is a timed call too)
             sol, t1, times = C.timed(lambda: fn(params), a.repeats - 1)
             times = [t1] + times
         wall = min(times)
         # Each fallback pass's (rescued, failed), from the log record solve_stream writes per pass.
         rescued = (
-            [tuple(r.args[1:]) for r in passes.records[-len(fallbacks) :]] if fallbacks else []
+            [tuple(r.args[-2:]) for r in passes.records[-len(fallbacks) :]] if fallbacks else []
         )
         passes.records.clear()
         it = np.asarray(sol.iterations.outer)
