@@ -490,7 +490,7 @@ def test_failed_line_searches_near_feasibility_report_stalled_not_the_iteration_
     sol = kdto.solve(ocp, sc.params, num_segments=50, solver=solver)
     assert int(sol.status) == kdto.RESULTS.stalled, sol.message()
     assert int(sol.iterations.inner) < solver.max_steps
-    assert "iteration limit" not in kdto.RESULTS.stalled.message
+    assert sol.message() == kdto.RESULTS.stalled.message != kdto.RESULTS.max_iterations.message
 
 
 def test_make_checks_refuses_a_state_of_another_layout():
