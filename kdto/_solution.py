@@ -44,7 +44,7 @@ _MESSAGES = {
     RESULTS.infeasible: "infeasible: the constraint violation stalled at the maximum penalty",
     RESULTS.stalled: (
         "stalled before the iteration limit: five line searches in a row found no acceptable "
-        "step, near feasibility but not at the tolerances"
+        "step, short of the tolerances"
     ),
 }
 

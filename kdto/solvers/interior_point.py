@@ -56,7 +56,8 @@ residual, complementarity and constraint violation below their tolerances (IPOPT
 
 Each batch element carries its own status; a finished element is frozen.  Five failed line
 searches in a row end an element: `infeasible` if its scaled violation never fell below 1e-3,
-else `stalled` (near feasibility, short of the tolerances, before the iteration limit).
+else `stalled` (short of the tolerances, before the iteration limit; the iterate may still
+be visibly infeasible, e.g. paper-4.1 at 50 segments from the default start: defect 0.05).
 """
 
 from __future__ import annotations
