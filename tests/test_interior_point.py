@@ -456,3 +456,56 @@ def test_the_default_barrier_is_monotone_and_the_bound_multipliers_follow_the_ba
     np.testing.assert_array_equal(np.asarray(st64.mult.nu_lo), np.where(np.asarray(flo), 1.0, 0.0))
     with pytest.raises(ValueError, match="InteriorPoint.bound_multiplier_init"):
         kdto.InteriorPoint(bound_multiplier_init="centred")
+
+
+@pytest.mark.parametrize(
+    "name, linear_solver",
+    [("rich", kdto.BlockCholesky()), ("block_path", kdto.BlockCholesky()),
+     ("rich", kdto.CyclicReduction())],
+)  # fmt: skip
+def test_restoration_step_is_the_proximal_gauss_newton_step_of_the_violation(name, linear_solver):
+    r"""A restoration-phase step (`InteriorPoint.max_restorations`) solves
+    $(\Sigma + \sqrt\beta I + \rho J^T J + G^T\Sigma_s G)\,d = -(\rho J^T c + G^T(\Sigma_s r_g +
+    \beta/s) + \nabla B_\beta)$, the barrier-damped Gauss-Newton step of the violation with no
+    objective and no multipliers: against the dense solve of that system, with $J$ and $G$ by
+    `jax.jacobian` (`RICH`: bounds and a free final time; `BLOCK_PATH`: path inequalities and
+    their slacks).  The step lowers the violation $\theta$ and leaves the equality multipliers;
+    a phase whose entry violation is 0 (so never left) stays on."""
+    nlp, z = _nlp_at_guess({"rich": RICH, "block_path": BLOCK_PATH}[name])
+    ip = kdto.InteriorPoint(
+        time_hold=0, watchdog_trigger=0, linear_solver=linear_solver, **MONOTONE
+    )
+    step = jax.jit(lambda s: ip.step(nlp, s))
+    st = ip.init(nlp, z)
+    for _ in range(3):
+        st = step(st)
+    st = eqx.tree_at(lambda s: (s.resto, s.resto_theta), st, (jnp.bool_(True), jnp.float64(0.0)))
+    new = step(st)
+
+    beta, rho, zk, s = st.barrier, st.rho, st.z, st.slack
+    _, c, g = nlp.evaluate(zk)
+    J = jax.jacobian(lambda v: nlp.evaluate(v)[1])(zk)
+    G = jax.jacobian(lambda v: nlp.evaluate(v)[2])(zk).reshape(g.size, zk.size)
+    flo, fhi, hold = ip._masks(nlp, zk)
+    slo, shi = barrier.slacks(zk, nlp.lower, nlp.upper, flo, fhi)
+    nu_lo = barrier.safeguard(st.mult.nu_lo, slo, flo, beta)
+    nu_hi = barrier.safeguard(st.mult.nu_hi, shi, fhi, beta)
+    nu_s = barrier.safeguard(st.nu_s, s, jnp.ones(s.shape, bool), beta)
+    sig = jnp.where(flo, nu_lo / slo, 0.0) + jnp.where(fhi, nu_hi / shi, 0.0) + jnp.sqrt(beta)
+    M = jnp.diag(sig) + rho * J.T @ J + G.T @ jnp.diag(nu_s / s) @ G
+    r = rho * J.T @ c + G.T @ ((nu_s / s) * (g + s) + beta / s)
+    r = jnp.where(hold, 0.0, r) + barrier.barrier_terms(zk, nlp.lower, nlp.upper, beta, flo, fhi)[1]
+    free = ~np.asarray(hold)
+    d = np.zeros(zk.size)
+    d[free] = -np.linalg.solve(np.asarray(M)[np.ix_(free, free)], np.asarray(r)[free])
+    assert float(new.step_size) > 0 and bool(new.resto) and not bool(new.done)
+    np.testing.assert_allclose(
+        np.asarray(new.z - zk), float(new.step_size) * d, rtol=1e-6, atol=1e-9 * np.abs(d).max()
+    )
+
+    def theta(v, sl):
+        _, cv, gv = nlp.evaluate(v)
+        return float(jnp.sum(jnp.abs(cv)) + jnp.sum(jnp.abs(gv + sl)))
+
+    assert theta(new.z, new.slack) < theta(zk, s)
+    np.testing.assert_array_equal(np.asarray(new.mult.lam), np.asarray(st.mult.lam))

@@ -477,20 +477,28 @@ def test_plan_restarts_a_stop_near_feasibility_from_its_own_iterate(monkeypatch,
     assert pl.checks.ok and pl.history[0]["status"] == f"{stop} (restarted)"
 
 
-@pytest.mark.slow  # paper-4.1 at 50 segments: ~40 s compile, ~100 steps
-def test_failed_line_searches_near_feasibility_report_stalled_not_the_iteration_limit():
-    """From `kdto.solve`'s default start, paper-4.1 at 50 segments stops after five failed line
-    searches in a row, ~100 steps into its 500, with a scaled violation below 1e-3 (so not
-    `infeasible`; benchmarks/RESULTS.md, "Does kdto need more iterations than IPOPT?"). That is `stalled`: before
-    it had its own status the solve said "stopped at the iteration limit" at step ~100, which
-    it was not."""
+@pytest.mark.slow  # paper-4.1 at 50 segments, three solves: ~20-40 s compile each
+def test_restoration_phase_brings_in_the_50_segment_default_start():
+    """From `kdto.solve`'s default start, paper-4.1 at 50 segments strays far from feasibility
+    (step 7 buys a short final time with violation 0.3) and its line searches fail from step 23
+    on.  Without a restoration phase (`max_restorations=0`) five failures in a row end it
+    ~100 steps into its 500, as `stalled` (not `max_iterations`: the limit did not stop it;
+    benchmarks/RESULTS.md, "Does kdto need more iterations than IPOPT?").  With it (the
+    default), the phase lowers the violation and the solve converges, to the optimum the
+    planner reaches from its own guess."""
     sc = scenarios.get("paper-4.1")
     ocp = dt.detumble_ocp(sc.config)
-    solver = kdto.InteriorPoint()
-    sol = kdto.solve(ocp, sc.params, num_segments=50, solver=solver)
-    assert int(sol.status) == kdto.RESULTS.stalled, sol.message()
-    assert int(sol.iterations.inner) < solver.max_steps
-    assert sol.message() == kdto.RESULTS.stalled.message != kdto.RESULTS.max_iterations.message
+    off = kdto.InteriorPoint(max_restorations=0)
+    stalled = kdto.solve(ocp, sc.params, num_segments=50, solver=off)
+    assert int(stalled.status) == kdto.RESULTS.stalled, stalled.message()
+    assert int(stalled.iterations.inner) < off.max_steps
+    assert stalled.message() == kdto.RESULTS.stalled.message != kdto.RESULTS.max_iterations.message
+    restored = kdto.solve(ocp, sc.params, num_segments=50)
+    assert int(restored.status) == kdto.RESULTS.converged, restored.message()
+    ref = P.plan(sc.params, sc.config, num_segments=50, refine=False, measure_compile=False)
+    assert ref.checks.converged
+    np.testing.assert_allclose(float(restored.T), float(ref.solution.T), rtol=1e-4)
+    np.testing.assert_allclose(float(restored.cost), float(ref.solution.cost), rtol=1e-5)
 
 
 def test_make_checks_refuses_a_state_of_another_layout():

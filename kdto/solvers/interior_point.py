@@ -41,7 +41,7 @@ Globalization: IPOPT's filter line search (Sec. 2.3) on $\theta = |c|_1 + |g + s
 barrier objective $\varphi_\beta$ (its barrier includes $-\beta\sum\log s$), with one second-order correction (Sec. 2.4) when the full step is
 rejected for its infeasibility (same factor, constraint term $\alpha_{max} c(z) + c(z +
 \alpha_{max} d_z)$); a failed line search raises the regularization $\delta$ of the next step,
-which then does not try $\delta = 0$ (there is no restoration phase).  IPOPT's watchdog
+which then does not try $\delta = 0$.  IPOPT's watchdog
 (Sec. 3.2, `watchdog_trigger`): after a run of shortened steps, a few full steps are taken on
 trial and kept only if one of them is acceptable against where they started.  The step is first cut
 by the fraction-to-boundary rule ($\tau = 0.995$).  The bound multipliers take
@@ -54,8 +54,27 @@ in $\beta$, and picks $\beta$ from a linear model of the KKT error after the ste
 adaptive update; its fixed mode is the monotone rule).  Convergence: scaled dual
 residual, complementarity and constraint violation below their tolerances (IPOPT eq. 5-6).
 
+Restoration phase (IPOPT Sec. 3.3, simplified; `max_restorations`): a line search that fails
+at an infeasible iterate adds that iterate to the filter and starts a phase whose steps
+minimize the violation alone, at the same barrier weight: the objective and the multipliers
+leave the right-hand side and the Lagrangian Hessian leaves the matrix, whose diagonal gets a
+proximal weight $\zeta = \sqrt\beta$ (IPOPT's restoration objective
+$\frac\zeta2|z - z_R|^2$, here about the current iterate), so that each step is a
+barrier-damped Gauss-Newton step of the violation, with the same factorization,
+
+$$(\Sigma + \zeta I + \rho J^T J + G^T\Sigma_s G)\,d_z = -(\rho J^T c + G^T(\Sigma_s r_g +
+\beta/s) + \nabla B_\beta),$$
+
+accepted by backtracking when it lowers $\theta$ (Armijo, the step's derivative of $\theta$
+being about $-\theta$).  The phase ends at a point the filter accepts whose $\theta$ is at
+most 0.9 of the entry's (IPOPT's $\kappa_{resto}$); the next step re-estimates the equality
+multipliers by least squares, as a cold start does.  Unlike IPOPT's, the phase is not a
+second interior-point solve of an $\ell_1$ feasibility problem with its own slacks $p, n$:
+it reuses the one call site of the step's factorization, so it costs no compile time.
+
 Each batch element carries its own status; a finished element is frozen.  Five failed line
-searches in a row end an element: `infeasible` if its scaled violation never fell below 1e-3,
+searches in a row (in the restoration phase, or once `max_restorations` phases were used or
+at a feasible iterate) end an element: `infeasible` if its scaled violation never fell below 1e-3,
 else `stalled` (short of the tolerances, before the iteration limit; the iterate may still
 be visibly infeasible, e.g. paper-4.1 at 50 segments from the default start: defect 0.05).
 """
@@ -107,6 +126,9 @@ _GAMMA_PHI = 1e-8
 _S_THETA = 1.1
 _S_PHI = 2.3
 _ETA_PHI = 1e-8
+# The restoration phase's exit: the violation at most this fraction of its entry's (IPOPT's
+# kappa_resto).
+_KAPPA_RESTO = 0.9
 
 
 class _Watched(eqx.Module):
@@ -144,7 +166,9 @@ class IPState(eqx.Module):
     `pending`: a cold start's equality multipliers are still to be estimated, which the next
     `step` does instead of moving; `short`: consecutive steps the line search shortened;
     `trials`: steps the watchdog has taken tentatively, from `watched`; `free`, `refs`:
-    the adaptive barrier update's mode and its filter of free-mode iterates, +inf where none)."""
+    the adaptive barrier update's mode and its filter of free-mode iterates, +inf where none;
+    `resto`: in the restoration phase, entered at a violation of `resto_theta`;
+    `restorations`: the phases entered so far)."""
 
     z: Float[Array, " nz"]
     mult: KKTMultipliers
@@ -176,6 +200,9 @@ class IPState(eqx.Module):
     watched: _Watched | None
     free: Bool[Array, ""]
     refs: Float[Array, "R 2"]
+    resto: Bool[Array, ""]
+    resto_theta: Float[Array, ""]
+    restorations: Int[Array, ""]
 
 
 class InteriorPoint(AbstractSolver):
@@ -233,13 +260,19 @@ class InteriorPoint(AbstractSolver):
       tolerances (gradients by finite differences of re-solves agree less), and in float32
       it converged 1 of 9 (`benchmarks/RESULTS.md`, "Does kdto need more iterations than
       IPOPT?");
+    - `max_restorations`: restoration phases (module docstring) a solve may enter; 0: none,
+      a failed line search only raises the next step's regularization.  Default 5.  With
+      it, paper-4.1 at 50 segments from `kdto.solve`'s default start converges in 75 steps
+      (without: `stalled` at step 96; `benchmarks/RESULTS.md`, "Does kdto need more
+      iterations than IPOPT?");
     - `linear_solver`: the factorization of the step's KKT system: `BlockCholesky()` (default)
       or `CyclicReduction()` of the condensed matrix, or `Riccati()`, the stage-wise
       factorization of the augmented matrix with the defects exact (`kdto.solvers.riccati`);
     - `verbose`: one line per iteration at INFO on the "kdto" logger (iteration, scaled
       objective, violation, optimality error, barrier weight, step length: negative for a
       second-order correction, 0 for a rejected step; then the fraction-to-boundary step
-      length, the bound multipliers' step length and the inertia-correction shift $\\delta$).
+      length, the bound multipliers' step length, the inertia-correction shift $\\delta$ and
+      whether the step is a restoration step).
     """
 
     constraint_tol: float | None = eqx.field(static=True, default=None)
@@ -258,6 +291,7 @@ class InteriorPoint(AbstractSolver):
     watchdog_trigger: int = eqx.field(static=True, default=5)
     watchdog_trials: int = eqx.field(static=True, default=3)
     barrier_update: str | None = eqx.field(static=True, default=None)
+    max_restorations: int = eqx.field(static=True, default=5)
     linear_solver: AbstractLinearSolver | Riccati = eqx.field(static=True, default=BlockCholesky())
     verbose: bool = eqx.field(static=True, default=False)
 
@@ -268,7 +302,7 @@ class InteriorPoint(AbstractSolver):
             self, "barrier_init", "barrier_min", "dual_penalty", "time_release_violation",
             "warm_barrier",
         )  # fmt: skip
-        check_count(self, "time_hold", "watchdog_trigger")
+        check_count(self, "time_hold", "watchdog_trigger", "max_restorations")
         check_positive(self, "watchdog_trials", integer=True)
         if self.bound_multiplier_init not in (None, "auto"):
             check_positive(self, "bound_multiplier_init")
@@ -386,6 +420,9 @@ class InteriorPoint(AbstractSolver):
             watched=watched if self.watchdog_trigger else None,
             free=jnp.bool_(True),
             refs=jnp.full((adaptive_barrier.REFS, 2), jnp.inf, dtype),
+            resto=jnp.bool_(False),
+            resto_theta=inf,
+            restorations=zero,
         )
 
     def _errors(self, nlp, z, mult, st, grad_lag, beta, flo, fhi, hold):
@@ -474,6 +511,8 @@ class InteriorPoint(AbstractSolver):
         # factorization: one call site of each in the compiled solver (a separate estimate in
         # `init` was a second copy; paper-4.1's `init` compiled in 9.4 s with it, 2.1 without).
         pending = st.pending
+        # The restoration phase (module docstring): its steps minimize the violation alone.
+        resto = st.resto
         # Time continuation: while `frozen`, the final time stays at its guess, so the first
         # steps (taken with rough multipliers) cannot buy a shorter time with infeasibility.
         held = hold | (nlp.continuation_mask() & st.frozen & ~pending)
@@ -503,6 +542,7 @@ class InteriorPoint(AbstractSolver):
             jnp.maximum(beta_min, jnp.minimum(0.2 * st.barrier, st.barrier**1.5)),
             st.barrier,
         )
+        beta = jnp.where(resto, st.barrier, beta)  # one barrier problem for the whole phase
         slo, shi = slacks(z, lo, hi, flo, fhi)
         ones_s = jnp.ones(s.shape, bool)
         free, refs = st.free, st.refs
@@ -520,7 +560,8 @@ class InteriorPoint(AbstractSolver):
                 st.free, st.refs, f, jnp.sum(jnp.abs(c)) + jnp.sum(jnp.abs(rg)),
                 jnp.maximum(jnp.maximum(e_d, e_c), e_p), mean_c, beta, beta_min, self.barrier_init,
             )  # fmt: skip
-            beta_new, beta = beta, st.barrier
+            beta_new, beta = jnp.where(resto, st.barrier, beta), st.barrier
+            free, refs = jnp.where(resto, st.free, free), jnp.where(resto, st.refs, refs)
 
         # The condensed Newton step (module docstring).
         nu_lo = safeguard(st.mult.nu_lo, slo, flo, beta)
@@ -544,7 +585,11 @@ class InteriorPoint(AbstractSolver):
             return c_vec[:nd].reshape(nlp.tr.num_segments, -1)
 
         def kkt_rhs(c_vec, rg_vec):
-            r = vjp((jnp.ones_like(f), lam + rho * condensed(c_vec), sig_s * rg_vec + beta / s))
+            # In the restoration phase: no objective, no multipliers (the violation's gradient).
+            w_f, lam_r = jnp.where(resto, 0.0, 1.0), jnp.where(resto, 0.0, lam)
+            r = vjp(
+                (w_f * jnp.ones_like(f), lam_r + rho * condensed(c_vec), sig_s * rg_vec + beta / s)
+            )
             return jnp.where(held, 0.0, r) + bgrad
 
         sig = jnp.where(flo, nu_lo / slo, 0.0) + jnp.where(fhi, nu_hi / shi, 0.0)
@@ -555,11 +600,15 @@ class InteriorPoint(AbstractSolver):
         # $\begin{pmatrix} I & J^T \\ J & -\rho^{-1} I\end{pmatrix}\begin{pmatrix} w \\
         # \lambda\end{pmatrix} = -\begin{pmatrix} r \\ 0 \end{pmatrix}$.
         c_k = jnp.where(pending, 0.0, c)
+        # The restoration phase's step is Gauss-Newton on the violation (no Hessian) with a
+        # proximal weight sqrt(beta) on every component (IPOPT's zeta, Sec. 3.3): the
+        # condensed matrix $\Sigma + \zeta I + \rho J^T J$ is positive definite.
+        no_hess = pending | resto
         lin_k = eqx.tree_at(
             lambda l: (l.H, l.HB), lin,
-            (jnp.where(pending, 0.0, lin.H), jnp.where(pending, 0.0, lin.HB)),
+            (jnp.where(no_hess, 0.0, lin.H), jnp.where(no_hess, 0.0, lin.HB)),
         )  # fmt: skip
-        sig = jnp.where(pending, 1.0, sig)
+        sig = jnp.where(pending, 1.0, jnp.where(resto, sig + jnp.sqrt(st.barrier), sig))
         system = nlp.newton_system(
             z, eqx.tree_at(lambda m: m.lam, st.mult, lam), rho, bound_terms=False,
             gauss_newton=True, path_linear=True, lin=lin_k, exact_defects=exact,
@@ -611,7 +660,7 @@ class InteriorPoint(AbstractSolver):
             dz, dy_def, beta = self._adaptive_step(
                 nlp, lin, vjp, resolve, d1 if not exact else None, rhs1, z, s, y, f, c, rg,
                 grad_lag, rhs, dz, dy_def, ok_dir,
-                free, pending, held, hold, slo, shi, nu_lo, nu_hi, nu_s, mean_c, beta_new,
+                free & ~resto, pending, held, hold, slo, shi, nu_lo, nu_hi, nu_s, mean_c, beta_new,
                 beta_min, self.barrier_init, flo, fhi, slack_step,
             )  # fmt: skip
             # The barrier gradient at the chosen weight (linear in it).
@@ -642,8 +691,8 @@ class InteriorPoint(AbstractSolver):
         # it where it is.  `start`: this step begins it.
         trials = self.watchdog_trials
         if self.watchdog_trigger:
-            watching = (st.trials > 0) & ~reset
-            start = (st.short >= self.watchdog_trigger) & ~watching & ~pending
+            watching = (st.trials > 0) & ~reset & ~resto
+            start = (st.short >= self.watchdog_trigger) & ~watching & ~pending & ~resto
             w = st.watched
             ref = jax.tree_util.tree_map(
                 lambda a, b: jnp.where(watching, a, b), (w.theta, w.phi, w.gphi, w.f_type), here
@@ -663,10 +712,15 @@ class InteriorPoint(AbstractSolver):
             armijo = ph <= phi_r + _ETA_PHI * alpha * gphi_r
             progress = (th <= (1 - _GAMMA_THETA) * theta_r) | (ph <= phi_r - _GAMMA_PHI * theta_r)
             ok = jnp.isfinite(ph) & ~blocked & jnp.where(switching, armijo, progress)
-            return ok, switching, ct, rgt, th, (ft, ct, gt)
+            # The restoration phase accepts a fall of the violation (Armijo on theta: the
+            # Gauss-Newton step's derivative of theta is about -theta) and ends at a point
+            # the filter accepts, with the violation below kappa_resto of its entry's.
+            ok = jnp.where(resto, jnp.isfinite(ph) & (th <= (1 - 1e-4 * alpha) * theta_r), ok)
+            leave = resto & ok & ~blocked & (th <= _KAPPA_RESTO * st.resto_theta)
+            return ok, switching, ct, rgt, th, (ft, ct, gt), leave
 
         amax = jnp.minimum(max_step(z, dz, lo, hi, flo, fhi), slack_step(ds))
-        ok_full, sw_full, c_full, rg_full, th_full, v_full = acceptable(
+        ok_full, sw_full, c_full, rg_full, th_full, v_full, leave_full = acceptable(
             z + amax * dz, s + amax * ds, amax, ref
         )
         # A full step the test rejects is taken anyway while the watchdog has trials left
@@ -682,29 +736,29 @@ class InteriorPoint(AbstractSolver):
         d_soc, dy_def_soc = resolve(kkt_rhs(c_soc, rg_soc), c_soc)
         dlam_soc, ds_soc, dy_soc = duals(d_soc, c_soc, rg_soc, dy_def_soc)
         a_soc = jnp.minimum(max_step(z, d_soc, lo, hi, flo, fhi), slack_step(ds_soc))
-        try_soc = ~ok_full & (th_full >= theta0) & jnp.all(jnp.isfinite(d_soc))
+        try_soc = ~ok_full & (th_full >= theta0) & jnp.all(jnp.isfinite(d_soc)) & ~resto
 
         # The correction's trial (first, when `try_soc`) and the backtracking of dz share this
         # loop's call site of the NLP's functions (the full step's trial, above, is the other
         # one).  It carries the last trial's values (f, c,
         # g): those of the accepted point, so the new iterate needs no evaluation of its own.
         def ls_body(t):
-            alpha, k, _, _, _, _ = t
+            alpha, k = t[:2]
             soc = (k == 0) & try_soc
             alpha = jnp.where(soc, alpha, 0.5 * alpha)
-            ok, sw, _, _, _, vals = acceptable(
+            ok, sw, _, _, _, vals, lv = acceptable(
                 jnp.where(soc, z + a_soc * d_soc, z + alpha * dz),
                 jnp.where(soc, s + a_soc * ds_soc, s + alpha * ds),
                 jnp.where(soc, amax, alpha),
             )  # fmt: skip
-            return alpha, k + 1, ok, sw, vals, soc & ok
+            return alpha, k + 1, ok, sw, vals, soc & ok, lv
 
-        alpha, _, ok_ls, switched, v_trial, use_soc = jax.lax.while_loop(
+        alpha, _, ok_ls, switched, v_trial, use_soc, leave = jax.lax.while_loop(
             lambda t: ~t[2] & (t[1] < self.max_linesearch + try_soc.astype(jnp.int32)),
             ls_body,
             (
                 amax, jnp.zeros((), jnp.int32), ok_full | pending | force | back, sw_full,
-                v_full, jnp.bool_(False),
+                v_full, jnp.bool_(False), leave_full,
             ),
         )  # fmt: skip
         d_used = jnp.where(use_soc, d_soc, dz)
@@ -713,15 +767,25 @@ class InteriorPoint(AbstractSolver):
         alpha = jnp.where(use_soc, a_soc, alpha)
         dlam = jnp.where(use_soc, dlam_soc, dlam)
         ok = ok_ls & ~converged & ~back
-        # An h-type step (not a switching/Armijo one) enters the filter; a forced one does not.
-        grow = ok & ~switched & ~force
+        # A failed line search away from feasibility enters the restoration phase (IPOPT Sec.
+        # 3.3; at most `max_restorations` times), which ends where the filter, with this
+        # iterate added to it, accepts a point with a tenth less violation; the next step
+        # then re-estimates the equality multipliers (`pending`).
+        enter = (
+            ~resto & ~ok_ls & ~converged & (e_p > ctol) & (st.restorations < self.max_restorations)
+        )
+        leave = resto & ok & leave
+        # An h-type step (not a switching/Armijo one) enters the filter; a forced one does not,
+        # nor does a restoration step; the iterate a restoration starts from does.
+        grow = (ok & ~switched & ~force & ~resto) | enter
         slot = st.filter_count % _FILTER_SIZE
         f_theta = jnp.where(grow, f_theta.at[slot].set((1 - _GAMMA_THETA) * theta0), f_theta)
         f_phi = jnp.where(grow, f_phi.at[slot].set(phi0 - _GAMMA_PHI * theta0), f_phi)
         filter_count = jnp.where(reset, 0, st.filter_count) + grow.astype(jnp.int32)
         z1 = jnp.where(ok, z + alpha * d_used, z)
         s1 = jnp.where(ok, s + alpha * ds_used, s)
-        lam1 = jnp.where(ok, lam + alpha * dlam, lam)
+        # The restoration phase leaves the equality multipliers (re-estimated when it ends).
+        lam1 = jnp.where(ok & ~resto, lam + alpha * dlam, lam)
         y1 = jnp.where(ok, y + alpha * dy, y)
         # Bound multipliers (of z and of the slacks): one step length (IPOPT eq. 15).
         dnu_lo, dnu_hi, a_nu = multiplier_step(slo, shi, d_used, nu_lo, nu_hi, beta, flo, fhi)
@@ -773,9 +837,10 @@ class InteriorPoint(AbstractSolver):
             # second-order correction; 0: rejected, or converged).
             log_iteration(
                 "kdto ipm %4d  f %+.8e  viol %.2e  opt %.2e  barrier %.1e  step %+.2e  "
-                "max %.2e  dual %.2e  reg %.1e",
+                "max %.2e  dual %.2e  reg %.1e  resto %d",
                 st.done | pending, st.outer, f, e_p, jnp.maximum(e_d, e_c), beta,
                 jnp.where(ok, jnp.where(use_soc, -alpha, alpha), 0.0), amax, a_nu, delta,
+                resto.astype(jnp.int32),
             )  # fmt: skip
         new = IPState(
             z=z1,
@@ -802,14 +867,17 @@ class InteriorPoint(AbstractSolver):
             status=status,
             done=done,
             frozen=frozen,
-            pending=jnp.bool_(False),
+            pending=leave,
             # Consecutive shortened steps (a second-order correction is a full step).
-            short=jnp.where(ok & ~use_soc & (alpha < amax) & ~force, st.short + 1, 0),
+            short=jnp.where(ok & ~use_soc & (alpha < amax) & ~force & ~resto, st.short + 1, 0),
             trials=jnp.where(force & ~converged & (frozen == st.frozen), st.trials + 1, 0),
             watched=st.watched,
             free=free,
             # Releasing the final time changes the problem: no reference errors from before.
             refs=jnp.where(frozen != st.frozen, jnp.inf, refs),
+            resto=(resto & ~leave) | enter,
+            resto_theta=jnp.where(enter, theta0, st.resto_theta),
+            restorations=st.restorations + enter.astype(jnp.int32),
         )
         if self.watchdog_trigger:
             began = force & (st.trials == 0)
