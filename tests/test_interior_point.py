@@ -465,9 +465,9 @@ def test_the_default_barrier_is_monotone_and_the_bound_multipliers_follow_the_ba
 )  # fmt: skip
 def test_restoration_step_is_the_proximal_gauss_newton_step_of_the_violation(name, linear_solver):
     r"""A restoration-phase step (`InteriorPoint.max_restorations`) solves
-    $(\Sigma + \sqrt\beta I + \rho J^T J + G^T\Sigma_s G)\,d = -(\rho J^T c + G^T(\Sigma_s r_g +
-    \beta/s) + \nabla B_\beta)$, the barrier-damped Gauss-Newton step of the violation with no
-    objective and no multipliers: against the dense solve of that system, with $J$ and $G$ by
+    $(\Sigma + \sqrt\beta I + \rho J^T J + G^T\Sigma_s G)\,d = -(\rho J^T c + G^T\Sigma_s r_g)$,
+    the barrier-damped Gauss-Newton step of the violation with no objective, no multipliers
+    and no barrier gradient: against the dense solve of that system, with $J$ and $G$ by
     `jax.jacobian` (`RICH`: bounds and a free final time; `BLOCK_PATH`: path inequalities and
     their slacks).  The step lowers the violation $\theta$ and leaves the equality multipliers;
     a phase whose entry violation is 0 (so never left) stays on."""
@@ -493,8 +493,7 @@ def test_restoration_step_is_the_proximal_gauss_newton_step_of_the_violation(nam
     nu_s = barrier.safeguard(st.nu_s, s, jnp.ones(s.shape, bool), beta)
     sig = jnp.where(flo, nu_lo / slo, 0.0) + jnp.where(fhi, nu_hi / shi, 0.0) + jnp.sqrt(beta)
     M = jnp.diag(sig) + rho * J.T @ J + G.T @ jnp.diag(nu_s / s) @ G
-    r = rho * J.T @ c + G.T @ ((nu_s / s) * (g + s) + beta / s)
-    r = jnp.where(hold, 0.0, r) + barrier.barrier_terms(zk, nlp.lower, nlp.upper, beta, flo, fhi)[1]
+    r = jnp.where(hold, 0.0, rho * J.T @ c + G.T @ ((nu_s / s) * (g + s)))
     free = ~np.asarray(hold)
     d = np.zeros(zk.size)
     d[free] = -np.linalg.solve(np.asarray(M)[np.ix_(free, free)], np.asarray(r)[free])

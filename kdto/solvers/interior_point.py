@@ -56,14 +56,15 @@ residual, complementarity and constraint violation below their tolerances (IPOPT
 
 Restoration phase (IPOPT Sec. 3.3, simplified; `max_restorations`): a line search that fails
 at an infeasible iterate adds that iterate to the filter and starts a phase whose steps
-minimize the violation alone, at the same barrier weight: the objective and the multipliers
-leave the right-hand side and the Lagrangian Hessian leaves the matrix, whose diagonal gets a
-proximal weight $\zeta = \sqrt\beta$ (IPOPT's restoration objective
+minimize the violation alone, at the same barrier weight: the objective, the multipliers and
+the barrier gradients leave the right-hand side (near feasibility a barrier gradient
+$\beta/s$ at an active bound outweighs the violation's, and the phase crept for hundreds of
+steps) and the Lagrangian Hessian leaves the matrix, whose diagonal keeps the barrier
+curvature and gets a proximal weight $\zeta = \sqrt\beta$ (IPOPT's restoration objective
 $\frac\zeta2|z - z_R|^2$, here about the current iterate), so that each step is a
 barrier-damped Gauss-Newton step of the violation, with the same factorization,
 
-$$(\Sigma + \zeta I + \rho J^T J + G^T\Sigma_s G)\,d_z = -(\rho J^T c + G^T(\Sigma_s r_g +
-\beta/s) + \nabla B_\beta),$$
+$$(\Sigma + \zeta I + \rho J^T J + G^T\Sigma_s G)\,d_z = -(\rho J^T c + G^T\Sigma_s r_g),$$
 
 accepted by backtracking when it lowers $\theta$ (Armijo, the step's derivative of $\theta$
 being about $-\theta$).  The phase ends at a point the filter accepts whose $\theta$ is at
@@ -585,12 +586,19 @@ class InteriorPoint(AbstractSolver):
             return c_vec[:nd].reshape(nlp.tr.num_segments, -1)
 
         def kkt_rhs(c_vec, rg_vec):
-            # In the restoration phase: no objective, no multipliers (the violation's gradient).
+            # In the restoration phase: no objective, no multipliers (the violation's gradient),
+            # and no barrier gradients, whose push towards the bounds' centre would outweigh a
+            # small violation's gradient (the barrier curvature stays in the matrix).
             w_f, lam_r = jnp.where(resto, 0.0, 1.0), jnp.where(resto, 0.0, lam)
+            beta_r = jnp.where(resto, 0.0, beta)
             r = vjp(
-                (w_f * jnp.ones_like(f), lam_r + rho * condensed(c_vec), sig_s * rg_vec + beta / s)
+                (
+                    w_f * jnp.ones_like(f),
+                    lam_r + rho * condensed(c_vec),
+                    sig_s * rg_vec + beta_r / s,
+                )
             )
-            return jnp.where(held, 0.0, r) + bgrad
+            return jnp.where(held, 0.0, r) + jnp.where(resto, 0.0, bgrad)
 
         sig = jnp.where(flo, nu_lo / slo, 0.0) + jnp.where(fhi, nu_hi / shi, 0.0)
         grad_f = vjp((jnp.ones_like(f), jnp.zeros_like(c), jnp.zeros_like(g)))
