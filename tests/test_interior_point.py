@@ -508,3 +508,27 @@ def test_restoration_step_is_the_proximal_gauss_newton_step_of_the_violation(nam
 
     assert theta(new.z, new.slack) < theta(zk, s)
     np.testing.assert_array_equal(np.asarray(new.mult.lam), np.asarray(st.mult.lam))
+    if name != "rich" or isinstance(linear_solver, kdto.CyclicReduction):
+        return
+    # Entering: a line search that fails at an infeasible iterate (here a filter entry that
+    # blocks every trial) starts the phase where it is, with that iterate in the filter.
+    normal = eqx.tree_at(lambda s: (s.resto, s.resto_theta), st, (jnp.bool_(False), jnp.inf))
+    blocking = eqx.tree_at(
+        lambda s: (s.filter_theta, s.filter_phi, s.filter_count), normal,
+        (normal.filter_theta.at[0].set(0.0), normal.filter_phi.at[0].set(-jnp.inf), jnp.int32(1)),
+    )  # fmt: skip
+    entered = step(blocking)
+    assert bool(entered.resto) and int(entered.restorations) == int(st.restorations) + 1
+    np.testing.assert_array_equal(np.asarray(entered.z), np.asarray(zk))
+    np.testing.assert_allclose(float(entered.resto_theta), theta(zk, s), rtol=1e-12)
+    assert int(entered.filter_count) == 2 and int(entered.fails) == 1
+    # ... unless the solve has used its phases: then only the next step's shift rises.
+    used = eqx.tree_at(lambda s: s.restorations, blocking, jnp.int32(ip.max_restorations))
+    refused = step(used)
+    assert not bool(refused.resto) and int(refused.fails) == 1
+    # Leaving: a restoration step to a point the filter accepts, with the violation below
+    # 0.9 of the entry's; the next step re-estimates the equality multipliers (`pending`).
+    ready = eqx.tree_at(lambda s: s.resto_theta, st, jnp.float64(jnp.inf))
+    left = step(ready)
+    assert not bool(left.resto) and bool(left.pending)
+    np.testing.assert_array_equal(np.asarray(left.z), np.asarray(new.z))
