@@ -263,7 +263,7 @@ class InteriorPoint(AbstractSolver):
       IPOPT?");
     - `max_restorations`: restoration phases (module docstring) a solve may enter; 0: none,
       a failed line search only raises the next step's regularization.  Default 5.  With
-      it, paper-4.1 at 50 segments from `kdto.solve`'s default start converges in 75 steps
+      it, paper-4.1 at 50 segments from `kdto.solve`'s default start converges in 117 steps
       (without: `stalled` at step 96; `benchmarks/RESULTS.md`, "Does kdto need more
       iterations than IPOPT?");
     - `linear_solver`: the factorization of the step's KKT system: `BlockCholesky()` (default)
