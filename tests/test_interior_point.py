@@ -461,7 +461,7 @@ def test_the_default_barrier_is_monotone_and_the_bound_multipliers_follow_the_ba
 @pytest.mark.parametrize(
     "name, linear_solver",
     [("rich", kdto.BlockCholesky()), ("block_path", kdto.BlockCholesky()),
-     ("rich", kdto.CyclicReduction())],
+     ("rich", kdto.CyclicReduction()), ("rich", "adaptive")],
 )  # fmt: skip
 def test_restoration_step_is_the_proximal_gauss_newton_step_of_the_violation(name, linear_solver):
     r"""A restoration-phase step (`InteriorPoint.max_restorations`) solves
@@ -469,12 +469,16 @@ def test_restoration_step_is_the_proximal_gauss_newton_step_of_the_violation(nam
     the barrier-damped Gauss-Newton step of the violation with no objective, no multipliers
     and no barrier gradient: against the dense solve of that system, with $J$ and $G$ by
     `jax.jacobian` (`RICH`: bounds and a free final time; `BLOCK_PATH`: path inequalities and
-    their slacks).  The step lowers the violation $\theta$ and leaves the equality multipliers;
+    their slacks; the adaptive barrier's step too).  The step lowers the violation $\theta$ and
+    leaves the equality multipliers;
     a phase whose entry violation is 0 (so never left) stays on."""
     nlp, z = _nlp_at_guess({"rich": RICH, "block_path": BLOCK_PATH}[name])
-    ip = kdto.InteriorPoint(
-        time_hold=0, watchdog_trigger=0, linear_solver=linear_solver, **MONOTONE
-    )
+    if linear_solver == "adaptive":  # the adaptive barrier's step, d_aff + mu d_1
+        ip = kdto.InteriorPoint(time_hold=0, watchdog_trigger=0, barrier_update="adaptive")
+    else:
+        ip = kdto.InteriorPoint(
+            time_hold=0, watchdog_trigger=0, linear_solver=linear_solver, **MONOTONE
+        )
     step = jax.jit(lambda s: ip.step(nlp, s))
     st = ip.init(nlp, z)
     for _ in range(3):
@@ -508,7 +512,7 @@ def test_restoration_step_is_the_proximal_gauss_newton_step_of_the_violation(nam
 
     assert theta(new.z, new.slack) < theta(zk, s)
     np.testing.assert_array_equal(np.asarray(new.mult.lam), np.asarray(st.mult.lam))
-    if name != "rich" or isinstance(linear_solver, kdto.CyclicReduction):
+    if name != "rich" or not isinstance(linear_solver, kdto.BlockCholesky):
         return
     # Entering: a line search that fails at an infeasible iterate (here a filter entry that
     # blocks every trial) starts the phase where it is, with that iterate in the filter.

@@ -665,10 +665,12 @@ class InteriorPoint(AbstractSolver):
             return jnp.minimum(1.0, jnp.min(a, initial=jnp.inf))
 
         if adaptive:
+            # A restoration step, like the least-squares estimate (`pending`), takes the
+            # affine step alone: no barrier gradient (`kkt_rhs`), at the phase's fixed weight.
             dz, dy_def, beta = self._adaptive_step(
                 nlp, lin, vjp, resolve, d1 if not exact else None, rhs1, z, s, y, f, c, rg,
                 grad_lag, rhs, dz, dy_def, ok_dir,
-                free & ~resto, pending, held, hold, slo, shi, nu_lo, nu_hi, nu_s, mean_c, beta_new,
+                free, pending | resto, held, hold, slo, shi, nu_lo, nu_hi, nu_s, mean_c, beta_new,
                 beta_min, self.barrier_init, flo, fhi, slack_step,
             )  # fmt: skip
             # The barrier gradient at the chosen weight (linear in it).
