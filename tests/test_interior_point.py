@@ -434,8 +434,7 @@ def test_adaptive_barrier_in_fixed_mode_takes_the_monotone_step(name):
 
 def test_the_default_barrier_is_monotone_and_the_bound_multipliers_follow_the_barrier():
     """`InteriorPoint()`: the monotone barrier with the bound multipliers centred in both
-    dtypes (the adaptive one fails paper-4.1 at 12, 20 and 50 segments from the default start,
-    RESULTS); "auto" starts them at 1 with the adaptive barrier; explicit fields win."""
+    dtypes (the adaptive one fails paper-4.1 at 50 segments from the default start, RESULTS); "auto" starts them at 1 with the adaptive barrier; explicit fields win."""
     d = kdto.InteriorPoint()
     for dtype in (jnp.float64, jnp.float32):
         assert d.barrier_update_of(dtype) == "monotone"

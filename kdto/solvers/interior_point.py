@@ -255,9 +255,9 @@ class InteriorPoint(AbstractSolver):
       the barrier weight falls once the barrier problem is solved to $10\\beta$ (IPOPT's
       monotone rule, module docstring).  The adaptive one (with the bound
       multipliers from 1, "auto") on random detumbling states: median 43.5 steps against the
-      monotone rule's 58.5 and IPOPT's 49, paper-4.1 (50 segments, the planner's guess) in 27
-      against 29; but from `kdto.solve`'s default start it fails paper-4.1 at 12, 20 and 50
-      segments (the monotone rule converges at 12 and 20, in 97 and 41 steps), its solutions stop nearer the
+      monotone rule's 56.5 and IPOPT's 49, paper-4.1 (50 segments, the planner's guess) in 27
+      against 29; but from `kdto.solve`'s default start it fails paper-4.1 at 50 segments
+      and takes 299 and 207 steps at 12 and 20 (the monotone rule: 117, 105 and 41), its solutions stop nearer the
       tolerances (gradients by finite differences of re-solves agree less), and in float32
       it converged 1 of 9 (`benchmarks/RESULTS.md`, "Does kdto need more iterations than
       IPOPT?");
@@ -321,7 +321,7 @@ class InteriorPoint(AbstractSolver):
     def barrier_update_of(self, dtype) -> str:
         """The barrier update in `dtype`: `barrier_update`, by default "monotone" in both
         dtypes (the adaptive one takes fewer steps on random states but reaches the step limit
-        on paper-4.1 at 12, 20 and 50 segments from `kdto.solve`'s default start, stops less far
+        on paper-4.1 at 50 segments from `kdto.solve`'s default start, stops less far
         below its tolerances, and in float32 converged 1 of random-64's first 9 members;
         `benchmarks/RESULTS.md`, "Does kdto need more iterations than IPOPT?")."""
         del dtype  # one default for both, kept as a function of the dtype like the tolerances
