@@ -43,9 +43,9 @@ def setup_jax(dtype: str = "float64"):
 #: "inner": the interior point, the augmented Lagrangian with barrier Newton or L-BFGS.
 INNER = ("ipm", "newton", "lbfgs")
 #: `--linear-solver`: the KKT factorization, block Cholesky (a scan) or cyclic reduction of
-#: the condensed matrix, or the stage-wise factorization of the augmented one (`Riccati`, one
+#: the condensed matrix (`cyclic-inverse`: with `inverse_blocks=True`), or the stage-wise factorization of the augmented one (`Riccati`, one
 #: refinement step; interior point only).
-LINEAR_SOLVERS = ("scan", "cyclic", "riccati")
+LINEAR_SOLVERS = ("scan", "cyclic", "cyclic-inverse", "riccati")
 
 
 def make_solver(
@@ -72,6 +72,7 @@ def make_solver(
     # The default (BlockCholesky) is left to the solver, so that its repr stays short.
     lin = {
         "cyclic": {"linear_solver": kdto.CyclicReduction()},
+        "cyclic-inverse": {"linear_solver": kdto.CyclicReduction(inverse_blocks=True)},
         "riccati": {"linear_solver": kdto.Riccati(refinement_steps=1)},
     }.get(linear_solver, {})
     if linear_solver == "riccati" and inner != "ipm":
@@ -102,13 +103,17 @@ def inner_name(solver) -> str:
 
 
 def linear_solver_name(solver) -> str:
-    """ "scan" (`BlockCholesky`), "cyclic" (`CyclicReduction`) or "riccati" (`Riccati`): the
-    factorization the solver's Newton systems use (result rows)."""
+    """ "scan" (`BlockCholesky`), "cyclic" (`CyclicReduction`), "cyclic-inverse" (with
+    `inverse_blocks`) or "riccati" (`Riccati`): the factorization the solver's Newton systems
+    use (result rows)."""
     import kdto
 
-    if isinstance(solver.linear_solver, kdto.Riccati):
+    lin = solver.linear_solver
+    if isinstance(lin, kdto.Riccati):
         return "riccati"
-    return "cyclic" if isinstance(solver.linear_solver, kdto.CyclicReduction) else "scan"
+    if isinstance(lin, kdto.CyclicReduction):
+        return "cyclic-inverse" if lin.inverse_blocks else "cyclic"
+    return "scan"
 
 
 def solver_repr(solver) -> str:

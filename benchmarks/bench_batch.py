@@ -42,6 +42,8 @@ KEYS = (
     "batch", "device", "dtype", "inner", "batch_mode", "max_iterations", "linear_solver",
     "segments", "method", "family", "solver_repr",
 )  # fmt: skip
+# The user's XLA flags (e.g. GPU compiler options), read before `import kdto` adds its CPU ones.
+XLA_FLAGS = os.environ.get("XLA_FLAGS", "")
 
 
 def make_solver(a):
@@ -308,6 +310,7 @@ def main(argv=None):
             "segments": a.segments,
             "method": a.method,
             "family": a.family,
+            "xla_flags": XLA_FLAGS,
             **ct,
             "wall_s": wall,
             "wall_s_all": times,

@@ -322,9 +322,11 @@ def _step_program(
 
     jax.config.update("jax_enable_x64", True)
     ocp, params, guess = _problem(problem)
-    lin = {"cyclic": kdto.CyclicReduction(), "riccati": kdto.Riccati(refinement_steps=1)}.get(
-        linear_solver, kdto.BlockCholesky()
-    )
+    lin = {
+        "cyclic": kdto.CyclicReduction(),
+        "cyclic-inverse": kdto.CyclicReduction(inverse_blocks=True),
+        "riccati": kdto.Riccati(refinement_steps=1),
+    }.get(linear_solver, kdto.BlockCholesky())
     solver = kdto.InteriorPoint(linear_solver=lin, **(options or {}))
     jdt = jnp.float64 if dtype == "float64" else jnp.float32
     tr = S._transcription(segments, "hermite_simpson", None, jdt, ocp)
@@ -346,7 +348,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--problem", choices=["paper-4.1", "block"], default="paper-4.1")
     ap.add_argument("--segments", type=int, nargs="+", default=[50])
-    ap.add_argument("--linear-solver", choices=["scan", "cyclic", "riccati"], nargs="+",
+    ap.add_argument("--linear-solver", choices=["scan", "cyclic", "cyclic-inverse", "riccati"], nargs="+",
                     default=["scan"])  # fmt: skip
     ap.add_argument("--dtype", choices=["float64", "float32"], default="float64")
     ap.add_argument("--ipm-options", default="{}",

@@ -56,6 +56,7 @@ def run_kdto(
     from kdto.detumble import problem as dt
 
     lin = {"riccati": kdto.Riccati(), "cyclic": kdto.CyclicReduction(),
+           "cyclic-inverse": kdto.CyclicReduction(inverse_blocks=True),
            "riccati1": kdto.Riccati(refinement_steps=1),
            "riccati2": kdto.Riccati(refinement_steps=2)}.get(linear_solver)  # fmt: skip
     solver = kdto.InteriorPoint(**options, **({} if lin is None else {"linear_solver": lin}))
@@ -169,7 +170,7 @@ def main(argv=None):
     ap.add_argument("--kdto-options", default="{}", help="InteriorPoint(**options), JSON")
     ap.add_argument("--baseline", action="store_true",
                     help="the solver before issue 19's change (inertia_zero_first=False)")  # fmt: skip
-    ap.add_argument("--linear-solver", choices=("scan", "cyclic", "riccati", "riccati1", "riccati2"), default="scan",
+    ap.add_argument("--linear-solver", choices=("scan", "cyclic", "cyclic-inverse", "riccati", "riccati1", "riccati2"), default="scan",
                     help="the KKT factorization: BlockCholesky (default), CyclicReduction, "
                          "Riccati (the augmented system, defects exact; riccati1/2: with 1/2 "
                          "refinement steps)")  # fmt: skip

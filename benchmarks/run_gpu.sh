@@ -2,13 +2,19 @@
 # The GPU benchmark session (one `run` call of the device tool; see benchmarks/RESULTS.md).
 #
 #   bash benchmarks/run_gpu.sh STEP:SECONDS...
-#     STEP: batch64 batchopt batchcr batch32 sharded simulate stream (batchopt: BATCHES_OPT
+#     STEP: batch64 batchopt batchcr batch32 sharded simulate stream profile (batchopt: BATCHES_OPT
 #     with the InteriorPoint fields IPM_OPTIONS, JSON, default bound_multiplier_init 1; batchcr: batch64's problems with
 #     the cyclic-reduction KKT factorization, BATCHES_CR, BATCH_ARGS_CR, no IPOPT; stream:
 #     bench_stream.py, SPROBLEMS, SSLOTS, STREAM_ARGS); each gets at most SECONDS and at most
 #     what is left of DEADLINE (default 560 s from the start).  BATCH_ARGS: extra flags for the
 #     float64 bench_batch step (e.g. --no-check); BATCH32_ARGS for the float32 one (e.g.
 #     --linear-solver riccati: the factorization float32 converges with, RESULTS.md).
+#
+# profile: benchmarks/gpu_profile.py (the batch of BATCH_PR members, default 1024, PR_STEPS
+# steps, default 30, per linear solver in PR_SOLVERS, default "cyclic": compile time, step time
+# and where the step's kernel time goes) once per XLA flag set in FLAG_SETS ("|"-separated, `default` = XLA's defaults; default
+# "--xla_gpu_autotune_level=0|default"), each in a fresh process, in turn, within the step's
+# seconds; rows to gpu_profile.json.
 #
 # Expects the wheels in .whl/ (carried): equinox, optax, jaxtyping, wadler_lindig, diffrax,
 # lineax, optimistix, mujoco,
@@ -63,6 +69,20 @@ for arg in "$@"; do
     stream)
       timeout "$t" python3 benchmarks/bench_stream.py --problems ${SPROBLEMS:-2048} --slots ${SSLOTS:-256 1024} \
         ${STREAM_ARGS:---max-iterations 250 --batch-baseline --ipopt-problems 16} 2>&1 | log ;;
+    profile)
+      IFS='|' read -r -a sets <<<"${FLAG_SETS:---xla_gpu_autotune_level=0|default}"
+      end=$(($(date +%s) + t))
+      for fl in "${sets[@]}"; do
+        [ "$fl" = default ] && fl=""
+        for ls in ${PR_SOLVERS:-cyclic}; do
+          share=$((end - $(date +%s)))
+          [ "$share" -lt 20 ] && break
+          echo "--- $ls, XLA_FLAGS='$fl' (timeout $share s) $(date -u +%H:%M:%S)" | log
+          XLA_FLAGS="$fl" timeout "$share" python3 benchmarks/gpu_profile.py --batch ${BATCH_PR:-1024} \
+            --steps ${PR_STEPS:-30} --linear-solver $ls 2>&1 | log
+          save
+        done
+      done ;;
     simulate)
       timeout "$t" python3 benchmarks/bench_simulate.py --batches 1 64 1024 2>&1 | log ;;
   esac

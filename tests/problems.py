@@ -65,7 +65,7 @@ import kdto
 from kdto import OCP
 
 #: The solvers of `kdto.solve` with their default options, by a readable name (test ids):
-#: the interior point (the default, IPOPT's adaptive barrier; with IPOPT's monotone barrier;
+#: the interior point (the default, IPOPT's monotone barrier; with IPOPT's adaptive barrier;
 #: and with the augmented KKT system's stage-wise factorization, `Riccati()`) and the
 #: augmented Lagrangian with each inner solver.
 SOLVERS = {

@@ -164,17 +164,20 @@ def test_gradient_through_the_optimum_matches_the_analytic_derivative():
 
 # The rich problem in the slow suite (~60 s of compilation); the linear solvers themselves are
 # compared on random systems in the fast one.
+@pytest.mark.parametrize("inverse", [False, True], ids=["substitution", "inverse_blocks"])
 @pytest.mark.parametrize("name", ["block", pytest.param("rich", marks=pytest.mark.slow)])
-def test_cyclic_reduction_gives_the_same_solve_as_the_scan(name):
+def test_cyclic_reduction_gives_the_same_solve_as_the_scan(name, inverse):
     """The interior point with the KKT matrix factored by cyclic reduction follows the same
-    iterates as with the scan (same factor up to rounding): same status, iterations, optimum."""
+    iterates as with the scan (same factor up to rounding): same status, iterations, optimum;
+    with `inverse_blocks` (products with the factors' inverses instead of substitutions) too."""
     a = _solved(name, IPM_TIGHT)
     b = _solved(
         name,
         kdto.InteriorPoint(
-            constraint_tol=1e-10, optimality_tol=1e-9, linear_solver=kdto.CyclicReduction()
+            constraint_tol=1e-10, optimality_tol=1e-9,
+            linear_solver=kdto.CyclicReduction(inverse_blocks=inverse),
         ),
-    )
+    )  # fmt: skip
     assert int(a.status) == int(b.status) == RESULTS.converged
     assert abs(int(a.iterations.inner) - int(b.iterations.inner)) <= 1
     np.testing.assert_allclose(float(b.cost), float(a.cost), rtol=1e-9)

@@ -218,22 +218,29 @@ def test_banded_factor_of_indefinite_matrix_is_not_finite():
     assert not np.all(np.isfinite(np.asarray(L)))
 
 
+@pytest.mark.parametrize("inverse", [False, True], ids=["substitution", "inverse_blocks"])
 @pytest.mark.parametrize("K", [1, 2, 3, 6, 7, 8, 51])
-def test_cyclic_reduction_matches_dense_solve_and_the_scan(K):
+def test_cyclic_reduction_matches_dense_solve_and_the_scan(K, inverse):
     """Block cyclic reduction (`kdto.CyclicReduction()`) solves the same system
     as the dense solve and the scan, for odd and even block counts (its levels pad an odd
-    tail), one and several right-hand sides; 51 is the 50-segment Hermite-Simpson size."""
+    tail), one and several right-hand sides; 51 is the 50-segment Hermite-Simpson size.
+    `inverse` (`CyclicReduction(inverse_blocks=True)`): the factors' inverses, and products
+    with them, in place of the substitutions."""
     b = 4
     rng = np.random.default_rng(K)
     D, E = random_spd_blocks(rng, K, b)
     H = np.asarray(_banded.dense(jnp.asarray(D), jnp.asarray(E)))
-    levels, root = _banded.cyclic_factor(jnp.asarray(D), jnp.asarray(E))
+    levels, root = _banded.cyclic_factor(jnp.asarray(D), jnp.asarray(E), inverse=inverse)
     assert len(levels) == int(np.ceil(np.log2(K)))
+    if inverse and K > 1:  # the first level keeps the inverses of its Cholesky factors
+        Lo = np.linalg.cholesky(D[1::2])
+        eye = np.broadcast_to(np.eye(b), Lo.shape)
+        np.testing.assert_allclose(np.asarray(levels[0][0]) @ Lo, eye, atol=1e-12)
     R = rng.normal(size=(K, b, 2))
-    X = np.asarray(_banded.cyclic_solve(levels, root, jnp.asarray(R)))
+    X = np.asarray(_banded.cyclic_solve(levels, root, jnp.asarray(R), inverse=inverse))
     X_ref = np.linalg.solve(H, R.reshape(K * b, 2)).reshape(K, b, 2)
     np.testing.assert_allclose(X, X_ref, rtol=1e-10, atol=1e-12 * np.abs(X_ref).max())
-    x = np.asarray(_banded.cyclic_solve(levels, root, jnp.asarray(R[..., 0])))
+    x = np.asarray(_banded.cyclic_solve(levels, root, jnp.asarray(R[..., 0]), inverse=inverse))
     np.testing.assert_allclose(x, X_ref[..., 0], rtol=1e-10, atol=1e-12 * np.abs(X_ref).max())
     if K > 1:
         L, F = _banded.factor(jnp.asarray(D), jnp.asarray(E))
@@ -241,13 +248,52 @@ def test_cyclic_reduction_matches_dense_solve_and_the_scan(K):
         np.testing.assert_allclose(X, xs, rtol=1e-10, atol=1e-12 * np.abs(xs).max())
     # an indefinite block shows up as a non-finite solve, as with the scan
     D[K // 2] -= 100.0 * np.eye(b)
-    levels, root = _banded.cyclic_factor(jnp.asarray(D), jnp.asarray(E))
-    assert not np.all(np.isfinite(np.asarray(_banded.cyclic_solve(levels, root, jnp.asarray(R)))))
+    levels, root = _banded.cyclic_factor(jnp.asarray(D), jnp.asarray(E), inverse=inverse)
+    bad = _banded.cyclic_solve(levels, root, jnp.asarray(R), inverse=inverse)
+    assert not np.all(np.isfinite(np.asarray(bad)))
+
+
+def test_cyclic_reduction_inverse_blocks_is_as_accurate_as_substitution_when_ill_conditioned():
+    """`CyclicReduction(inverse_blocks=True)` multiplies by explicit inverses of the Cholesky
+    blocks, whose rounding grows with their condition number where a substitution's does not.
+    On block-tridiagonal matrices shaped like the condensed KKT matrix (a small SPD part plus
+    a large penalty on coupling rows, condition numbers 3e5 to 3e13), its solve's error
+    against an accurate dense solve stays within 3x the substitution's."""
+    rng = np.random.default_rng(5)
+    K, b = 51, 6
+    n = K * b
+    conds = []
+    for scale in (1e2, 1e6, 1e10):
+        M, G = np.zeros((n, n)), np.zeros((n, n))
+        for k in range(K):
+            i = slice(k * b, (k + 1) * b)
+            M[i, i] = rng.normal(size=(b, b)) + 3 * np.eye(b)
+            if k + 1 < K:  # half the rows of each block couple it to the next (defect-like)
+                j = slice((k + 1) * b, (k + 2) * b)
+                G[k * b : k * b + b // 2, i] = rng.normal(size=(b // 2, b))
+                G[k * b : k * b + b // 2, j] = -rng.normal(size=(b // 2, b))
+        H = 1e-2 * M.T @ M + scale * G.T @ G
+        D = np.stack([H[k * b : (k + 1) * b, k * b : (k + 1) * b] for k in range(K)])
+        E = np.stack([H[(k + 1) * b : (k + 2) * b, k * b : (k + 1) * b] for k in range(K - 1)])
+        r = rng.normal(size=n)
+        x_ref = np.linalg.solve(H, r)
+        x_ref = x_ref + np.linalg.solve(H, r - H @ x_ref)  # one refinement step
+        errs = []
+        for solver in (kdto.CyclicReduction(), kdto.CyclicReduction(inverse_blocks=True)):
+            x = solver.compute(
+                solver.init(jnp.asarray(D), jnp.asarray(E)), jnp.asarray(r.reshape(K, b))
+            )
+            errs.append(np.linalg.norm(np.asarray(x).ravel() - x_ref) / np.linalg.norm(x_ref))
+        conds.append(np.linalg.cond(H))
+        assert errs[1] <= 3 * errs[0] + 1e-15, (scale, conds[-1], errs)
+    assert conds[0] < 1e6 and conds[-1] > 1e13  # the range the docstring claims
 
 
 @pytest.mark.parametrize("K", [1, 2, 7, 8, 51])
 @pytest.mark.parametrize(
-    "linear_solver", [kdto.BlockCholesky(), kdto.CyclicReduction()], ids=lambda s: type(s).__name__
+    "linear_solver",
+    [kdto.BlockCholesky(), kdto.CyclicReduction(), kdto.CyclicReduction(inverse_blocks=True)],
+    ids=["BlockCholesky", "CyclicReduction", "CyclicReduction-inverse_blocks"],
 )
 def test_linear_solver_objects_match_dense_solve(linear_solver, K):
     """The linear-solver objects the Newton-type solvers take (`InteriorPoint(linear_solver=)`,

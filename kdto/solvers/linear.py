@@ -52,15 +52,29 @@ class BlockCholesky(AbstractLinearSolver):
 
 
 class CyclicReduction(AbstractLinearSolver):
-    """Block cyclic reduction (`cyclic_factor`, `cyclic_solve`): log2 K levels of independent
+    r"""Block cyclic reduction (`cyclic_factor`, `cyclic_solve`): log2 K levels of independent
     blocks, about twice the flops; the same factor up to rounding.  For GPUs, where the scan's
-    per-block steps are latency-bound."""
+    per-block steps are latency-bound.
+
+    `inverse_blocks` (default False): keep each level's $L_o^{-1}$ (one triangular solve with
+    the identity per level) instead of $L_o$, so that the rest of the factorization and every
+    solve are matrix products, not triangular solves.  For GPUs: in a batch of 1,024
+    detumbling problems on an H200, cuBLAS's batched triangular solve of 48 x 48 blocks took
+    374 us a call and 36 % of an interior-point step (`benchmarks/gpu_profile.py`,
+    benchmarks/RESULTS.md), where a batched product of the same blocks is a fraction of that.
+    An explicit triangular inverse rounds to $\kappa(L_o)$ times the unit roundoff where the
+    substitution is backward stable; on block-tridiagonal test matrices up to a condition
+    number of 3e13 its solves were as accurate as the substitution's (`tests/test_newton.py`).
+    On the CPU the substitution is cheaper (paper-like random members: 29.6 against 26.0 ms
+    an interior-point step)."""
+
+    inverse_blocks: bool = eqx.field(static=True, default=False)
 
     def init(self, D, E):
-        return cyclic_factor(D, E)
+        return cyclic_factor(D, E, inverse=self.inverse_blocks)
 
     def compute(self, state, r):
-        return cyclic_solve(*state, r)
+        return cyclic_solve(*state, r, inverse=self.inverse_blocks)
 
 
 def factor(D, E):
@@ -105,10 +119,11 @@ def solve(L, F, r):
 
 
 def matvec(D, E, x):
-    """H x for the block-tridiagonal H (used in tests and residual checks).  x: (K, b)."""
-    y = jnp.einsum("kij,kj->ki", D, x)
-    y = y.at[1:].add(jnp.einsum("kij,kj->ki", E, x[:-1]))
-    y = y.at[:-1].add(jnp.einsum("kji,kj->ki", E, x[1:]))
+    """H x for the block-tridiagonal H (tests, residual checks, `CyclicReduction`'s
+    refinement).  x: (K, b) or (K, b, nrhs)."""
+    y = jnp.einsum("kij,kj...->ki...", D, x)
+    y = y.at[1:].add(jnp.einsum("kij,kj...->ki...", E, x[:-1]))
+    y = y.at[:-1].add(jnp.einsum("kji,kj...->ki...", E, x[1:]))
     return y
 
 
@@ -124,7 +139,13 @@ def dense(D, E):
     return H
 
 
-def cyclic_factor(D, E):
+def _lower_inverse(L):
+    """$L^{-1}$ of (batched) lower-triangular blocks: one triangular solve with the identity."""
+    eye = jnp.broadcast_to(jnp.eye(L.shape[-1], dtype=L.dtype), L.shape)
+    return jsl.solve_triangular(L, eye, lower=True)
+
+
+def cyclic_factor(D, E, inverse=False):
     r"""The same factorization by block cyclic (odd-even) reduction: O(log K) sequential levels
     instead of K, the same O(K b^3) work (about twice the flops).  Each level eliminates the
     odd-numbered blocks, which are uncoupled from one another: with $L_i L_i^T = D_i$,
@@ -136,41 +157,60 @@ def cyclic_factor(D, E):
     as with `factor`.  The level loop is a Python loop over static sizes: no `while` on the
     device, which is what makes it fast on a GPU.
 
-    Returns (levels, L_root): per level (L_odd, W_a, W_b), and the last block's factor."""
+    Returns (levels, L_root): per level (L_odd, W_a, W_b), and the last block's factor; with
+    `inverse` (`CyclicReduction.inverse_blocks`), $L^{-1}$ in place of each $L$, and the $W$
+    from products with it."""
     levels = []
     while D.shape[0] > 1:
         K, b = D.shape[0], D.shape[1]
         n_o, n_e = K // 2, (K + 1) // 2
         Epad = jnp.concatenate([E, jnp.zeros((1, b, b), D.dtype)], 0)
         Lo = jnp.linalg.cholesky(D[1::2])
-        Wa = jsl.solve_triangular(Lo, E[0::2][:n_o], lower=True)
-        Wb = jsl.solve_triangular(Lo, jnp.swapaxes(Epad[1::2], 1, 2), lower=True)
+        Ea, Eb = E[0::2][:n_o], jnp.swapaxes(Epad[1::2], 1, 2)
+        if inverse:
+            Lo = _lower_inverse(Lo)
+            Wa, Wb = Lo @ Ea, Lo @ Eb
+        else:
+            Wa = jsl.solve_triangular(Lo, Ea, lower=True)
+            Wb = jsl.solve_triangular(Lo, Eb, lower=True)
         WaT, WbT = jnp.swapaxes(Wa, 1, 2), jnp.swapaxes(Wb, 1, 2)
         De = D[0::2].at[:n_o].add(-WaT @ Wa).at[1:].add(-(WbT @ Wb)[: n_e - 1])
         E = -(WbT @ Wa)[: n_e - 1]
         levels.append((Lo, Wa, Wb))
         D = De
-    return tuple(levels), jnp.linalg.cholesky(D[0])
+    root = jnp.linalg.cholesky(D[0])
+    return tuple(levels), (_lower_inverse(root) if inverse else root)
 
 
-def cyclic_solve(levels, L_root, r):
-    """Solve H x = r with the factor of `cyclic_factor`.  r: (K, b) or (K, b, nrhs)."""
+def cyclic_solve(levels, L_root, r, inverse=False):
+    """Solve H x = r with the factor of `cyclic_factor` (made with the same `inverse`).
+    r: (K, b) or (K, b, nrhs)."""
     vec = r.ndim == 2
     if vec:
         r = r[..., None]
+
+    def lower(L, v):  # L^{-1} v (with `inverse`, L holds L^{-1})
+        if inverse:
+            return L @ v
+        return jsl.solve_triangular(L, v, lower=True)
+
+    def upper(L, v):  # L^{-T} v
+        if inverse:
+            return jnp.swapaxes(L, -1, -2) @ v
+        return jsl.solve_triangular(L, v, lower=True, trans="T")
+
     ys = []
     for Lo, Wa, Wb in levels:
         n_o, n_e = Lo.shape[0], (r.shape[0] + 1) // 2
-        y = jsl.solve_triangular(Lo, r[1::2], lower=True)
+        y = lower(Lo, r[1::2])
         WaT, WbT = jnp.swapaxes(Wa, 1, 2), jnp.swapaxes(Wb, 1, 2)
         r = r[0::2].at[:n_o].add(-WaT @ y).at[1:].add(-(WbT @ y)[: n_e - 1])
         ys.append(y)
-    x = jsl.solve_triangular(L_root, jsl.solve_triangular(L_root, r[0], lower=True), lower=True,
-                             trans="T")[None]  # fmt: skip
+    x = upper(L_root, lower(L_root, r[0]))[None]
     for (Lo, Wa, Wb), y in zip(reversed(levels), reversed(ys), strict=True):
         n_o, n_e = Lo.shape[0], x.shape[0]
         x_next = jnp.concatenate([x[1:], jnp.zeros((n_o + 1 - n_e,) + x.shape[1:], x.dtype)], 0)
-        xo = jsl.solve_triangular(Lo, y - Wa @ x[:n_o] - Wb @ x_next[:n_o], lower=True, trans="T")
+        xo = upper(Lo, y - Wa @ x[:n_o] - Wb @ x_next[:n_o])
         K = n_o + n_e
         x = jnp.zeros((K,) + x.shape[1:], x.dtype).at[0::2].set(x).at[1::2].set(xo)
     return x[..., 0] if vec else x
