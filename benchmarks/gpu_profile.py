@@ -9,7 +9,7 @@ Hermite-Simpson segments, float64, the default interior point with `--linear-sol
 `XLA_FLAGS=... python benchmarks/gpu_profile.py` measures a compiler option's cost), called
 once, then called again under `jax.profiler.trace`.  The trace is read back here
 (`jax.profiler.ProfileData`): on the device plane (the host's XLA thunks on a CPU), the kernels'
-summed time per kind (`fusion`, library calls: `blas`, `solver`; `copy`, `other`), the number
+summed time per kind (`kind_of`), the number
 of kernels per step, their mean length, and the busy fraction of the call's span (kernel time
 over wall time: near 1, the card computes; far below, it waits on launches and the host).
 The 25 kernels with the most time are listed with their counts.  Rows merge into `--out` on
@@ -32,12 +32,17 @@ KEYS = ("batch", "steps", "linear_solver", "device", "xla_flags")
 
 
 def kind_of(name: str) -> str:
-    """The kind of a kernel from its (HLO op or kernel) name."""
+    """The kind of a kernel from its (HLO op or kernel) name: `triangular` (solves), `factor`
+    (Cholesky, LU), `product` (matrix products), `copy`, `fusion` (XLA's own kernels) or
+    `other`.  (The rows of 2026-12-24 17:38-17:43 UTC counted cuBLAS's triangular solves under
+    an older `blas` kind with the products, and the factorizations as `solver`.)"""
     n = name.lower()
+    if any(k in n for k in ("trsm", "triangular")):
+        return "triangular"
+    if any(k in n for k in ("potrf", "getrf", "cusolver", "cholesky")):
+        return "factor"
     if any(k in n for k in ("gemm", "cublas", "dot", "matmul")):
-        return "blas"
-    if any(k in n for k in ("potrf", "trsm", "getrf", "cusolver", "cholesky", "triangular")):
-        return "solver"
+        return "product"
     if any(k in n for k in ("memcpy", "memset", "copy")):
         return "copy"
     if "fusion" in n:
