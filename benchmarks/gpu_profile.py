@@ -13,7 +13,7 @@ summed time per kind (`kind_of`), the number
 of kernels per step, their mean length, and the busy fraction of the call's span (kernel time
 over wall time: near 1, the card computes; far below, it waits on launches and the host).
 The 25 kernels with the most time are listed with their counts.  Rows merge into `--out` on
-(batch, steps, linear solver, device, XLA flags).
+(batch, steps, linear solver, `--ipm-options`, device, XLA flags).
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import collections
 import glob
+import json
 import os
 import tempfile
 import time
@@ -28,7 +29,7 @@ import time
 import _common as C
 
 XLA_FLAGS = os.environ.get("XLA_FLAGS", "")  # before `import kdto` adds its CPU flags
-KEYS = ("batch", "steps", "linear_solver", "device", "xla_flags")
+KEYS = ("batch", "steps", "linear_solver", "ipm_options", "device", "xla_flags")
 
 
 def kind_of(name: str) -> str:
@@ -106,6 +107,8 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=1024)
     ap.add_argument("--steps", type=int, default=30, help="InteriorPoint max_iterations")
     ap.add_argument("--linear-solver", default="cyclic", choices=C.LINEAR_SOLVERS)
+    ap.add_argument("--ipm-options", default="{}",
+                    help='more InteriorPoint fields, JSON (e.g. \'{"inertia_zero_first": false}\')')  # fmt: skip
     ap.add_argument("--out", default=str(C.RESULTS / "gpu_profile.json"))
     a = ap.parse_args(argv)
     jax = C.setup_jax("float64")
@@ -116,7 +119,7 @@ def main(argv=None):
     meta = C.machine(jax)
     solver = C.make_solver(
         "ipm", linear_solver=a.linear_solver, max_iterations=a.steps, constraint_tol=None,
-        optimality_tol=None, ipm_options={},
+        optimality_tol=None, ipm_options=json.loads(a.ipm_options),
     )  # fmt: skip
     t0 = time.perf_counter()
     sc = kdto.detumble.scenarios.get(f"random-{a.batch}")
@@ -142,6 +145,7 @@ def main(argv=None):
         "batch": a.batch,
         "steps": steps,
         "linear_solver": a.linear_solver,
+        "ipm_options": a.ipm_options,
         "device": meta["device"],
         "xla_flags": XLA_FLAGS,
         "build_s": build_s,
