@@ -119,11 +119,10 @@ def solve(L, F, r):
 
 
 def matvec(D, E, x):
-    """H x for the block-tridiagonal H (tests, residual checks, `CyclicReduction`'s
-    refinement).  x: (K, b) or (K, b, nrhs)."""
-    y = jnp.einsum("kij,kj...->ki...", D, x)
-    y = y.at[1:].add(jnp.einsum("kij,kj...->ki...", E, x[:-1]))
-    y = y.at[:-1].add(jnp.einsum("kji,kj...->ki...", E, x[1:]))
+    """H x for the block-tridiagonal H (used in tests and residual checks).  x: (K, b)."""
+    y = jnp.einsum("kij,kj->ki", D, x)
+    y = y.at[1:].add(jnp.einsum("kij,kj->ki", E, x[:-1]))
+    y = y.at[:-1].add(jnp.einsum("kji,kj->ki", E, x[1:]))
     return y
 
 
