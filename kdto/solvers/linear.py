@@ -60,12 +60,12 @@ class CyclicReduction(AbstractLinearSolver):
     the identity per level) instead of $L_o$, so that the rest of the factorization and every
     solve are matrix products, not triangular solves.  For GPUs: in a batch of 1,024
     detumbling problems on an H200, cuBLAS's batched triangular solve of 48 x 48 blocks took
-    374 us a call and 36 % of an interior-point step (`benchmarks/gpu_profile.py`,
+    374 us a call, 36 % of an interior-point step's kernel time (`benchmarks/gpu_profile.py`,
     benchmarks/RESULTS.md), where a batched product of the same blocks is a fraction of that.
     An explicit triangular inverse rounds to $\kappa(L_o)$ times the unit roundoff where the
     substitution is backward stable; on block-tridiagonal test matrices up to a condition
     number of 3e13 its solves were as accurate as the substitution's (`tests/test_newton.py`).
-    On the CPU the substitution is cheaper (paper-like random members: 29.6 against 26.0 ms
+    On the CPU the substitution is cheaper (random-64's first 32 members: 29.6 against 26.0 ms
     an interior-point step)."""
 
     inverse_blocks: bool = eqx.field(static=True, default=False)
