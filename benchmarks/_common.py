@@ -43,7 +43,8 @@ def setup_jax(dtype: str = "float64"):
 #: "inner": the interior point, the augmented Lagrangian with barrier Newton or L-BFGS.
 INNER = ("ipm", "newton", "lbfgs")
 #: `--linear-solver`: the KKT factorization, block Cholesky (a scan) or cyclic reduction of
-#: the condensed matrix (`cyclic-inverse`: with `inverse_blocks=True`), or the stage-wise factorization of the augmented one (`Riccati`, one
+#: the condensed matrix (`cyclic-inverse`: with `inverse_blocks=True`), or the stage-wise
+#: factorization of the augmented one (`Riccati`, one
 #: refinement step; interior point only).
 LINEAR_SOLVERS = ("scan", "cyclic", "cyclic-inverse", "riccati")
 

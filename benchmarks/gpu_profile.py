@@ -8,10 +8,10 @@ Hermite-Simpson segments, float64, the default interior point with `--linear-sol
 `--steps` steps) is compiled ahead of time (`compile_s`, with the process's `XLA_FLAGS`, so
 `XLA_FLAGS=... python benchmarks/gpu_profile.py` measures a compiler option's cost), called
 once, then called again under `jax.profiler.trace`.  The trace is read back here
-(`jax.profiler.ProfileData`): on the device plane (the host's XLA thunks on a CPU), the kernels'
-summed time per kind (`kind_of`), the number
-of kernels per step, their mean length, and the busy fraction of the call's span (kernel time
-over wall time: near 1, the card computes; far below, it waits on launches and the host).
+(`jax.profiler.ProfileData`): on the device plane (the host's XLA thunks on a CPU), the
+kernels' summed time per kind (`kind_of`), the number of kernels per step, their mean length,
+and the busy fraction of the call (kernel time over wall time: near 1, the card computes; far
+below, it waits on launches and the host).
 The 25 kernels with the most time are listed with their counts.  Rows merge into `--out` on
 (batch, steps, linear solver, `--ipm-options`, device, XLA flags).
 """
@@ -108,7 +108,8 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=30, help="InteriorPoint max_iterations")
     ap.add_argument("--linear-solver", default="cyclic", choices=C.LINEAR_SOLVERS)
     ap.add_argument("--ipm-options", default="{}",
-                    help='more InteriorPoint fields, JSON (e.g. \'{"inertia_zero_first": false}\')')  # fmt: skip
+                    help="more InteriorPoint fields, JSON, e.g. "
+                         '\'{"inertia_zero_first": false}\'')  # fmt: skip
     ap.add_argument("--out", default=str(C.RESULTS / "gpu_profile.json"))
     a = ap.parse_args(argv)
     jax = C.setup_jax("float64")
@@ -158,11 +159,12 @@ def main(argv=None):
         "host_cpu": meta["host_cpu"],
         "jax": meta["jax"],
     }
+    kinds = {k: round(v, 3) for k, v in prof.get("by_kind_s", {}).items()}
     print(
         f"  {steps} steps in {wall:.2f} s ({row['ms_per_batch_step']:.1f} ms a step): "
         f"{prof.get('kernels_per_step', 0):.0f} kernels a step, mean "
         f"{prof.get('mean_kernel_us', 0):.1f} us, busy {prof.get('busy_fraction_of_wall') or 0:.2f}"
-        f" of the wall; by kind { ({k: round(v, 3) for k, v in prof.get('by_kind_s', {}).items()}) }",
+        f" of the wall; by kind {kinds}",
         flush=True,
     )
     for t in prof.get("top", [])[:12]:

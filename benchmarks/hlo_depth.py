@@ -348,8 +348,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--problem", choices=["paper-4.1", "block"], default="paper-4.1")
     ap.add_argument("--segments", type=int, nargs="+", default=[50])
-    ap.add_argument("--linear-solver", choices=["scan", "cyclic", "cyclic-inverse", "riccati"], nargs="+",
-                    default=["scan"])  # fmt: skip
+    ap.add_argument("--linear-solver", choices=["scan", "cyclic", "cyclic-inverse", "riccati"],
+                    nargs="+", default=["scan"])  # fmt: skip
     ap.add_argument("--dtype", choices=["float64", "float32"], default="float64")
     ap.add_argument("--ipm-options", default="{}",
                     help='more InteriorPoint fields, JSON (e.g. \'{"barrier_update": "monotone"}\')')  # fmt: skip

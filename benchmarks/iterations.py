@@ -170,7 +170,8 @@ def main(argv=None):
     ap.add_argument("--kdto-options", default="{}", help="InteriorPoint(**options), JSON")
     ap.add_argument("--baseline", action="store_true",
                     help="the solver before issue 19's change (inertia_zero_first=False)")  # fmt: skip
-    ap.add_argument("--linear-solver", choices=("scan", "cyclic", "cyclic-inverse", "riccati", "riccati1", "riccati2"), default="scan",
+    ap.add_argument("--linear-solver", default="scan",
+                    choices=("scan", "cyclic", "cyclic-inverse", "riccati", "riccati1", "riccati2"),
                     help="the KKT factorization: BlockCholesky (default), CyclicReduction, "
                          "Riccati (the augmented system, defects exact; riccati1/2: with 1/2 "
                          "refinement steps)")  # fmt: skip
