@@ -12,8 +12,10 @@ once, then called again under `jax.profiler.trace`.  The trace is read back here
 kernels' summed time per kind (`kind_of`), the number of kernels per step, their mean length,
 and the busy fraction of the call (kernel time over wall time: near 1, the card computes; far
 below, it waits on launches and the host).
-The 25 kernels with the most time are listed with their counts.  Rows merge into `--out` on
-(batch, steps, linear solver, `--ipm-options`, device, XLA flags).
+The 25 kernels with the most time are listed with their counts, and the time is also summed
+by how often an HLO op ran (`by_count_s`: an op run once a step is in the step's straight-line
+part, one run more often is in the inertia correction's or the line search's loop).  Rows
+merge into `--out` on (batch, steps, linear solver, `--ipm-options`, device, XLA flags).
 """
 
 from __future__ import annotations
@@ -61,6 +63,9 @@ def summarize(path: str, steps: int, wall_s: float) -> dict:
     if not on_device:
         planes = [p for p in pd.planes if p.name == "/host:CPU"]
     spans, by_name, counts = [], collections.Counter(), collections.Counter()
+    # Per HLO op where the event names it (the CPU's thunks, and most GPU kernels): how often
+    # it ran tells which loop it is in (once a step; once a shift-search or line-search trial).
+    op_t, op_n = collections.Counter(), collections.Counter()
     for plane in planes:
         for line in plane.lines:
             if not on_device and not line.name.startswith("tf_XLA"):
@@ -72,6 +77,9 @@ def summarize(path: str, steps: int, wall_s: float) -> dict:
                 name = str(stats.get("hlo_op", ev.name)) if not on_device else ev.name
                 by_name[name] += ev.duration_ns
                 counts[name] += 1
+                op = str(stats.get("hlo_op", name))
+                op_t[op] += ev.duration_ns
+                op_n[op] += 1
                 spans.append((ev.start_ns, ev.start_ns + ev.duration_ns))
     spans.sort()
     busy, end = 0.0, -float("inf")
@@ -82,6 +90,9 @@ def summarize(path: str, steps: int, wall_s: float) -> dict:
     kinds = collections.Counter()
     for name, t in by_name.items():
         kinds[kind_of(name)] += t
+    by_count = collections.Counter()
+    for op, t in op_t.items():
+        by_count[op_n[op]] += t
     total = sum(by_name.values())
     n = sum(counts.values())
     span = (spans[-1][1] - spans[0][0]) if spans else 0.0
@@ -95,6 +106,8 @@ def summarize(path: str, steps: int, wall_s: float) -> dict:
         "busy_fraction_of_wall": busy * 1e-9 / wall_s if wall_s else None,
         "mean_kernel_us": total / max(n, 1) * 1e-3,
         "by_kind_s": {k: t * 1e-9 for k, t in kinds.most_common()},
+        # {runs of an op in the profiled call: seconds of the ops that ran that often}, top 12.
+        "by_count_s": {str(c): t * 1e-9 for c, t in by_count.most_common(12)},
         "top": [
             {"name": k[:120], "s": t * 1e-9, "count": counts[k], "mean_us": t / counts[k] * 1e-3}
             for k, t in by_name.most_common(25)

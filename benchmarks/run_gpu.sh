@@ -11,8 +11,9 @@
 #     --linear-solver riccati: the factorization float32 converges with, RESULTS.md).
 #
 # profile: benchmarks/gpu_profile.py (the batch of BATCH_PR members, default 1024, PR_STEPS
-# steps, default 30, per linear solver in PR_SOLVERS, default "cyclic", InteriorPoint fields
-# PR_OPTIONS, JSON, default none: compile time, step time
+# steps, default 30, per linear solver in PR_SOLVERS, default "cyclic", and per set of
+# InteriorPoint fields in PR_OPTIONS ("|"-separated JSON objects, default "{}"): compile time,
+# step time
 # and where the step's kernel time goes) once per XLA flag set in FLAG_SETS ("|"-separated, `default` = XLA's defaults; default
 # "--xla_gpu_autotune_level=0|default"), each in a fresh process, in turn, within the step's
 # seconds; rows to gpu_profile.json.
@@ -76,12 +77,16 @@ for arg in "$@"; do
       for fl in "${sets[@]}"; do
         [ "$fl" = default ] && fl=""
         for ls in ${PR_SOLVERS:-cyclic}; do
-          share=$((end - $(date +%s)))
-          [ "$share" -lt 20 ] && break
-          echo "--- $ls, XLA_FLAGS='$fl' (timeout $share s) $(date -u +%H:%M:%S)" | log
-          XLA_FLAGS="$fl" timeout "$share" python3 benchmarks/gpu_profile.py --batch ${BATCH_PR:-1024} \
-            --steps ${PR_STEPS:-30} --linear-solver $ls --ipm-options "${PR_OPTIONS:-{\}}" 2>&1 | log
-          save
+          IFS='|' read -r -a opts <<<"${PR_OPTIONS:-{\}}"
+          for op in "${opts[@]}"; do
+            share=$((end - $(date +%s)))
+            [ "$share" -lt 20 ] && break 2
+            echo "--- $ls $op, XLA_FLAGS='$fl' (timeout $share s) $(date -u +%H:%M:%S)" | log
+            XLA_FLAGS="$fl" timeout "$share" python3 benchmarks/gpu_profile.py \
+              --batch ${BATCH_PR:-1024} --steps ${PR_STEPS:-30} --linear-solver $ls \
+              --ipm-options "$op" 2>&1 | log
+            save
+          done
         done
       done ;;
     simulate)

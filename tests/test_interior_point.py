@@ -149,6 +149,40 @@ def test_batch_with_an_infeasible_member_leaves_the_others_unchanged():
     np.testing.assert_allclose(float(one.cost), float(good.cost[5]), rtol=1e-8)
 
 
+def test_compacted_inertia_correction_gives_the_loop_answer(monkeypatch):
+    """`inertia_chunk` (`kdto.solvers.shift_search`): a batch whose later shift attempts run on
+    one member at a time returns, member by member, what every member attempting every time
+    returns; the infeasible member's failed line searches force searches of several attempts,
+    so the compacted rounds run (counted here: a test that counts nothing could pass with the
+    rule never used).  (`Riccati()` shares `search`; on this batch it never needs a second
+    attempt, so it is not the one tested here.)"""
+    from kdto.solvers import shift_search
+
+    attempts = []
+
+    def counted(*args, **kw):
+        out = shift_search.search(*args, **kw)
+        jax.debug.callback(lambda k: attempts.append(np.max(np.asarray(k))), out[3])
+        return out
+
+    monkeypatch.setattr(barrier, "search", counted)
+    p = _batch_params()
+    p = {"xf": p["xf"], "umax": p["umax"].at[3].set(3.0)}  # member 3 is infeasible
+    runs = {}
+    for chunk in (1 / 8, 1.0):
+        solver = kdto.InteriorPoint(inertia_chunk=chunk)
+        attempts.clear()
+        runs[chunk] = kdto.solve_batch(BLOCK_P, p, num_segments=N_SEG, solver=solver)
+        assert max(attempts) >= 3
+    a, b = runs[1 / 8], runs[1.0]
+    np.testing.assert_array_equal(np.asarray(a.status), np.asarray(b.status))
+    np.testing.assert_array_equal(np.asarray(a.iterations.outer), np.asarray(b.iterations.outer))
+    for field in ("cost", "T", "x", "u"):
+        np.testing.assert_allclose(
+            np.asarray(getattr(a, field)), np.asarray(getattr(b, field)), rtol=1e-12, atol=1e-12
+        )
+
+
 def test_gradient_through_the_optimum_matches_the_analytic_derivative():
     """J*(xf) = 12 xf^2 for the block move: dJ*/dxf = 24 xf, by implicit differentiation of
     the interior point's KKT point."""

@@ -14,6 +14,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from kdto.solvers.shift_search import search
+
 _DELTA_MIN = 1e-10
 _TRIES = 20
 _TAU = 0.995
@@ -122,8 +124,9 @@ def next_shift(delta, delta_prev, try_zero=None):
 
 
 def regularized_step(
-    nlp, system, sigma, hold, g, delta_prev, return_factor=False, try_zero=None, extra=None
-):
+    nlp, system, sigma, hold, g, delta_prev, return_factor=False, try_zero=None, extra=None,
+    chunk=1.0
+):  # fmt: skip
     r"""Solve $(H + \Sigma + \delta I) d = -g$ on the stage-structured `system` with the smallest
     shift $\delta$ (tried upwards eightfold from a third of `delta_prev`) for which the factor is
     finite and $d$ a descent direction; `hold` marks variables kept fixed ($d = 0$ there).
@@ -138,7 +141,10 @@ def regularized_step(
 
     `extra`: a second right-hand side solved with the same factor in the same substitution
     sweeps (the adaptive barrier's derivative of the step, `kdto.solvers.adaptive_barrier`):
-    then also returns $-(H + \Sigma + \delta I)^{-1}$ `extra` after `ok`, at no extra depth."""
+    then also returns $-(H + \Sigma + \delta I)^{-1}$ `extra` after `ok`, at no extra depth.
+
+    `chunk`: under `vmap`, the fraction of the batch each attempt after the first factors
+    (`kdto.solvers.shift_search`)."""
     bZ, bT = nlp.split(sigma)
     hZ, hT = nlp.split(hold)
     system = eqx.tree_at(
@@ -153,8 +159,8 @@ def regularized_step(
     rhs = g if extra is None else jnp.stack([g, extra])
     gZ, gT = jax.vmap(nlp.split)(rhs) if extra is not None else nlp.split(g)
 
-    def body(t):
-        delta, _, _, k, _ = t
+    def attempt(ops, delta):
+        system, gZ, gT, g, hold, _, _ = ops
         fac = system.factor(delta)
         if extra is None:
             dZ, dT = fac.solve(-gZ, -gT)
@@ -162,17 +168,14 @@ def regularized_step(
             dZ, dT = jax.vmap(fac.solve)(-gZ, -gT)
         d = jnp.where(hold, 0.0, nlp.join(dZ, dT) if extra is None else jax.vmap(nlp.join)(dZ, dT))
         d_g = d if extra is None else d[0]
-        ok = jnp.all(jnp.isfinite(d_g)) & (jnp.dot(g, d_g) < 0)
-        return jnp.where(ok, delta, next_shift(delta, delta_prev, try_zero)), d, ok, k + 1, fac
+        return jnp.all(jnp.isfinite(d_g)) & (jnp.dot(g, d_g) < 0), (d, fac)
 
-    delta0 = first_shift(delta_prev, try_zero)
-    fac0 = jax.tree_util.tree_map(
-        lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(system.factor, delta0)
-    )
-    delta, d, ok, _, fac = jax.lax.while_loop(
-        lambda t: ~t[2] & (t[3] < _TRIES),
-        body,
-        (delta0, jnp.zeros_like(rhs), jnp.bool_(False), jnp.zeros((), jnp.int32), fac0),
+    def schedule(ops, delta):
+        return next_shift(delta, ops[5], None if try_zero is None else ops[6])
+
+    ops = (system, gZ, gT, g, hold, delta_prev, jnp.bool_(False) if try_zero is None else try_zero)
+    delta, (d, fac), ok, _ = search(
+        attempt, schedule, ops, first_shift(delta_prev, try_zero), _TRIES, chunk
     )
     if extra is not None:
         d, d_extra = d[0], d[1]

@@ -227,6 +227,12 @@ class InteriorPoint(AbstractSolver):
     - `inertia_zero_first`: each step first tries no inertia-correction shift ($\\delta = 0$,
       IPOPT's IC-1; module docstring); `False`: the step starts from a third of the last
       step's shift, so a shift once needed decays over several iterations;
+    - `inertia_chunk`: in a batch (under `vmap`), the fraction of the batch that each
+      inertia-correction attempt after a step's first one factors: the members still
+      searching for a shift, compacted (`kdto.solvers.shift_search`); 1: every member at every
+      attempt, as a vmapped `while_loop` does.  The answer is the same either way.  Default
+      0.25: random-1024's batch 1.37x faster on an H100 than with 1 (on the CPU at B = 64, a
+      step 1.5x; 0.0625 there 1.6x; `benchmarks/RESULTS.md`);
     - `bound_multiplier_init`: the bound multipliers (of $z$'s bounds and of the path
       slacks) of a cold start: a number is IPOPT's `bound_mult_init_val` (IPOPT's default 1);
       `None` centres each on the barrier weight, $\\nu = \\beta/(z - l)$, so the first
@@ -288,6 +294,7 @@ class InteriorPoint(AbstractSolver):
     max_linesearch: int = eqx.field(static=True, default=25)
     warm_barrier: float = eqx.field(static=True, default=1e-6)
     inertia_zero_first: bool = eqx.field(static=True, default=True)
+    inertia_chunk: float = eqx.field(static=True, default=0.25)
     bound_multiplier_init: float | None | str = eqx.field(static=True, default="auto")
     watchdog_trigger: int = eqx.field(static=True, default=5)
     watchdog_trials: int = eqx.field(static=True, default=3)
@@ -307,6 +314,10 @@ class InteriorPoint(AbstractSolver):
         check_positive(self, "watchdog_trials", integer=True)
         if self.bound_multiplier_init not in (None, "auto"):
             check_positive(self, "bound_multiplier_init")
+        if not (isinstance(self.inertia_chunk, (int, float)) and 0 < self.inertia_chunk <= 1):
+            raise ValueError(
+                f"InteriorPoint.inertia_chunk must be in (0, 1]; got {self.inertia_chunk!r}"
+            )
         if self.barrier_update not in (None, "monotone", "adaptive"):
             raise ValueError(
                 "InteriorPoint.barrier_update must be None, 'monotone' or 'adaptive'; got "
@@ -633,6 +644,7 @@ class InteriorPoint(AbstractSolver):
             dz, dy_def, delta, ok_dir, resolve_kkt = regularized_kkt_step(
                 nlp, system, sig, held, rhs, defect_rows(c_k), st.delta,
                 jnp.bool_(False) if try_zero is None else try_zero, self.linear_solver,
+                self.inertia_chunk,
             )  # fmt: skip
 
             def resolve(r, c_vec):
@@ -641,7 +653,7 @@ class InteriorPoint(AbstractSolver):
             # The adaptive barrier's second right-hand side rides in the same sweeps.
             d1 = regularized_step(
                 nlp, system, sig, held, rhs, st.delta, return_factor=True, try_zero=try_zero,
-                extra=rhs1,
+                extra=rhs1, chunk=self.inertia_chunk,
             )  # fmt: skip
             dz, delta, ok_dir, resolve_cond = d1[:4]
             d1 = d1[4] if adaptive else None

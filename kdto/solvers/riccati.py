@@ -60,6 +60,7 @@ import jax.scipy.linalg as jsl
 import numpy as np
 
 from kdto.solvers.barrier import _TRIES, first_shift, next_shift
+from kdto.solvers.shift_search import search
 
 
 class Riccati(eqx.Module):
@@ -385,15 +386,18 @@ class RiccatiFactor(eqx.Module):
 
 
 def regularized_kkt_step(
-    nlp, system: KKTBlocks, sigma, hold, g, c_def, delta_prev, try_zero, solver: Riccati
-):
+    nlp, system: KKTBlocks, sigma, hold, g, c_def, delta_prev, try_zero, solver: Riccati,
+    chunk=1.0
+):  # fmt: skip
     r"""The interior point's step on the augmented system: solve
     $\begin{pmatrix} H + \Sigma + \delta I & J^T \\ J & 0 \end{pmatrix} (d, d_y) = -(g, c)$
     ($c$ the defect rows, (N, r)) with IPOPT's inertia correction, as
     `kdto.solvers.barrier.regularized_step` does for the condensed matrix: $\delta = 0$ first
     where `try_zero`, then $\delta_{last}/3$ or $10^{-4}$, then eightfold (hundredfold without
     a $\delta_{last}$) until the factor exists.  `hold` marks variables kept fixed.  Returns
-    (d, d_y, delta, ok, resolve); `resolve(r, c)` solves the same system for another pair."""
+    (d, d_y, delta, ok, resolve); `resolve(r, c)` solves the same system for another pair.
+    `chunk`: under `vmap`, the fraction of the batch each attempt after the first factors
+    (`kdto.solvers.shift_search`)."""
     bZ, bT = nlp.split(sigma)
     hZ, hT = nlp.split(hold)
     system = system.shifted(bZ, bT if nlp.free_time else 0.0)
@@ -405,23 +409,20 @@ def regularized_kkt_step(
         xZ, xy, xT = solver.solve(system, delta, fac, -rZ, -ry, -rT)
         return jnp.where(hold, 0.0, nlp.join(xZ, xT)), xy
 
-    def body(t):
-        delta, _, _, _, k, _ = t
+    def attempt(ops, delta):
+        system, gZ, gT, c_def, hold, _, _ = ops
         fac = system.factor(delta)
-        d, dy = solve_with(fac, delta, gZ, gT, c_def)
-        ok = fac.ok() & jnp.all(jnp.isfinite(d)) & jnp.all(jnp.isfinite(dy))
-        return jnp.where(ok, delta, next_shift(delta, delta_prev, try_zero)), d, dy, ok, k + 1, fac
+        xZ, xy, xT = solver.solve(system, delta, fac, -gZ, -c_def, -gT)
+        d, dy = jnp.where(hold, 0.0, nlp.join(xZ, xT)), xy
+        return fac.ok() & jnp.all(jnp.isfinite(d)) & jnp.all(jnp.isfinite(dy)), (d, dy, fac)
 
-    delta0 = first_shift(delta_prev, try_zero)
-    fac0 = jax.tree_util.tree_map(
-        lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(system.factor, delta0)
+    def schedule(ops, delta):
+        return next_shift(delta, ops[5], ops[6])
+
+    ops = (system, gZ, gT, c_def, hold, delta_prev, try_zero)
+    delta, (d, dy, fac), ok, _ = search(
+        attempt, schedule, ops, first_shift(delta_prev, try_zero), _TRIES, chunk
     )
-    delta, d, dy, ok, _, fac = jax.lax.while_loop(
-        lambda t: ~t[3] & (t[4] < _TRIES),
-        body,
-        (delta0, jnp.zeros_like(g), jnp.zeros_like(c_def), jnp.bool_(False),
-         jnp.zeros((), jnp.int32), fac0),
-    )  # fmt: skip
 
     def resolve(r, c):
         """-K^{-1} (r, c) with the same factor: (d, d_y)."""
