@@ -405,15 +405,15 @@ def regularized_kkt_step(
     system = system.restricted(hZ, hT if nlp.free_time else True, jnp.ones_like(bZ), one)
     gZ, gT = nlp.split(g)
 
-    def solve_with(fac, delta, rZ, rT, ry):
+    def solve_with(system, hold, fac, delta, rZ, rT, ry):
         xZ, xy, xT = solver.solve(system, delta, fac, -rZ, -ry, -rT)
         return jnp.where(hold, 0.0, nlp.join(xZ, xT)), xy
 
     def attempt(ops, delta):
+        # Everything traced comes in through `ops` (`search`'s batching rule sees no closure).
         system, gZ, gT, c_def, hold, _, _ = ops
         fac = system.factor(delta)
-        xZ, xy, xT = solver.solve(system, delta, fac, -gZ, -c_def, -gT)
-        d, dy = jnp.where(hold, 0.0, nlp.join(xZ, xT)), xy
+        d, dy = solve_with(system, hold, fac, delta, gZ, gT, c_def)
         return fac.ok() & jnp.all(jnp.isfinite(d)) & jnp.all(jnp.isfinite(dy)), (d, dy, fac)
 
     def schedule(ops, delta):
@@ -427,6 +427,6 @@ def regularized_kkt_step(
     def resolve(r, c):
         """-K^{-1} (r, c) with the same factor: (d, d_y)."""
         rZ, rT = nlp.split(r)
-        return solve_with(fac, delta, rZ, rT, c)
+        return solve_with(system, hold, fac, delta, rZ, rT, c)
 
     return jnp.where(ok, d, -g), jnp.where(ok, dy, 0.0), delta, ok, resolve
