@@ -61,3 +61,24 @@ def test_unbatched_operands_and_nested_vmap():
         _, _, _, k1 = search(attempt, schedule, (THRESHOLDS[i], x), jnp.zeros(()), TRIES)
         assert int(shared[3][i]) == int(k1)
         assert int(nested[3][0, i]) == int(k1) and int(nested[3][1, 11 - i]) == int(k1)
+
+
+@pytest.mark.parametrize("chunk", [1 / 12, 1.0])
+def test_inactive_members_stop_after_the_batch_wide_first_attempt(chunk):
+    """A member marked inactive (done, its step discarded) makes only the first attempt, which
+    the whole batch makes; the others get what they get alone."""
+    x = jnp.ones((12, 3))
+    active = jnp.arange(12) % 3 != 0  # members 0, 3, 6, 9 inactive (3 and 9 need many)
+    _, _, ok, k = jax.vmap(
+        lambda t, xi, a: search(attempt, schedule, (t, xi), jnp.zeros(()), TRIES, chunk, a)
+    )(THRESHOLDS, x, active)
+    for i in range(12):
+        _, _, ok1, k1 = alone(i, x, chunk)
+        if bool(active[i]):
+            assert int(k[i]) == int(k1) and bool(ok[i]) == bool(ok1)
+        else:
+            assert int(k[i]) == 1
+    # Alone, an inactive search makes no attempt.
+    _, _, ok0, k0 = search(attempt, schedule, (THRESHOLDS[3], x[3]), jnp.zeros(()), TRIES,
+                           active=False)  # fmt: skip
+    assert int(k0) == 0 and not bool(ok0)

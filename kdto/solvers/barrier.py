@@ -125,7 +125,7 @@ def next_shift(delta, delta_prev, try_zero=None):
 
 def regularized_step(
     nlp, system, sigma, hold, g, delta_prev, return_factor=False, try_zero=None, extra=None,
-    chunk=1.0
+    chunk=1.0, active=None
 ):  # fmt: skip
     r"""Solve $(H + \Sigma + \delta I) d = -g$ on the stage-structured `system` with the smallest
     shift $\delta$ (tried upwards eightfold from a third of `delta_prev`) for which the factor is
@@ -143,8 +143,8 @@ def regularized_step(
     sweeps (the adaptive barrier's derivative of the step, `kdto.solvers.adaptive_barrier`):
     then also returns $-(H + \Sigma + \delta I)^{-1}$ `extra` after `ok`, at no extra depth.
 
-    `chunk`: under `vmap`, the fraction of the batch each attempt after the first factors
-    (`kdto.solvers.shift_search`)."""
+    `chunk`: under `vmap`, the fraction of the batch each attempt after the first factors;
+    `active`: false for a member whose result will be discarded (`kdto.solvers.shift_search`)."""
     bZ, bT = nlp.split(sigma)
     hZ, hT = nlp.split(hold)
     system = eqx.tree_at(
@@ -175,7 +175,7 @@ def regularized_step(
 
     ops = (system, gZ, gT, g, hold, delta_prev, jnp.bool_(False) if try_zero is None else try_zero)
     delta, (d, fac), ok, _ = search(
-        attempt, schedule, ops, first_shift(delta_prev, try_zero), _TRIES, chunk
+        attempt, schedule, ops, first_shift(delta_prev, try_zero), _TRIES, chunk, active
     )
     if extra is not None:
         d, d_extra = d[0], d[1]

@@ -638,13 +638,15 @@ class InteriorPoint(AbstractSolver):
         # The adaptive barrier's step is affine in the weight: its right-hand side's derivative.
         rhs1 = self._rhs_per_barrier(nlp, vjp, z, s, f, c, held, flo, fhi) if adaptive else None
         # IPOPT's inertia correction tries delta = 0 first (`regularized_step`); after a failed
-        # line search the next step starts from the raised shift instead.
+        # line search the next step starts from the raised shift instead.  A member already
+        # done (stepped and discarded by a vmapped loop) takes no place in the search's
+        # compacted rounds (`active`, `kdto.solvers.shift_search`).
         try_zero = (st.fails == 0) if self.inertia_zero_first else None
         if exact:
             dz, dy_def, delta, ok_dir, resolve_kkt = regularized_kkt_step(
                 nlp, system, sig, held, rhs, defect_rows(c_k), st.delta,
                 jnp.bool_(False) if try_zero is None else try_zero, self.linear_solver,
-                self.inertia_chunk,
+                self.inertia_chunk, ~st.done,
             )  # fmt: skip
 
             def resolve(r, c_vec):
@@ -653,7 +655,7 @@ class InteriorPoint(AbstractSolver):
             # The adaptive barrier's second right-hand side rides in the same sweeps.
             d1 = regularized_step(
                 nlp, system, sig, held, rhs, st.delta, return_factor=True, try_zero=try_zero,
-                extra=rhs1, chunk=self.inertia_chunk,
+                extra=rhs1, chunk=self.inertia_chunk, active=~st.done,
             )  # fmt: skip
             dz, delta, ok_dir, resolve_cond = d1[:4]
             d1 = d1[4] if adaptive else None

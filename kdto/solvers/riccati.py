@@ -387,7 +387,7 @@ class RiccatiFactor(eqx.Module):
 
 def regularized_kkt_step(
     nlp, system: KKTBlocks, sigma, hold, g, c_def, delta_prev, try_zero, solver: Riccati,
-    chunk=1.0
+    chunk=1.0, active=None
 ):  # fmt: skip
     r"""The interior point's step on the augmented system: solve
     $\begin{pmatrix} H + \Sigma + \delta I & J^T \\ J & 0 \end{pmatrix} (d, d_y) = -(g, c)$
@@ -396,8 +396,8 @@ def regularized_kkt_step(
     where `try_zero`, then $\delta_{last}/3$ or $10^{-4}$, then eightfold (hundredfold without
     a $\delta_{last}$) until the factor exists.  `hold` marks variables kept fixed.  Returns
     (d, d_y, delta, ok, resolve); `resolve(r, c)` solves the same system for another pair.
-    `chunk`: under `vmap`, the fraction of the batch each attempt after the first factors
-    (`kdto.solvers.shift_search`)."""
+    `chunk`: under `vmap`, the fraction of the batch each attempt after the first factors;
+    `active`: false for a member whose result will be discarded (`kdto.solvers.shift_search`)."""
     bZ, bT = nlp.split(sigma)
     hZ, hT = nlp.split(hold)
     system = system.shifted(bZ, bT if nlp.free_time else 0.0)
@@ -421,7 +421,7 @@ def regularized_kkt_step(
 
     ops = (system, gZ, gT, c_def, hold, delta_prev, try_zero)
     delta, (d, dy, fac), ok, _ = search(
-        attempt, schedule, ops, first_shift(delta_prev, try_zero), _TRIES, chunk
+        attempt, schedule, ops, first_shift(delta_prev, try_zero), _TRIES, chunk, active
     )
 
     def resolve(r, c):

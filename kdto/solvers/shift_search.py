@@ -47,6 +47,7 @@ def search(
     delta0,
     tries: int,
     chunk: float = 0.25,
+    active=None,
 ):
     r"""The first $\delta$ of the schedule `delta0`, `schedule(ops, delta0)`, ... for which
     `attempt(ops, delta) -> (ok, out)` succeeds, within `tries` attempts.
@@ -55,7 +56,12 @@ def search(
     the one after it), that attempt's `out`, whether one succeeded, and the number of attempts.
     `attempt` and `schedule` are pure functions of the operands `ops` (a pytree of arrays) and
     the shift; under `vmap`, attempts after the first run on `ceil(chunk * B)` members at a time
-    (module docstring)."""
+    (module docstring).
+
+    `active` (a boolean; `None`: true): where false the search does not run on (a batch
+    member that is already done, whose step a vmapped loop computes and discards, takes no
+    place in the compacted rounds); its results are then not to be used (alone: no attempt;
+    in a batch: the first one, which the whole batch makes)."""
     out_shape = jax.eval_shape(attempt, ops, delta0)[1]
     body, searching = _attempts(attempt, schedule, tries)
 
@@ -63,17 +69,18 @@ def search(
         return jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), out_shape)
 
     @jax.custom_batching.custom_vmap
-    def run(ops, delta0):
+    def run(ops, delta0, active):
         init = (delta0, zeros(), jnp.bool_(False), jnp.zeros((), jnp.int32))
-        return jax.lax.while_loop(searching, lambda c: body(ops, c), init)
+        return jax.lax.while_loop(lambda c: searching(c) & active, lambda c: body(ops, c), init)
 
     @run.def_vmap
-    def run_batched(axis_size, in_batched, ops, delta0):
-        ops_b, d_b = in_batched
-        ops = jax.tree_util.tree_map(
-            lambda a, b: a if b else jnp.broadcast_to(a, (axis_size, *jnp.shape(a))), ops, ops_b
-        )
-        delta0 = delta0 if d_b else jnp.broadcast_to(delta0, (axis_size,))
+    def run_batched(axis_size, in_batched, ops, delta0, active):
+        def batch(a, b):
+            return a if b else jnp.broadcast_to(a, (axis_size, *jnp.shape(a)))
+
+        ops_b, d_b, a_b = in_batched
+        ops = jax.tree_util.tree_map(batch, ops, ops_b)
+        delta0, active = batch(delta0, d_b), batch(active, a_b)
         m = max(1, min(axis_size, math.ceil(chunk * axis_size)))
         batched = lambda c: jax.tree_util.tree_map(lambda _: True, c)  # noqa: E731
         init = (delta0, jax.vmap(lambda _: zeros())(delta0), jnp.zeros(axis_size, bool),
@@ -85,7 +92,7 @@ def search(
             )
 
         def step(carry):
-            live = searching(carry)
+            live = searching(carry) & active
             if m == axis_size:
                 return masked(live, jax.vmap(body)(ops, carry), carry)
             # The members still searching first (a stable sort: distinct indices, so the
@@ -97,7 +104,7 @@ def search(
 
         # The first attempt, for everyone; then the members still searching.
         carry = jax.vmap(body)(ops, init)
-        out = jax.lax.while_loop(lambda c: jnp.any(searching(c)), step, carry)
+        out = jax.lax.while_loop(lambda c: jnp.any(searching(c) & active), step, carry)
         return out, batched(out)
 
-    return run(ops, delta0)
+    return run(ops, delta0, jnp.bool_(True) if active is None else jnp.asarray(active, bool))
