@@ -24,7 +24,7 @@ def main(argv=None):
         raise SystemExit("usage: shift_search_active.py {on,off} [bench_batch.py flags]")
     if mode == "off":
 
-        def every_member_active(attempt, schedule, ops, delta0, tries, chunk=0.25, active=None):
+        def every_member_active(attempt, schedule, ops, delta0, tries, chunk=1.0, active=None):
             return shift_search.search(attempt, schedule, ops, delta0, tries, chunk, None)
 
         barrier.search = every_member_active

@@ -46,7 +46,7 @@ def search(
     ops,
     delta0,
     tries: int,
-    chunk: float = 0.25,
+    chunk: float = 1.0,
     active=None,
 ):
     r"""The first $\delta$ of the schedule `delta0`, `schedule(ops, delta0)`, ... for which
@@ -56,7 +56,8 @@ def search(
     the one after it), that attempt's `out`, whether one succeeded, and the number of attempts.
     `attempt` and `schedule` are pure functions of the operands `ops` (a pytree of arrays) and
     the shift; under `vmap`, attempts after the first run on `ceil(chunk * B)` members at a time
-    (module docstring).
+    (module docstring; the default 1 is the plain vmapped loop's work, and the policy is the
+    caller's: `InteriorPoint.inertia_chunk`).
 
     `active` (a boolean; `None`: true): where false the search does not run on (a batch
     member that is already done, whose step a vmapped loop computes and discards, takes no
@@ -82,7 +83,6 @@ def search(
         ops = jax.tree_util.tree_map(batch, ops, ops_b)
         delta0, active = batch(delta0, d_b), batch(active, a_b)
         m = max(1, min(axis_size, math.ceil(chunk * axis_size)))
-        batched = lambda c: jax.tree_util.tree_map(lambda _: True, c)  # noqa: E731
         init = (delta0, jax.vmap(lambda _: zeros())(delta0), jnp.zeros(axis_size, bool),
                 jnp.zeros(axis_size, jnp.int32))  # fmt: skip
 
@@ -91,8 +91,11 @@ def search(
                 lambda n, o: jnp.where(keep.reshape((-1,) + (1,) * (n.ndim - 1)), n, o), new, old
             )
 
+        def live_of(carry):
+            return searching(carry) & active
+
         def step(carry):
-            live = searching(carry) & active
+            live = live_of(carry)
             if m == axis_size:
                 return masked(live, jax.vmap(body)(ops, carry), carry)
             # The members still searching first (a stable sort: distinct indices, so the
@@ -104,7 +107,7 @@ def search(
 
         # The first attempt, for everyone; then the members still searching.
         carry = jax.vmap(body)(ops, init)
-        out = jax.lax.while_loop(lambda c: jnp.any(searching(c) & active), step, carry)
-        return out, batched(out)
+        out = jax.lax.while_loop(lambda c: jnp.any(live_of(c)), step, carry)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
 
     return run(ops, delta0, jnp.bool_(True) if active is None else jnp.asarray(active, bool))
