@@ -188,8 +188,9 @@ def main(argv=None):
     ap.add_argument(
         "--batch-mode",
         default="vmap",
-        choices=("vmap", "map"),
-        help="solve_batch(batch=...): vmap (members step together) or map (one after the other)",
+        choices=("vmap", "map", "compact"),
+        help="solve_batch(batch=...): vmap (members step together), map (one after the other) "
+        "or compact (vmap, the last ones running as a smaller batch)",
     )
     ap.add_argument(
         "--max-iterations",

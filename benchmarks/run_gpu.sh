@@ -4,7 +4,8 @@
 #   bash benchmarks/run_gpu.sh STEP:SECONDS...
 #     STEP: batch64 batchopt batchcr batch32 sharded simulate stream profile (batchopt: BATCHES_OPT
 #     with the InteriorPoint fields IPM_OPTIONS, JSON, default bound_multiplier_init 1; batchcr: batch64's problems with
-#     the cyclic-reduction KKT factorization, BATCHES_CR, BATCH_ARGS_CR, no IPOPT; stream:
+#     the cyclic-reduction KKT factorization, BATCHES_CR, BATCH_ARGS_CR ("|"-separated sets, a run
+#     each), no IPOPT; stream:
 #     bench_stream.py, SPROBLEMS, SSLOTS, STREAM_ARGS); each gets at most SECONDS and at most
 #     what is left of DEADLINE (default 560 s from the start).  BATCH_ARGS: extra flags for the
 #     float64 bench_batch step (e.g. --no-check); BATCH32_ARGS for the float32 one (e.g.
@@ -61,8 +62,19 @@ for arg in "$@"; do
         --family ${FAMILY:-random} --repeats ${REPEATS:-1} --no-ipopt --no-check \
         --ipm-options "$IPM_OPTIONS" 2>&1 | quiet | log ;;
     batchcr)
-      timeout "$t" python3 benchmarks/bench_batch.py --batches ${BATCHES_CR:-1 64 1024} --linear-solver cyclic \
-        --family ${FAMILY:-random} --repeats ${REPEATS:-1} --no-ipopt --no-check ${BATCH_ARGS_CR:-} 2>&1 | quiet | log ;;
+      # One process per "|"-separated set of BATCH_ARGS_CR (no spaces inside an argument), in
+      # turn, within the step's seconds.
+      IFS='|' read -r -a sets <<<"${BATCH_ARGS_CR:- }"
+      end=$(($(date +%s) + t))
+      for args in "${sets[@]}"; do
+        left=$((end - $(date +%s)))
+        if [ "$left" -lt 20 ]; then echo "=== skip batchcr $args (no time left)" | log; continue; fi
+        echo "=== batchcr $args (timeout $left s) $(date -u +%H:%M:%S)" | log
+        # shellcheck disable=SC2086
+        timeout "$left" python3 benchmarks/bench_batch.py --batches ${BATCHES_CR:-1 64 1024} --linear-solver cyclic \
+          --family ${FAMILY:-random} --repeats ${REPEATS:-1} --no-ipopt --no-check $args 2>&1 | quiet | log
+        save
+      done ;;
     batch32)
       timeout "$t" python3 benchmarks/bench_batch.py --dtype float32 --batches ${BATCHES32:-4096} \
         --family ${FAMILY:-random} --repeats ${REPEATS:-1} --no-check --ipopt-problems 16 ${BATCH32_ARGS:-} 2>&1 | quiet | log ;;

@@ -48,7 +48,7 @@ from kdto._solution import (
 from kdto._transcription import Transcription, pad_mesh, refine_mesh, uniform_mesh
 from kdto.multiphase import MultiPhaseOCP
 from kdto.ocp import OCP, validate_parameters
-from kdto.solvers import driver
+from kdto.solvers import compacted_loop, driver
 from kdto.solvers.base import AbstractSolver, KKTMultipliers, SolverResult, logger
 from kdto.solvers.base import clip as _clip
 from kdto.solvers.interior_point import InteriorPoint
@@ -66,6 +66,9 @@ class _Setup(eqx.Module):
     #: whether a `Solution` guess of the NLP's layout passes its multipliers (a padded guess of
     #: another real size has the layout, not the rows: `solve`'s `pad_to`)
     warm_multipliers: bool = eqx.field(static=True, default=True)
+    #: `solve_batch(..., batch="compact")`: the fraction of the batch at which the members
+    #: still running go on as a smaller batch (`kdto.solvers.compacted_loop`); None: plain loop
+    compact: float | None = eqx.field(static=True, default=None)
 
 
 def _dtype(dtype: str):
@@ -96,7 +99,7 @@ def _optimize(p, ocp, tr, setup: _Setup, scaling, start) -> SolverResult:
     the implicit function theorem."""
     nlp = _build_nlp(ocp, tr, p, scaling, setup.solver.linear_solver)
     z0, warm = start
-    return driver.run(setup.solver, nlp, z0, warm)
+    return driver.run(setup.solver, nlp, z0, warm, compact=setup.compact)
 
 
 @_optimize.def_fwd
@@ -752,6 +755,8 @@ def _batched_solve(ocp, p_batch, guess, tr, setup: _Setup, guess_batched, batch:
 
         dyn = jax.lax.map(one, (p_batch, guess) if guess_batched else p_batch)
         return eqx.combine(dyn, static["tree"])
+    if batch == "compact":
+        setup = dataclasses.replace(setup, compact=compacted_loop.DEFAULT_FRACTION)
     fn = eqx.filter_vmap(
         lambda p, g: _solve_impl(ocp, p, g, tr, setup), in_axes=(0, 0 if guess_batched else None)
     )
@@ -765,8 +770,8 @@ def _batch_inputs(
     """Checked and cast (ocp, p_batch, guess, transcription, setup) of a batched solve."""
     _check_ocp(ocp)
     setup = _make_setup(ocp, solver, state_scale, control_scale)
-    if batch not in ("vmap", "map"):
-        raise ValueError(f"batch must be 'vmap' or 'map'; got {batch!r}")
+    if batch not in ("vmap", "map", "compact"):
+        raise ValueError(f"batch must be 'vmap', 'map' or 'compact'; got {batch!r}")
     dtype = _dtype(dtype)
     _check_reach(setup.solver, dtype)
     validate_parameters(ocp, p_batch, batched=True, dtype=dtype)

@@ -147,6 +147,18 @@ def test_batch_with_an_infeasible_member_leaves_the_others_unchanged():
     one = kdto.solve(BLOCK_P, jax.tree_util.tree_map(lambda v: v[5], p), num_segments=N_SEG,
                      solver=IPM)  # fmt: skip
     np.testing.assert_allclose(float(one.cost), float(good.cost[5]), rtol=1e-8)
+    # `batch="compact"` (`kdto.solvers.compacted_loop`): the infeasible member runs on alone
+    # after the others are done, in a batch of one; every member's answer is the plain batch's.
+    compact = kdto.solve_batch(BLOCK_P, p_bad, num_segments=N_SEG, solver=IPM, batch="compact")
+    it = np.asarray(compact.iterations.outer)
+    assert it[bad] > np.max(it[others])  # the compacted phase had work
+    np.testing.assert_array_equal(np.asarray(compact.status), status)
+    np.testing.assert_array_equal(it, np.asarray(mixed.iterations.outer))
+    for field in ("cost", "T", "x", "u"):
+        np.testing.assert_allclose(
+            np.asarray(getattr(compact, field)), np.asarray(getattr(mixed, field)),
+            rtol=1e-12, atol=1e-12, err_msg=field,
+        )  # fmt: skip
 
 
 def test_compacted_inertia_correction_gives_the_loop_answer(monkeypatch):

@@ -296,7 +296,7 @@ def test_bad_problem_level_settings_raise_naming_the_field_before_any_compile(no
         kdto.solve_batch(BLOCK_P, p, solver=kdto.BarrierNewton())
     with pytest.raises(ValueError, match="dtype must be 'float64' or 'float32'; got 'float16'"):
         kdto.solve_batch(BLOCK_P, p, dtype="float16")
-    with pytest.raises(ValueError, match="batch must be 'vmap' or 'map'; got 'x'"):
+    with pytest.raises(ValueError, match="batch must be 'vmap', 'map' or 'compact'; got 'x'"):
         kdto.solve_batch(BLOCK_P, p, batch="x")
     with pytest.raises(ValueError, match=r"state_scale must hold 2 positive finite numbers"):
         kdto.solve(BLOCK, state_scale=(1.0, 1.0, 1.0))

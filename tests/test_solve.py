@@ -249,7 +249,7 @@ def test_batch_map_mode_equals_vmap_with_per_member_iterations():
             np.testing.assert_allclose(
                 np.asarray(getattr(mp, field)), np.asarray(getattr(vm, field)), rtol=1e-8, atol=1e-8
             )
-    with pytest.raises(ValueError, match="batch must be 'vmap' or 'map'; got 'pmap'"):
+    with pytest.raises(ValueError, match="batch must be 'vmap', 'map' or 'compact'; got 'pmap'"):
         kdto.solve_batch(BLOCK_P, p, num_segments=N_SEG, batch="pmap")
 
 

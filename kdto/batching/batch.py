@@ -52,9 +52,11 @@ def solve_batch(
     others' answers.  `guess` is shared unless `guess_batched=True` (then it has a batch axis).
 
     `batch`: `"vmap"` (default; every member steps together until the slowest is done, the fast
-    path on a GPU) or `"map"` (`lax.map`: one member after the other, each stopping at its own
-    iteration count; on a CPU, where vmap brings no parallelism, a batch then costs the sum of
-    its single solves, not B times its slowest).
+    path on a GPU), `"compact"` (vmap, and once at most 1/8 of the batch is still running those
+    members go on as a batch of that size: the stragglers no longer step the whole batch; the
+    solver is compiled twice, `kdto.solvers.compacted_loop`) or `"map"` (`lax.map`: one member
+    after the other, each stopping at its own iteration count; on a CPU, where vmap brings no
+    parallelism, a batch then costs the sum of its single solves, not B times its slowest).
 
     `devices` ("all" or a list) shards the batch over several devices, `chunk_size` bounds the
     members per call, `workdir` makes the chunks resumable and `progress(k, n)` is called after
