@@ -41,6 +41,11 @@ SCRIPT = textwrap.dedent(
         out["diff_cost"] = float(jnp.max(jnp.abs(ref.cost - sh.cost)))
         out["diff_x"] = float(jnp.max(jnp.abs(ref.x - sh.x)))
         out["diff_two"] = float(jnp.max(jnp.abs(ref.cost - two.cost)))
+        # batch="compact" (kdto.solvers.compacted_loop) over sharded members, another solver
+        shc = kdto.solve_batch(ocp, p, num_segments=8, solver=o, devices="all", batch="compact")
+        out["diff_compact"] = float(jnp.max(jnp.abs(ref.x - shc.x)))
+        out["it_compact"] = np.asarray(shc.iterations.outer).tolist()
+        out["it_ref"] = np.asarray(ref.iterations.outer).tolist()
         out["status"] = np.asarray(sh.status).tolist()
         out["analytic_err"] = float(jnp.max(jnp.abs(sh.cost - 12 * p["w"] * p["xf"] ** 2)))
         out["padded"] = [int(x) for x in np.shape(distributed.pad_batch({"a": np.zeros((B, 2))}, 4)[0]["a"])]
@@ -86,6 +91,7 @@ def test_sharded_equals_unsharded_with_padding(tmp_path):
     assert out["padded"] == [12, 2]
     assert out["diff_cost"] < 1e-10 and out["diff_x"] < 1e-10
     assert out["diff_two"] < 1e-10  # a device subset with chunks not divisible by the batch
+    assert out["diff_compact"] < 1e-10 and out["it_compact"] == out["it_ref"]
     assert out["status"] == [0] * 10
     assert out["analytic_err"] < 1e-4  # block move with weight w and target xf: J = 12 w xf^2
 
