@@ -434,6 +434,33 @@ def test_plan_rejects_parameters_edited_after_make_params(params, monkeypatch):
     P.validate_params(batch, batched=True)
 
 
+def test_plan_batch_passes_its_batch_mode_and_checks_it_first(params, monkeypatch):
+    """`plan_batch(..., batch=...)` reaches `solve_batch`; a bad value fails before anything
+    compiles (the batch analysis would start compiling on the second core first)."""
+    from kdto.detumble import plan as P
+
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def record(*a, **k):
+        seen.update(k)
+        raise Stop
+
+    def no_compile(*a, **k):
+        raise AssertionError("compiled before checking batch")
+
+    monkeypatch.setattr(P, "solve_batch", record)
+    monkeypatch.setattr(P, "_batch_analysis_ahead", no_compile)
+    batch = params[1]
+    with pytest.raises(ValueError, match="batch must be 'vmap', 'map' or 'compact'; got 'pmap'"):
+        P.plan_batch(batch, batch="pmap")
+    with pytest.raises(Stop):
+        P.plan_batch(batch, batch="compact", compile_analysis_ahead=False)
+    assert seen["batch"] == "compact"
+
+
 # ------------------------------------------------------------- 10: random-N generation
 
 

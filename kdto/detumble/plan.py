@@ -404,12 +404,17 @@ def plan_batch(
     per_segment: int = 20,
     progress=None,
     compile_analysis_ahead: bool = True,
+    batch: str = "vmap",
 ) -> list[Plan]:
     """Plan a batch (every leaf of `params` has a leading batch axis) with one vmapped solve;
     members that fail a check are re-planned one by one with mesh refinement.  The parameters
     are checked first (`validate_params(params, batched=True)`).  `compile_analysis_ahead`: as
-    `plan`'s, for the batch's vmapped analysis."""
+    `plan`'s, for the batch's vmapped analysis.  `batch`: `kdto.solve_batch`'s (`"compact"`
+    on a GPU for large batches: the last members running go on as a smaller batch; `"map"` on
+    a CPU)."""
     validate_params(params, batched=True)
+    if batch not in ("vmap", "map", "compact"):  # before the analysis starts compiling
+        raise ValueError(f"batch must be 'vmap', 'map' or 'compact'; got {batch!r}")
     config = config or dt.DetumbleConfig()
     solver = solver or DEFAULT_SOLVER
     ocp = dt.detumble_ocp(config)
@@ -433,6 +438,7 @@ def plan_batch(
         guess=guess,
         guess_batched=True,
         solver=solver,
+        batch=batch,
     )
     jax.block_until_ready(sols)
     t_batch = time.perf_counter() - t0

@@ -11,9 +11,14 @@ their own, which steps until the last is done, and scattered back.
 
 Each member takes the same steps on the same data as in the plain loop (a member's step never
 reads another's), so the compacted batch gives the member-by-member answer: the second phase
-only groups the running members into a smaller vmapped program, which on a GPU may round
-differently, as any other batch size does.  The price is compile time: the step is compiled
-twice, at $B$ and at $m$.  Without `vmap` it is the plain loop.
+only groups the running members into a smaller vmapped program, which may round differently,
+as any other batch size does (on ill-conditioned members that can change an iteration count).
+The price is compile time: the step is compiled twice, at $B$ and at $m$.  Without `vmap` it
+is the plain loop.
+
+Measured (benchmarks/RESULTS.md, "How fast is a single solve / a batch"): random-1024 on an
+H100 at 32.4 solves/s against the plain batch's 15.6 (the same members converge), for a
+compile of 180 s against 93; on the CPU, random-16, 1.26x.
 """
 
 from __future__ import annotations
@@ -30,8 +35,8 @@ DEFAULT_FRACTION = 0.125
 
 
 def while_loop(cond: Callable, body: Callable, ops, init, fraction: float):
-    """`lax.while_loop(lambda c: cond(ops, c), lambda c: body(ops, c), init)`; under `vmap` the
-    members still running once at most `ceil(fraction * B)` are continue as a batch of that size
+    """`lax.while_loop(lambda c: cond(ops, c), lambda c: body(ops, c), init)`; under `vmap`, once at
+    most `ceil(fraction * B)` members are still running, they go on as a batch of that size
     (module docstring).
 
     `cond` and `body` are pure functions of the operands `ops` (a pytree of arrays: what the
