@@ -14,8 +14,9 @@ goal 1), from work counted in the compiled HLO and a batch step timed on the GPU
 
     .venv/bin/python benchmarks/roofline.py      # -> benchmarks/results/roofline.json
 
-The step's counts come from `hlo_depth.json` (the `scan` row at 50 segments, float64) when it
-has them, otherwise the step is compiled here (~50 s).
+The step's counts come from `hlo_depth.json` (the row of the batch row's linear solver at 50
+segments, float64: `hlo_depth.py --linear-solver cyclic-inverse --out
+benchmarks/results/hlo_depth.json` adds one); the scan's is compiled here when absent (~50 s).
 """
 
 from __future__ import annotations
@@ -37,23 +38,30 @@ def _card(device: str) -> str | None:
     return next((k for k in PEAKS if k in device), None)
 
 
-def _step_work(path) -> dict:
+def _step_work(path, linear_solver: str = "scan") -> dict | None:
+    """The step's work with `linear_solver` from `hlo_depth.json`; the scan's is compiled here
+    when absent, another factorization's is then None (its rows are left out)."""
     rows = json.loads(path.read_text()) if path.exists() else []
     for r in rows:
-        if (r.get("segments"), r.get("linear_solver"), r.get("dtype")) == (50, "scan", "float64"):
-            # The default solver's step (the GPU rows ran it): not an adaptive-barrier row.
+        key = (r.get("segments"), r.get("linear_solver"), r.get("dtype"))
+        if key == (50, linear_solver, "float64"):
+            # The default barrier's step (the GPU rows ran it): not an adaptive-barrier row.
             adaptive = r.get("ipm_options", {}).get("barrier_update") == "adaptive"
             if "paper-4.1" in r.get("what", "") and "flops" in r and not adaptive:
                 return r
+    if linear_solver != "scan":
+        return None
     import hlo_depth
 
     compiled, _ = hlo_depth._step_program(50, "scan", "float64")
     return hlo_depth.Work(compiled.as_text()).total()
 
 
-def rows_for(batch_rows: list[dict], work: dict) -> list[dict]:
+def rows_for(batch_rows: list[dict], works: dict) -> list[dict]:
     """Rows of the GPU's latest date only: the step's work is counted on today's code, and
-    older rows ran older solvers."""
+    older rows ran older solvers.  `works`: the step's work per linear solver.  Plain vmapped
+    batches only: there every member computes every step until the last is done, so the work
+    done is B x the largest iteration count (a `batch="compact"` row's is not recorded)."""
     gpu = [r for r in batch_rows if _card(r.get("device", ""))]
     latest = max((r["date"][:10] for r in gpu), default="")
     out = []
@@ -63,7 +71,8 @@ def rows_for(batch_rows: list[dict], work: dict) -> list[dict]:
             continue
         if r.get("dtype") != "float64" or r.get("segments") != 50:
             continue
-        if r.get("linear_solver", "scan") != "scan":  # the work is counted for the scan's step
+        work = works.get(r.get("linear_solver", "scan"))
+        if work is None:  # no count of this factorization's step
             continue
         steps = r["inner_iterations_max"]
         step_s = r["wall_s"] / steps
@@ -98,8 +107,9 @@ def main(argv=None) -> int:
     from pathlib import Path
 
     C.setup_jax("float64")
-    work = _step_work(C.RESULTS / "hlo_depth.json")
-    rows = rows_for(json.loads(Path(a.batch_json).read_text()), work)
+    path = C.RESULTS / "hlo_depth.json"
+    works = {ls: _step_work(path, ls) for ls in ("scan", "cyclic", "cyclic-inverse")}
+    rows = rows_for(json.loads(Path(a.batch_json).read_text()), works)
     for r in rows:
         print(
             f"{r['device']} {r['date']} B={r['batch']}: {r['batch_step_s'] * 1e3:.1f} ms per step,"
