@@ -257,6 +257,8 @@ def violation_stats(sol) -> dict:
         "inner_iterations_max": int(inner.max()),
         "inner_iterations_p90": float(np.percentile(inner, 90)),
         "inner_iterations_p99": float(np.percentile(inner, 99)),
+        # the member-steps that count (a `batch="compact"` row's work; roofline.py)
+        "inner_iterations_sum": int(inner.sum()),
         # what a lower step limit would keep: members converged within k steps
         "converged_within": {k: int((conv & (inner <= k)).sum()) for k in (100, 200, 300, 400)},
         "outer_iterations_max": int(outer.max()),

@@ -59,31 +59,41 @@ def _step_work(path, linear_solver: str = "scan") -> dict | None:
 
 def rows_for(batch_rows: list[dict], works: dict) -> list[dict]:
     """Rows of the GPU's latest date only: the step's work is counted on today's code, and
-    older rows ran older solvers.  `works`: the step's work per linear solver.  Plain vmapped
-    batches only: there every member computes every step until the last is done, so the work
-    done is B x the largest iteration count (a `batch="compact"` row's is not recorded)."""
+    older rows ran older solvers.  `works`: the step's work per linear solver.  A plain vmapped
+    batch computes every member's step until the last is done: B x its largest iteration
+    count.  A `batch="compact"` row counts the member-steps that matter (the sum of the
+    members' iterations, `inner_iterations_sum`, in rows since 2026-12-25), a lower bound of
+    what its rule computes; older compact rows lack it and are left out."""
     gpu = [r for r in batch_rows if _card(r.get("device", ""))]
     latest = max((r["date"][:10] for r in gpu), default="")
     out = []
     for r in (r for r in gpu if r["date"].startswith(latest)):
         card = _card(r.get("device", ""))
-        if card is None or r.get("inner") != "ipm" or r.get("batch_mode", "vmap") != "vmap":
+        mode = r.get("batch_mode", "vmap")
+        if card is None or r.get("inner") != "ipm" or mode not in ("vmap", "compact"):
+            continue
+        if mode == "compact" and "inner_iterations_sum" not in r:
             continue
         if r.get("dtype") != "float64" or r.get("segments") != 50:
             continue
         work = works.get(r.get("linear_solver", "scan"))
         if work is None:  # no count of this factorization's step
             continue
-        steps = r["inner_iterations_max"]
-        step_s = r["wall_s"] / steps
-        flops = work["flops"] * r["batch"] / step_s
-        bytes_ = work["bytes"] * r["batch"] / step_s
+        # Member-steps over the batch's wall time (for vmap: B per step of the slowest member).
+        member_steps = (
+            r["batch"] * r["inner_iterations_max"] if mode == "vmap" else r["inner_iterations_sum"]
+        )
+        step_s = r["wall_s"] / r["inner_iterations_max"]
+        flops = work["flops"] * member_steps / r["wall_s"]
+        bytes_ = work["bytes"] * member_steps / r["wall_s"]
         peak = PEAKS[card]
         out.append(
             {
                 "device": r["device"],
                 "date": r["date"],
                 "batch": r["batch"],
+                "batch_mode": mode,
+                "member_steps": member_steps,
                 "linear_solver": r.get("linear_solver"),
                 "batch_step_s": step_s,
                 "flops_per_member_step": work["flops"],
@@ -112,7 +122,7 @@ def main(argv=None) -> int:
     rows = rows_for(json.loads(Path(a.batch_json).read_text()), works)
     for r in rows:
         print(
-            f"{r['device']} {r['date']} B={r['batch']}: {r['batch_step_s'] * 1e3:.1f} ms per step,"
+            f"{r['device']} {r['date']} B={r['batch']} {r['batch_mode']}: {r['batch_step_s'] * 1e3:.1f} ms per step,"
             f" {r['flop_rate'] / 1e9:.0f} GFLOP/s ({100 * r['fraction_of_fp64_vector']:.2f} % of"
             f" fp64 vector, {100 * r['fraction_of_fp64_tensor']:.2f} % of tensor),"
             f" {r['byte_rate'] / 1e9:.0f} GB/s ({100 * r['fraction_of_bandwidth']:.1f} % of HBM)"
