@@ -763,6 +763,17 @@ def _batched_solve(ocp, p_batch, guess, tr, setup: _Setup, guess_batched, batch:
     return fn(p_batch, guess)
 
 
+#: `solve_batch(..., batch=...)`'s modes (its docstring says what each does).
+BATCH_MODES = ("vmap", "map", "compact")
+
+
+def check_batch_mode(batch) -> None:
+    """A clear error for a `batch=` that is not one of `BATCH_MODES` (before any compile)."""
+    if batch not in BATCH_MODES:
+        names = ", ".join(repr(m) for m in BATCH_MODES[:-1]) + f" or {BATCH_MODES[-1]!r}"
+        raise ValueError(f"batch must be {names}; got {batch!r}")
+
+
 def _batch_inputs(
     ocp, p_batch, guess, guess_batched, num_segments, method, mesh, solver, dtype, state_scale,
     control_scale, batch="vmap",
@@ -770,8 +781,7 @@ def _batch_inputs(
     """Checked and cast (ocp, p_batch, guess, transcription, setup) of a batched solve."""
     _check_ocp(ocp)
     setup = _make_setup(ocp, solver, state_scale, control_scale)
-    if batch not in ("vmap", "map", "compact"):
-        raise ValueError(f"batch must be 'vmap', 'map' or 'compact'; got {batch!r}")
+    check_batch_mode(batch)
     dtype = _dtype(dtype)
     _check_reach(setup.solver, dtype)
     validate_parameters(ocp, p_batch, batched=True, dtype=dtype)

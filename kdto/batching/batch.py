@@ -8,19 +8,21 @@ from collections.abc import Sequence
 import equinox as eqx
 
 from kdto._solution import Solution
-from kdto._solve import (
+from kdto._solve import (  # noqa: F401 (BATCH_MODES, check_batch_mode: re-exported)
+    BATCH_MODES,
     _batch_inputs,
     _batched_solve,
     _closure_hint,
     _compile_log,
     _no_unknown_keywords,
+    check_batch_mode,
 )
 from kdto.batching.fallbacks import Restart, checked_fallbacks, with_fallbacks
 from kdto.batching.sharded import solve_sharded
 from kdto.ocp import OCP
 from kdto.solvers.base import AbstractSolver
 
-__all__ = ["solve_batch"]
+__all__ = ["solve_batch", "BATCH_MODES", "check_batch_mode"]
 
 _solve_batch_jit = eqx.filter_jit(_batched_solve)
 

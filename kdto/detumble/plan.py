@@ -52,6 +52,7 @@ from kdto import (
     solve_batch,
 )
 from kdto import config as kdto_config
+from kdto.batching.batch import check_batch_mode
 from kdto.detumble import analysis as an
 from kdto.detumble import problem as dt
 from kdto.detumble import record as _record
@@ -413,8 +414,7 @@ def plan_batch(
     on a GPU for large batches: the last members running go on as a smaller batch; `"map"` on
     a CPU)."""
     validate_params(params, batched=True)
-    if batch not in ("vmap", "map", "compact"):  # before the analysis starts compiling
-        raise ValueError(f"batch must be 'vmap', 'map' or 'compact'; got {batch!r}")
+    check_batch_mode(batch)  # before the batch analysis starts compiling
     config = config or dt.DetumbleConfig()
     solver = solver or DEFAULT_SOLVER
     ocp = dt.detumble_ocp(config)
