@@ -5,7 +5,8 @@
 For `random-N` (50 Hermite-Simpson segments, the detumbling default solver): per slot count,
 the wall time of a call after a warm-up that compiles, solves per second, fraction converged and per-member iterations; with `--batch-baseline` also
 one `solve_batch` over all N problems (vmap: the batch runs until its slowest member is done),
-and with `--ipopt-problems K` IPOPT's one-core rate on the first K (the `ratio` column).
+and with `--ipopt-problems K` IPOPT's one-core rate on the first K (the `ratio` column; with
+`--ipopt-processes P` also its rate on P processes, `ratio_all_cores`).
 
 The warm-up (`--warmup`): `copies` (default) solves N copies of member `--warmup-member` (0,
 30 steps on the CPU): every jitted program of the stream is keyed on shapes only, so this
@@ -18,8 +19,8 @@ iterations.json); `--fallbacks '[{"bound_multiplier_init": 1.0}, ...]'` passes
 `solve_stream(fallbacks=...)`, each the solver with those InteriorPoint fields replaced, wrapped
 in `kdto.Restart` with `"restart": true` (the row counts how many members each pass rescued of
 how many failed, `rescued_of_failed`).
-Rows go to benchmarks/results/bench_stream.json (merged on problems, slots, chunk, device,
-dtype, max_iterations, linear_solver, kind, members, fallbacks).
+Rows go to benchmarks/results/bench_stream.json (merged on problems, slots, chunk, tail_slots,
+device, dtype, max_iterations, linear_solver, kind, members, fallbacks, solver_repr).
 """
 
 from __future__ import annotations
@@ -32,12 +33,12 @@ import time
 import _common as C
 import numpy as np
 
-KEYS = ("problems", "slots", "chunk", "device", "dtype", "max_iterations", "linear_solver", "kind",
-        "members", "fallbacks")  # fmt: skip
+KEYS = ("problems", "slots", "chunk", "tail_slots", "device", "dtype", "max_iterations",
+        "linear_solver", "kind", "members", "fallbacks", "solver_repr")  # fmt: skip
 
 
 class _Passes(logging.Handler):
-    """Collects `solve_stream`'s per-fallback-pass records."""
+    """Collects `solve_stream`'s per-fallback-pass records (and prints when its tail starts)."""
 
     def __init__(self):
         super().__init__()
@@ -46,6 +47,8 @@ class _Passes(logging.Handler):
     def emit(self, record):
         if "fallbacks[" in record.msg:
             self.records.append(record)
+        elif "go on in" in record.msg:  # the tail phase (`tail_slots`) started
+            print("    " + record.getMessage(), flush=True)
 
 
 class _Progress:
@@ -69,6 +72,10 @@ def main(argv=None):
     ap.add_argument("--problems", type=int, default=64)
     ap.add_argument("--slots", type=int, nargs="+", default=[8, 16])
     ap.add_argument("--chunk", type=int, default=20)
+    ap.add_argument(
+        "--tail-slots", type=int, default=None, help="solve_stream(tail_slots=...); default off"
+    )
+    ap.add_argument("--ipm-options", default="{}", help="JSON dict of InteriorPoint fields")
     ap.add_argument("--segments", type=int, default=50)
     ap.add_argument("--dtype", default="float64", choices=("float64", "float32"))
     ap.add_argument(
@@ -78,7 +85,7 @@ def main(argv=None):
         "--linear-solver",
         default="scan",
         choices=C.LINEAR_SOLVERS,
-        help="the KKT factorization: kdto.BlockCholesky (scan) or kdto.CyclicReduction (cyclic)",
+        help="the KKT factorization (benchmarks/_common.py, make_solver)",
     )
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument(
@@ -88,11 +95,21 @@ def main(argv=None):
         help="compile on N copies of one member (default) or on the timed problems themselves",
     )
     ap.add_argument("--warmup-member", type=int, default=0)
+    ap.add_argument(
+        "--warmup-slow-member",
+        type=int,
+        default=5,
+        help="with --tail-slots: the last tail_slots // 2 warm-up copies are of this member, "
+        "which needs more steps than --warmup-member, so the warm-up compiles the tail too",
+    )
     ap.add_argument("--members", default=None, help="only these members of random-N: i,j,...")
     ap.add_argument("--fallbacks", default="[]", help="JSON list of InteriorPoint field dicts")
     ap.add_argument("--batch-baseline", action="store_true", help="also one solve_batch of all")
     ap.add_argument(
         "--ipopt-problems", type=int, default=0, help="IPOPT (one core) on the first K problems"
+    )
+    ap.add_argument(
+        "--ipopt-processes", type=int, default=0, help="also IPOPT in a pool of P processes"
     )
     ap.add_argument("--out", default=str(C.RESULTS / "bench_stream.json"))
     a = ap.parse_args(argv)
@@ -103,14 +120,9 @@ def main(argv=None):
     import kdto.detumble
 
     meta = C.machine(jax)
-    kw = {}
-    if a.linear_solver == "cyclic":
-        kw["linear_solver"] = kdto.CyclicReduction()  # (the default: kdto.BlockCholesky())
-    if a.linear_solver == "riccati":
-        kw["linear_solver"] = kdto.Riccati(refinement_steps=1)
-    if a.max_iterations:
-        kw["max_steps"] = a.max_iterations
-    solver = dataclasses.replace(kdto.detumble.plan.DEFAULT_SOLVER, **kw)
+    # The planner's default (kdto.detumble.plan.DEFAULT_SOLVER) with this run's options.
+    solver = C.make_solver("ipm", linear_solver=a.linear_solver, max_iterations=a.max_iterations,
+                           ipm_options=json.loads(a.ipm_options))  # fmt: skip
     fb_options = json.loads(a.fallbacks)
     # {"restart": true, ...}: kdto.Restart of that solver (from the last attempt's solution).
     fallbacks = tuple(
@@ -139,17 +151,27 @@ def main(argv=None):
     copies = jax.tree_util.tree_map(
         lambda x: jax.numpy.broadcast_to(x[a.warmup_member], x.shape), params
     )
+    if a.tail_slots:
+        slow = np.arange(n) >= n - max(1, a.tail_slots // 2)
+        copies = jax.tree_util.tree_map(
+            lambda c, x: jax.numpy.where(
+                slow.reshape((-1,) + (1,) * (c.ndim - 1)), x[a.warmup_slow_member], c
+            ),
+            copies, params,
+        )  # fmt: skip
     ipopt = None
     if a.ipopt_problems:
         from bench_batch import ipopt_throughput
 
-        ipopt, _ = ipopt_throughput(params, a.ipopt_problems, a.segments, "hermite_simpson",
-                                    None, parallel=False)  # fmt: skip
+        ipopt, pool = ipopt_throughput(params, a.ipopt_problems, a.segments, "hermite_simpson",
+                                       a.ipopt_processes, parallel=a.ipopt_processes > 0)  # fmt: skip
         print(
             f"  IPOPT (one core) on {ipopt['problems']} problems: {ipopt['solves_per_s']:.3f} "
-            f"solves/s, success {ipopt['success_fraction']:.2f}",
+            f"solves/s, success {ipopt['success_fraction']:.2f}"
+            + (f"; {a.ipopt_processes} processes: {pool['solves_per_s']:.3f} solves/s"
+               if pool else ""),
             flush=True,
-        )
+        )  # fmt: skip
     passes = _Passes()
     logging.getLogger("kdto").addHandler(passes)
     logging.getLogger("kdto").setLevel(logging.INFO)
@@ -162,7 +184,8 @@ def main(argv=None):
         def fn(p, kind=kind, slots=slots):
             if kind == "stream":
                 return kdto.solve_stream(
-                    ocp, p, slots=slots, chunk=a.chunk, guess=default_guess(p),
+                    ocp, p, slots=slots, chunk=a.chunk, tail_slots=a.tail_slots,
+                    guess=default_guess(p),
                     fallbacks=fallbacks, progress=_Progress(f"{slots} slots"), **common,
                 )  # fmt: skip
             return kdto.solve_batch(ocp, p, guess=default_guess(p), **common)
@@ -194,6 +217,7 @@ def main(argv=None):
             "rescued_of_failed": rescued,
             "slots": slots,
             "chunk": a.chunk if kind == "stream" else None,
+            "tail_slots": a.tail_slots if kind == "stream" else None,
             "device": meta["device"],
             "dtype": a.dtype,
             "max_iterations": C.max_iterations_of(solver),
@@ -212,6 +236,7 @@ def main(argv=None):
             "iterations_mean": float(it.mean()),
             "iterations_max": int(it.max()),
             "member_iterations_per_s": float(it.sum()) / wall,
+            "inner_iterations_sum": int(np.asarray(sol.iterations.inner).sum()),
             "date": meta["date"],
             "load_average": C.load_average(),
             "host_cpu": meta["host_cpu"],
@@ -224,6 +249,12 @@ def main(argv=None):
                 ipopt_success_fraction=ipopt["success_fraction"],
                 ratio=row["solves_per_s"] / ipopt["solves_per_s"],
             )
+            if pool:
+                row.update(
+                    ipopt_processes=a.ipopt_processes,
+                    ipopt_parallel_solves_per_s=pool["solves_per_s"],
+                    ratio_all_cores=row["solves_per_s"] / pool["solves_per_s"],
+                )
         if a.members:  # a short list: each member's outcome, to set beside IPOPT's
             row.update(
                 member_status=np.asarray(sol.status).tolist(),

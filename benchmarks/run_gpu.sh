@@ -82,7 +82,7 @@ for arg in "$@"; do
       timeout "$t" python3 benchmarks/bench_sharded.py --counts 1 --per-device ${PERDEV:-512} 2>&1 | log ;;
     stream)
       timeout "$t" python3 benchmarks/bench_stream.py --problems ${SPROBLEMS:-2048} --slots ${SSLOTS:-256 1024} \
-        ${STREAM_ARGS:---max-iterations 250 --batch-baseline --ipopt-problems 16} 2>&1 | log ;;
+        ${STREAM_ARGS:---max-iterations 250 --batch-baseline --ipopt-problems 16} 2>&1 | quiet | log ;;
     profile)
       IFS='|' read -r -a sets <<<"${FLAG_SETS:---xla_gpu_autotune_level=0|default}"
       end=$(($(date +%s) + t))

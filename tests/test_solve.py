@@ -5,6 +5,7 @@ Every distinct (OCP, num_segments, method, solver) compiles a new solver (5-10 s
 tests share a few module-level configurations through `solved` (one solve per process)."""
 
 import functools
+import logging
 
 import equinox as eqx
 import jax
@@ -258,10 +259,10 @@ def test_batch_map_mode_equals_vmap_with_per_member_iterations():
     [pytest.param(SOLVERS["al-newton"], marks=pytest.mark.slow), SOLVERS["ipm"]],
     ids=["al-newton", "ipm"],
 )
-def test_solve_stream_equals_solve_batch_member_by_member(solver):
+def test_solve_stream_equals_solve_batch_member_by_member(solver, caplog):
     """`solve_stream` with fewer slots than members (finished slots refilled every `chunk`
-    iterations) returns, in member order, what `solve_batch` returns: same statuses and
-    iteration counts, the bad member included."""
+    iterations, the last running ones moved to `tail_slots` slots) returns, in member order,
+    what `solve_batch` returns: same statuses and iteration counts, the bad member included."""
     p = _batch_params()
     p_bad = {"xf": p["xf"], "umax": p["umax"].at[5].set(3.0)}
     # A batched guess under the interior point (refills copy each member's own guess).
@@ -269,9 +270,13 @@ def test_solve_stream_equals_solve_batch_member_by_member(solver):
     kw = dict(num_segments=N_SEG, solver=solver, guess=guess, guess_batched=guess is not None)
     ref = kdto.solve_batch(BLOCK_P, p_bad, **kw)
     seen = []
-    st = kdto.solve_stream(
-        BLOCK_P, p_bad, slots=3, chunk=2, progress=lambda k, n: seen.append((k, n)), **kw
-    )
+    with caplog.at_level(logging.INFO, logger="kdto"):
+        st = kdto.solve_stream(
+            BLOCK_P, p_bad, slots=3, chunk=2, tail_slots=2,
+            progress=lambda k, n: seen.append((k, n)), **kw,
+        )  # fmt: skip
+    # The tail phase ran (the bad member runs longest, so it is among the last two).
+    assert any("go on in 2 slots" in r.getMessage() for r in caplog.records)
     np.testing.assert_array_equal(np.asarray(st.status), np.asarray(ref.status))
     assert int(st.status[5]) != RESULTS.converged
     np.testing.assert_array_equal(np.asarray(st.iterations.outer), np.asarray(ref.iterations.outer))
@@ -289,6 +294,8 @@ def test_solve_stream_rejects_bad_arguments():
     p = _batch_params()
     with pytest.raises(ValueError, match="slots"):
         kdto.solve_stream(BLOCK_P, p, slots=0)
+    with pytest.raises(ValueError, match="tail_slots must be None or >= 1; got tail_slots=0"):
+        kdto.solve_stream(BLOCK_P, p, tail_slots=0)
     with pytest.raises(ValueError, match="cannot be traced"):
         jax.jit(lambda q: kdto.solve_stream(BLOCK_P, q, num_segments=N_SEG).cost)(p)
     with pytest.raises(ValueError, match="needs a guess"):

@@ -4,7 +4,11 @@ A vmapped `solve_batch` runs until its slowest member is done: on random detumbl
 the iteration counts spread from ~15 to ~230 (docs/archive/results-history.md, "Iteration counts of a batch"), so most of a large batch's
 member-iterations are spent on members that have already finished.  Here `slots` problems are in
 flight at once; every `chunk` iterations the finished ones leave and waiting problems take their
-slots (a fresh `init` there), so the batch stays full of unfinished work.
+slots (a fresh `init` there), so the batch stays full of unfinished work.  Once every problem
+has been loaded, the slots drain; with `tail_slots`, as soon as at most that many members are
+still running they move to a stream of `tail_slots` slots (the step compiled once more, at that
+size), so the last stragglers, often a few members that run to the iteration limit, no longer
+step at the full slot count (as `solve_batch(..., batch="compact")` does inside one loop).
 
 Each member takes the steps it takes in `solve` (its iteration counter travels with its state,
 so `max_iterations` and the status codes mean the same thing); only the grouping of members into
@@ -107,6 +111,11 @@ def _refill(ocp, p_batch, guess, tr, setup, guess_batched, p_s, g_s, scaling, st
 
 
 @eqx.filter_jit
+def _take(tree, idx):
+    return jax.tree_util.tree_map(lambda a: a[idx], tree)
+
+
+@eqx.filter_jit
 def _collect(buf, scaling, st, done_now, member):
     """Write the slots finished in this chunk into their members' rows of `buf` (the others
     into its spare last row)."""
@@ -128,6 +137,7 @@ def solve_stream(
     *,
     slots: int = 64,
     chunk: int = 20,
+    tail_slots: int | None = None,
     num_segments: int = 50,
     method: str = "hermite_simpson",
     guess=None,
@@ -144,7 +154,9 @@ def solve_stream(
     flight, refilling finished slots every `chunk` iterations (module docstring).
 
     Arguments as `solve_batch`, plus `slots` (the vmapped batch size), `chunk` (iterations
-    between refills) and `progress`: `True` shows a tqdm bar of the finished members on
+    between refills), `tail_slots` (default `None`: off; else once nothing is left to load and
+    at most `tail_slots` members are running, they go on in that many slots, at the cost of
+    compiling the step at that size too) and `progress`: `True` shows a tqdm bar of the finished members on
     stderr, a callable `progress(finished, total)` is called after each chunk (default `None`:
     silent; the results do not depend on it), and `fallbacks` (solvers, or `Restart`s, tried in
     turn on the members that did not converge; module docstring).  Returns the batched
@@ -152,6 +164,8 @@ def solve_stream(
     traceable (no `jit` / `grad` around it)."""
     if slots < 1 or chunk < 1:
         raise ValueError(f"slots and chunk must be >= 1; got slots={slots}, chunk={chunk}")
+    if tail_slots is not None and tail_slots < 1:
+        raise ValueError(f"tail_slots must be None or >= 1; got tail_slots={tail_slots}")
     if any(isinstance(a, jax.core.Tracer) for a in jax.tree_util.tree_leaves((p_batch, guess))):
         raise ValueError(
             "solve_stream runs a host-side loop and cannot be traced (jit, grad, vmap); "
@@ -160,7 +174,7 @@ def solve_stream(
     fallbacks = checked_fallbacks(fallbacks, "kdto.solve_stream", (p_batch, guess))
     if fallbacks:
         kw = dict(
-            slots=slots, chunk=chunk, num_segments=num_segments, method=method, mesh=mesh,
+            slots=slots, chunk=chunk, tail_slots=tail_slots, num_segments=num_segments, method=method, mesh=mesh,
             dtype=dtype, state_scale=state_scale, control_scale=control_scale,
             progress=progress,
         )  # fmt: skip
@@ -202,6 +216,15 @@ def solve_stream(
                     )  # fmt: skip
             if report is not None:
                 report(finished, n)
-            if np.all(member < 0):
+            running = np.flatnonzero(member >= 0)
+            if running.size == 0:
                 break
+            if pending == n and tail_slots is not None and running.size <= tail_slots < slots:
+                # The running slots first, then finished ones (terminated: they stay as they
+                # are, and `member < 0` keeps them out of `_collect`) to fill the smaller batch.
+                idx = np.concatenate([running, np.flatnonzero(member < 0)])[:tail_slots]
+                p_s, scaling, st = _take((p_s, scaling, st), idx)
+                member, slots = member[idx], tail_slots
+                log.info("kdto.solve_stream: the last %d running go on in %d slots",
+                         running.size, slots)  # fmt: skip
     return _finish_all(ocp, p_batch, buf, tr, setup)
