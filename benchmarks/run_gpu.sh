@@ -6,7 +6,7 @@
 #     with the InteriorPoint fields IPM_OPTIONS, JSON, default bound_multiplier_init 1; batchcr: batch64's problems with
 #     the cyclic-reduction KKT factorization, BATCHES_CR, BATCH_ARGS_CR ("|"-separated sets, a run
 #     each), no IPOPT; stream:
-#     bench_stream.py, SPROBLEMS, SSLOTS, STREAM_ARGS); each gets at most SECONDS and at most
+#     bench_stream.py, SPROBLEMS (a run each), SSLOTS, STREAM_ARGS); each gets at most SECONDS and at most
 #     what is left of DEADLINE (default 560 s from the start).  BATCH_ARGS: extra flags for the
 #     float64 bench_batch step (e.g. --no-check); BATCH32_ARGS for the float32 one (e.g.
 #     --linear-solver riccati: the factorization float32 converges with, RESULTS.md).
@@ -81,8 +81,18 @@ for arg in "$@"; do
     sharded)
       timeout "$t" python3 benchmarks/bench_sharded.py --counts 1 --per-device ${PERDEV:-512} 2>&1 | log ;;
     stream)
-      timeout "$t" python3 benchmarks/bench_stream.py --problems ${SPROBLEMS:-2048} --slots ${SSLOTS:-256 1024} \
-        ${STREAM_ARGS:---max-iterations 250 --batch-baseline --ipopt-problems 16} 2>&1 | quiet | log ;;
+      # One process per problem count in SPROBLEMS, in turn (the later ones find the step's
+      # programs in the persistent compilation cache: they are keyed on the slot count only).
+      end=$(($(date +%s) + t))
+      for np_ in ${SPROBLEMS:-2048}; do
+        left=$((end - $(date +%s)))
+        if [ "$left" -lt 20 ]; then echo "=== skip stream $np_ (no time left)" | log; continue; fi
+        echo "=== stream $np_ problems (timeout $left s) $(date -u +%H:%M:%S)" | log
+        # shellcheck disable=SC2086
+        timeout "$left" python3 benchmarks/bench_stream.py --problems $np_ --slots ${SSLOTS:-256 1024} \
+          ${STREAM_ARGS:---max-iterations 250 --batch-baseline --ipopt-problems 16} 2>&1 | quiet | log
+        save
+      done ;;
     profile)
       IFS='|' read -r -a sets <<<"${FLAG_SETS:---xla_gpu_autotune_level=0|default}"
       end=$(($(date +%s) + t))

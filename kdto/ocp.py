@@ -577,23 +577,41 @@ def validate_parameters(ocp: OCP, p, batched: bool = False, dtype=None) -> None:
             p,
         )
         validate_functions(ocp, member, dtype)
-        if concrete:
+        if concrete and _has_callable_fields(ocp):
+            # One vmapped evaluation, then numpy per member: evaluating each member eagerly
+            # dispatched ~100 small ops per member (~50 s for 4,096 members on the CPU, ~100
+            # s on a GPU, before the solve started).
+            axes = jax.tree_util.tree_map(lambda v: 0 if np.ndim(v) > 0 else None, p)
+            rb = jax.device_get(jax.vmap(lambda q: ocp.resolve(q, _float()), in_axes=(axes,))(p))
             (b,) = sizes
             for i in range(b):
-                _check_values(ocp, jax.tree_util.tree_map(lambda v: v[i], p))
+                try:
+                    _check_resolved(ocp, jax.tree_util.tree_map(lambda a: a[i], rb))
+                except ValueError as e:
+                    raise ValueError(f"{e} (batch member {i})") from None
         return
     validate_functions(ocp, p, dtype)
     if concrete:
         _check_values(ocp, p)
 
 
+def _has_callable_fields(ocp: OCP) -> bool:
+    fields = (ocp.x0, ocp.xT, ocp.state_bounds, ocp.control_bounds, ocp.time_bounds)
+    return any(callable(v) for v in fields)
+
+
+def _float():
+    return jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
+
+
 def _check_values(ocp: OCP, p) -> None:
     """The callable fields' values at a concrete `p` (shapes are `validate_functions`' job)."""
-    if not any(
-        callable(v) for v in (ocp.x0, ocp.xT, ocp.state_bounds, ocp.control_bounds, ocp.time_bounds)
-    ):
-        return
-    r = ocp.resolve(p, jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
+    if _has_callable_fields(ocp):
+        _check_resolved(ocp, jax.device_get(ocp.resolve(p, _float())))
+
+
+def _check_resolved(ocp: OCP, r: ResolvedOCP) -> None:
+    """`_check_values` on the resolved fields (host arrays)."""
     slo, shi = np.asarray(r.state_lo), np.asarray(r.state_hi)
     _check_bounds(slo, shi, "state_bounds")
     _check_bounds(np.asarray(r.control_lo), np.asarray(r.control_hi), "control_bounds")

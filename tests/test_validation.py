@@ -216,6 +216,20 @@ def test_complex_and_infinite_boundary_values_raise():
         validate_parameters(inf_at_p, {"a": math.inf})
 
 
+def test_batched_values_are_checked_per_member_and_name_it():
+    """A batch is checked member by member (one vmapped evaluation of the callable fields):
+    the error names the field and the first bad member; a good batch passes."""
+    inf_at_p = block(x0=lambda p: jnp.stack([p["a"], 0.0]))
+    validate_parameters(inf_at_p, {"a": jnp.zeros(5)}, batched=True)
+    a = jnp.zeros(5).at[3].set(math.inf).at[4].set(math.inf)
+    with pytest.raises(ValueError, match=r"'x0' evaluated at p: component 0 = inf.*member 3\)"):
+        validate_parameters(inf_at_p, {"a": a}, batched=True)
+    timed = block(time_bounds=lambda p: (p["T"], p["T"] + 1.0))
+    validate_parameters(timed, {"T": jnp.ones(4)}, batched=True)
+    with pytest.raises(ValueError, match=r"'time_bounds' evaluated at p is invalid.*member 2\)"):
+        validate_parameters(timed, {"T": jnp.ones(4).at[2].set(-1.0)}, batched=True)
+
+
 def test_infinite_bounds_only_where_they_mean_unbounded():
     block(state_bounds=(-math.inf, math.inf), control_bounds=(-math.inf, 2.0))
     with pytest.raises(ValueError, match=r"'control_bounds': lower bound is inf at index \[0\]"):
