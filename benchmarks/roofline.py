@@ -9,7 +9,8 @@ goal 1), from work counted in the compiled HLO and a batch step timed on the GPU
   data-dependent (the line search, the inertia correction) count once.
 - Time of a batch step: a GPU row of `bench_batch.json` (interior point, vmap): its wall time
   over its largest iteration count, since a vmapped `while` loop steps every member until the
-  last one stops.
+  last one stops.  `batch="compact"` rows and `solve_stream` rows (`bench_stream.json`) count
+  the member-steps that matter, the sum of the members' iterations.
 - Peaks: the vendor's fp64 (vector and tensor-core) and memory bandwidth of the row's card.
 
     .venv/bin/python benchmarks/roofline.py      # -> benchmarks/results/roofline.json
@@ -70,9 +71,9 @@ def rows_for(batch_rows: list[dict], works: dict) -> list[dict]:
     for r in (r for r in gpu if r["date"].startswith(latest)):
         card = _card(r.get("device", ""))
         mode = r.get("batch_mode", "vmap")
-        if card is None or r.get("inner") != "ipm" or mode not in ("vmap", "compact"):
+        if card is None or r.get("inner") != "ipm" or mode not in ("vmap", "compact", "stream"):
             continue
-        if mode == "compact" and "inner_iterations_sum" not in r:
+        if mode != "vmap" and "inner_iterations_sum" not in r:
             continue
         if r.get("dtype") != "float64" or r.get("segments") != 50:
             continue
@@ -83,7 +84,8 @@ def rows_for(batch_rows: list[dict], works: dict) -> list[dict]:
         member_steps = (
             r["batch"] * r["inner_iterations_max"] if mode == "vmap" else r["inner_iterations_sum"]
         )
-        step_s = r["wall_s"] / r["inner_iterations_max"]
+        # (A compacted or streamed batch's steps differ in size: no one step time.)
+        step_s = r["wall_s"] / r["inner_iterations_max"] if mode == "vmap" else None
         flops = work["flops"] * member_steps / r["wall_s"]
         bytes_ = work["bytes"] * member_steps / r["wall_s"]
         peak = PEAKS[card]
@@ -103,7 +105,8 @@ def rows_for(batch_rows: list[dict], works: dict) -> list[dict]:
                 "fraction_of_fp64_vector": flops / peak["fp64_vector"],
                 "fraction_of_fp64_tensor": flops / peak["fp64_tensor"],
                 "fraction_of_bandwidth": bytes_ / peak["bandwidth"],
-                "source": "bench_batch.json row; work from hlo_depth.Work (XLA:CPU HLO)",
+                "source": f"{r.get('source', 'bench_batch.json')} row; work from hlo_depth.Work "
+                "(XLA:CPU HLO)",
             }
         )
     return out
@@ -112,6 +115,7 @@ def rows_for(batch_rows: list[dict], works: dict) -> list[dict]:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batch-json", default=str(C.RESULTS / "bench_batch.json"))
+    ap.add_argument("--stream-json", default=str(C.RESULTS / "bench_stream.json"))
     ap.add_argument("--out", default=str(C.RESULTS / "roofline.json"))
     a = ap.parse_args(argv)
     from pathlib import Path
@@ -119,10 +123,18 @@ def main(argv=None) -> int:
     C.setup_jax("float64")
     path = C.RESULTS / "hlo_depth.json"
     works = {ls: _step_work(path, ls) for ls in ("scan", "cyclic", "cyclic-inverse")}
-    rows = rows_for(json.loads(Path(a.batch_json).read_text()), works)
+    # A stream row as a batch row: all its problems, its slots' member-steps.
+    streams = [
+        {**r, "batch": r["problems"], "inner": "ipm", "batch_mode": "stream",
+         "source": "bench_stream.json"}
+        for r in json.loads(Path(a.stream_json).read_text()) if r.get("kind") == "stream"
+    ]  # fmt: skip
+    rows = rows_for(json.loads(Path(a.batch_json).read_text()) + streams, works)
     for r in rows:
         print(
-            f"{r['device']} {r['date']} B={r['batch']} {r['batch_mode']}: {r['batch_step_s'] * 1e3:.1f} ms per step,"
+            f"{r['device']} {r['date']} B={r['batch']} {r['batch_mode']}: "
+            + (f"{r['batch_step_s'] * 1e3:.1f} ms per step," if r["batch_step_s"] else "")
+            + f" {r['member_steps']} member-steps,"
             f" {r['flop_rate'] / 1e9:.0f} GFLOP/s ({100 * r['fraction_of_fp64_vector']:.2f} % of"
             f" fp64 vector, {100 * r['fraction_of_fp64_tensor']:.2f} % of tensor),"
             f" {r['byte_rate'] / 1e9:.0f} GB/s ({100 * r['fraction_of_bandwidth']:.1f} % of HBM)"

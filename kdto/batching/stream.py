@@ -9,6 +9,8 @@ has been loaded, the slots drain; with `tail_slots`, as soon as at most that man
 still running they move to a stream of `tail_slots` slots (the step compiled once more, at that
 size), so the last stragglers, often a few members that run to the iteration limit, no longer
 step at the full slot count (as `solve_batch(..., batch="compact")` does inside one loop).
+Measured (benchmarks/RESULTS.md): 4,096 random detumbling problems in `slots=1024, chunk=10,
+tail_slots=128` at 55.5 solves/s on an H200, 1.54x `batch="compact"` on the same card.
 
 Each member takes the steps it takes in `solve` (its iteration counter travels with its state,
 so `max_iterations` and the status codes mean the same thing); only the grouping of members into
