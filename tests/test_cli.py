@@ -78,6 +78,8 @@ def test_unknown_scenario_is_one_line_exit_2(capsys, stub_solve):
         (["solve", "paper-4.1", "--chunk", "-3"], ["--chunk"]),
         (["solve", "paper-4.1", "--method", "euler"], ["--method", "invalid choice"]),
         (["solve", "paper-4.1", "--attitude", "rpy"], ["--attitude"]),
+        (["solve", "random-8", "--batch", "pmap"], ["--batch", "invalid choice"]),
+        (["solve", "random-8", "--stream-slots", "0"], ["--stream-slots", ">= 1"]),
         (["simulate", "paper-4.1", "--segments", "0"], ["--segments"]),
         (["demo", "--segments", "x"], ["--segments"]),
         (["frobnicate"], ["invalid choice"]),
@@ -134,6 +136,17 @@ def test_quiet_and_verbose(argv, shown, hidden, tmp_path, capsys, stub_solve):
         if "WARNING-LINE" in shown:
             assert "WARNING-LINE" in cap.err and "WARNING-LINE" not in cap.out
     assert stub_solve[0][1]["quiet"] is (argv == ["-q"])
+
+
+def test_solve_passes_batch_and_stream_slots(tmp_path, stub_solve):
+    """`--batch` and `--stream-slots` reach the pipeline (`plan_batch`'s arguments); by default
+    one vmapped batch per chunk, no stream."""
+    out = str(tmp_path / "r")
+    assert cli.main(["solve", "random-8", "--out", out]) == 0
+    assert cli.main(["solve", "random-8", "--out", out, "--batch", "map"]) == 0
+    assert cli.main(["solve", "random-8", "--out", out, "--stream-slots", "4"]) == 0
+    got = [(kw["batch"], kw["stream_slots"]) for _, kw in stub_solve]
+    assert got == [("vmap", None), ("map", None), ("vmap", 4)]
 
 
 def test_warmup_runs_each_scenario_and_size_into_a_temporary_folder(

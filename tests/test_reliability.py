@@ -435,8 +435,11 @@ def test_plan_rejects_parameters_edited_after_make_params(params, monkeypatch):
 
 
 def test_plan_batch_passes_its_batch_mode_and_checks_it_first(params, monkeypatch):
-    """`plan_batch(..., batch=...)` reaches `solve_batch`; a bad value fails before anything
-    compiles (the batch analysis would start compiling on the second core first)."""
+    """`plan_batch(..., batch=...)` reaches `solve_batch` (`stream_slots=...`: `solve_stream`);
+    a bad value fails before anything compiles (the batch analysis would start compiling on
+    the second core first)."""
+    import jax
+
     from kdto.detumble import plan as P
 
     seen = {}
@@ -459,6 +462,22 @@ def test_plan_batch_passes_its_batch_mode_and_checks_it_first(params, monkeypatc
     with pytest.raises(Stop):
         P.plan_batch(batch, batch="compact", compile_analysis_ahead=False)
     assert seen["batch"] == "compact"
+    # `stream_slots`: kdto.solve_stream with a tail of 1/8 of the slots, checked first too.
+    monkeypatch.setattr(P, "solve_stream", record)
+    for bad in (0, 2.5, True):
+        with pytest.raises(
+            ValueError, match=f"stream_slots must be None or an integer >= 1; got {bad}"
+        ):
+            P.plan_batch(batch, stream_slots=bad)
+    seen.clear()
+    with pytest.raises(Stop):
+        P.plan_batch(batch, stream_slots=16, compile_analysis_ahead=False)
+    b = len(jax.tree_util.tree_leaves(batch)[0])
+    assert (seen["slots"], seen["chunk"], seen["tail_slots"]) == (
+        min(16, b),
+        10,
+        -(-min(16, b) // 8),
+    )
 
 
 # ------------------------------------------------------------- 10: random-N generation

@@ -40,6 +40,7 @@ import os
 import sys
 from pathlib import Path
 
+from kdto.batching.batch import BATCH_MODES
 from kdto.detumble import pipeline, quiet_mjx_import
 
 # Re-exported, and called through this module's name so that tests can stand in for it.
@@ -97,7 +98,7 @@ def cmd_solve(args):
     _, paths = solve_scenario(
         args.scenario, segments=args.segments, method=args.method, attitude=args.attitude,
         out=args.out, figures=not args.no_figures, chunk=args.chunk, quiet=args.quiet,
-        compact=args.compact,
+        compact=args.compact, batch=args.batch, stream_slots=args.stream_slots,
     )  # fmt: skip
     _wrote(paths)
     return 0
@@ -341,6 +342,18 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--chunk", type=_positive_int, default=64, metavar="K",
         help="members per batch chunk; finished chunks are kept in DIR/.partial and reused by a rerun (default: %(default)s)",
+    )  # fmt: skip
+    s.add_argument(
+        "--batch", default="vmap", choices=list(BATCH_MODES),
+        help="how a chunk is solved: one vmapped batch, one member after another (map; the "
+        "fastest on a CPU) or a batch whose last running members go on as a smaller one "
+        "(compact; on a GPU) (default: %(default)s)",
+    )  # fmt: skip
+    s.add_argument(
+        "--stream-slots", type=_positive_int, default=None, metavar="S",
+        help="solve each chunk as a stream of S slots, refilled as members finish (the fastest "
+        "through thousands of problems on a GPU, with --chunk 4096 --stream-slots 1024); "
+        "overrides --batch",
     )  # fmt: skip
     s.add_argument("--no-figures", action="store_true", help="write the JSON only, no PNG figures")
     s.add_argument(

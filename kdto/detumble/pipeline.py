@@ -58,8 +58,12 @@ def solve_scenario(
     chunk=64,
     quiet=False,
     compact=False,
+    batch="vmap",
+    stream_slots=None,
 ):
     """Plan a named scenario and write OUT/NAME.json and figures; returns (result dict, paths).
+
+    `batch`, `stream_slots`: how a batched scenario's chunks are solved (`plan_batch`'s).
 
     `compact`: write the compact form (`kdto.detumble.plan.plan_json(..., dense=False)`: the
     nodes, no dense samples); the figures and the returned dict still come from the dense
@@ -97,7 +101,8 @@ def solve_scenario(
             sub = jax.tree_util.tree_map(lambda x: x[a:b], sc.params)
             got = P.plan_batch(
                 sub, sc.config, labels=sc.labels[a:b], num_segments=segments, method=method,
-                progress=lambda i, n, pl: bar.update(a + i - bar.n),
+                progress=lambda i, n, pl: bar.update(a + i - bar.n), batch=batch,
+                stream_slots=stream_slots,
             )  # fmt: skip
             pls.extend(got)
             return [P.plan_json(pl, name, method) for pl in got]

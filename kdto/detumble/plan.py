@@ -50,6 +50,7 @@ from kdto import (
     solution_shape,
     solve,
     solve_batch,
+    solve_stream,
 )
 from kdto import config as kdto_config
 from kdto.batching.batch import check_batch_mode
@@ -406,15 +407,22 @@ def plan_batch(
     progress=None,
     compile_analysis_ahead: bool = True,
     batch: str = "vmap",
+    stream_slots: int | None = None,
 ) -> list[Plan]:
     """Plan a batch (every leaf of `params` has a leading batch axis) with one vmapped solve;
     members that fail a check are re-planned one by one with mesh refinement.  The parameters
     are checked first (`validate_params(params, batched=True)`).  `compile_analysis_ahead`: as
     `plan`'s, for the batch's vmapped analysis.  `batch`: `kdto.solve_batch`'s (`"compact"`
     on a GPU for large batches: the last members running go on as a smaller batch; `"map"` on
-    a CPU)."""
+    a CPU).  `stream_slots`: solve with `kdto.solve_stream` instead, that many in flight
+    (`chunk=10`, `tail_slots=ceil(stream_slots / 8)`: the fastest way through thousands of
+    problems on a GPU, benchmarks/RESULTS.md; `batch` is then unused)."""
     validate_params(params, batched=True)
     check_batch_mode(batch)  # before the batch analysis starts compiling
+    if stream_slots is not None and (
+        isinstance(stream_slots, bool) or not isinstance(stream_slots, int) or stream_slots < 1
+    ):
+        raise ValueError(f"stream_slots must be None or an integer >= 1; got {stream_slots!r}")
     config = config or dt.DetumbleConfig()
     solver = solver or DEFAULT_SOLVER
     ocp = dt.detumble_ocp(config)
@@ -430,16 +438,15 @@ def plan_batch(
     beat(phase)
     log.info("  %s (one vmapped solve; a new size compiles first, ~1-2 min)", phase)
     t0 = time.perf_counter()
-    sols = solve_batch(
-        ocp,
-        params,
-        num_segments=num_segments,
-        method=method,
-        guess=guess,
-        guess_batched=True,
-        solver=solver,
-        batch=batch,
-    )
+    common = dict(num_segments=num_segments, method=method, guess=guess, guess_batched=True,
+                  solver=solver)  # fmt: skip
+    if stream_slots is None:
+        sols = solve_batch(ocp, params, batch=batch, **common)
+    else:
+        slots = min(stream_slots, b)
+        sols = solve_stream(
+            ocp, params, slots=slots, chunk=10, tail_slots=math.ceil(slots / 8), **common
+        )
     jax.block_until_ready(sols)
     t_batch = time.perf_counter() - t0
     n_conv = int(np.sum(np.asarray(sols.status) == RESULTS.converged))
