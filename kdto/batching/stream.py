@@ -38,7 +38,7 @@ from kdto._solve import _batch_inputs, _build_nlp, _finish, _prepare, _warm_mult
 from kdto.batching.fallbacks import Restart, checked_fallbacks, with_fallbacks
 from kdto.batching.store import progress_bar
 from kdto.ocp import OCP
-from kdto.solvers import driver
+from kdto.solvers import driver, members
 from kdto.solvers.base import AbstractSolver
 
 __all__ = ["solve_stream"]
@@ -93,22 +93,16 @@ def _run_slots(ocp, p, scaling, st, tr, setup, k):
     return eqx.filter_vmap(lambda pp, sc, s: _run_one(ocp, pp, sc, s, tr, setup, k))(p, scaling, st)
 
 
-def _where_rows(mask, new, old):
-    return jax.tree_util.tree_map(
-        lambda a, b: jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b), new, old
-    )
-
-
 @eqx.filter_jit
 def _refill(ocp, p_batch, guess, tr, setup, guess_batched, p_s, g_s, scaling, st, load, new):
     """Slots where `load` take member `new` of the batch and start afresh; the others keep
     their state."""
     take = lambda tree: jax.tree_util.tree_map(lambda a: a[new], tree)
-    p_s = _where_rows(load, take(p_batch), p_s)
+    p_s = members.select(load, take(p_batch), p_s)
     if guess_batched:
-        g_s = _where_rows(load, take(guess), g_s)
+        g_s = members.select(load, take(guess), g_s)
     fresh = _init_slots(ocp, p_s, g_s, tr, setup, guess_batched)
-    scaling, st = _where_rows(load, fresh, (scaling, st))
+    scaling, st = members.select(load, fresh, (scaling, st))
     return p_s, g_s, scaling, st
 
 

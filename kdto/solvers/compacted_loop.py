@@ -29,6 +29,8 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 
+from kdto.solvers import members
+
 #: `solve_batch(..., batch="compact")`'s fraction: the members still running go on as a batch
 #: of ceil(B / 8) once at most that many are left.
 DEFAULT_FRACTION = 0.125
@@ -65,9 +67,7 @@ def while_loop(cond: Callable, body: Callable, ops, init, fraction: float):
             # The plain vmapped loop's rule: every member computes, the running ones keep it.
             live = vcond(ops, carry)
             new = vbody(ops, carry)
-            return jax.tree_util.tree_map(
-                lambda n, o: jnp.where(live.reshape((-1,) + (1,) * (n.ndim - 1)), n, o), new, carry
-            )
+            return members.select(live, new, carry)
 
         m = max(1, min(axis_size, math.ceil(fraction * axis_size)))
         if m == axis_size:

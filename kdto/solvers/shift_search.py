@@ -25,6 +25,8 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 
+from kdto.solvers import members
+
 
 def _attempts(attempt: Callable, schedule: Callable, tries: int):
     """The loop's body and condition on the carry (delta, out, ok, k)."""
@@ -86,23 +88,18 @@ def search(
         init = (delta0, jax.vmap(lambda _: zeros())(delta0), jnp.zeros(axis_size, bool),
                 jnp.zeros(axis_size, jnp.int32))  # fmt: skip
 
-        def masked(keep, new, old):
-            return jax.tree_util.tree_map(
-                lambda n, o: jnp.where(keep.reshape((-1,) + (1,) * (n.ndim - 1)), n, o), new, old
-            )
-
         def live_of(carry):
             return searching(carry) & active
 
         def step(carry):
             live = live_of(carry)
             if m == axis_size:
-                return masked(live, jax.vmap(body)(ops, carry), carry)
+                return members.select(live, jax.vmap(body)(ops, carry), carry)
             # The members still searching first (a stable sort: distinct indices, so the
             # scatter below writes each member at most once).
             idx = jnp.argsort(~live, stable=True)[:m]
             take = jax.tree_util.tree_map(lambda a: a[idx], (ops, carry))
-            new = masked(live[idx], jax.vmap(body)(*take), take[1])
+            new = members.select(live[idx], jax.vmap(body)(*take), take[1])
             return jax.tree_util.tree_map(lambda a, n: a.at[idx].set(n), carry, new)
 
         # The first attempt, for everyone; then the members still searching.
