@@ -49,6 +49,24 @@ INNER = ("ipm", "newton", "lbfgs")
 LINEAR_SOLVERS = ("scan", "cyclic", "cyclic-inverse", "riccati")
 
 
+def linear_solver_of(name: str):
+    """The KKT factorization of a benchmark's `--linear-solver` name: `scan` -> None (the
+    solvers' default, `kdto.BlockCholesky()`), `cyclic` / `cyclic-inverse` ->
+    `kdto.CyclicReduction(inverse_blocks=False / True)`, `riccati` ->
+    `kdto.Riccati(refinement_steps=1)`, `riccatiK` -> `kdto.Riccati(refinement_steps=K)`."""
+    import kdto
+
+    if name == "scan":
+        return None
+    if name in ("cyclic", "cyclic-inverse"):
+        return kdto.CyclicReduction(inverse_blocks=name == "cyclic-inverse")
+    if name == "riccati":
+        return kdto.Riccati(refinement_steps=1)
+    if name.startswith("riccati") and name[7:].isdigit():
+        return kdto.Riccati(refinement_steps=int(name[7:]))
+    raise ValueError(f"linear_solver must be one of {LINEAR_SOLVERS} or riccatiK; got {name!r}")
+
+
 def make_solver(
     inner: str = "ipm",
     *,
@@ -71,11 +89,8 @@ def make_solver(
     if linear_solver not in LINEAR_SOLVERS:
         raise ValueError(f"linear_solver must be one of {LINEAR_SOLVERS}; got {linear_solver!r}")
     # The default (BlockCholesky) is left to the solver, so that its repr stays short.
-    lin = {
-        "cyclic": {"linear_solver": kdto.CyclicReduction()},
-        "cyclic-inverse": {"linear_solver": kdto.CyclicReduction(inverse_blocks=True)},
-        "riccati": {"linear_solver": kdto.Riccati(refinement_steps=1)},
-    }.get(linear_solver, {})
+    obj = linear_solver_of(linear_solver)
+    lin = {} if obj is None else {"linear_solver": obj}
     if linear_solver == "riccati" and inner != "ipm":
         raise ValueError("--linear-solver riccati is an interior-point option (--inner ipm)")
     tols = {k: v for k, v in (("constraint_tol", constraint_tol),

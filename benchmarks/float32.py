@@ -39,8 +39,9 @@ def main(argv=None):
     from kdto.detumble import problem as dt
 
     load = C.load_average()
-    lin = (kdto.Riccati(refinement_steps=a.refinement_steps) if a.linear_solver == "riccati"
-           else kdto.BlockCholesky())  # fmt: skip
+    riccati = a.linear_solver == "riccati"
+    lin = C.linear_solver_of(f"riccati{a.refinement_steps}" if riccati else a.linear_solver)
+    lin = lin or kdto.BlockCholesky()
     s32 = kdto.InteriorPoint(linear_solver=lin)
     s64 = kdto.InteriorPoint()
     sc = kdto.detumble.scenarios.get(f"random-{a.n}")

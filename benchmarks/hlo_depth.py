@@ -322,11 +322,9 @@ def _step_program(
 
     jax.config.update("jax_enable_x64", True)
     ocp, params, guess = _problem(problem)
-    lin = {
-        "cyclic": kdto.CyclicReduction(),
-        "cyclic-inverse": kdto.CyclicReduction(inverse_blocks=True),
-        "riccati": kdto.Riccati(refinement_steps=1),
-    }.get(linear_solver, kdto.BlockCholesky())
+    import _common as C
+
+    lin = C.linear_solver_of(linear_solver) or kdto.BlockCholesky()
     solver = kdto.InteriorPoint(linear_solver=lin, **(options or {}))
     jdt = jnp.float64 if dtype == "float64" else jnp.float32
     tr = S._transcription(segments, "hermite_simpson", None, jdt, ocp)

@@ -55,10 +55,8 @@ def run_kdto(
     import kdto.detumble
     from kdto.detumble import problem as dt
 
-    lin = {"riccati": kdto.Riccati(), "cyclic": kdto.CyclicReduction(),
-           "cyclic-inverse": kdto.CyclicReduction(inverse_blocks=True),
-           "riccati1": kdto.Riccati(refinement_steps=1),
-           "riccati2": kdto.Riccati(refinement_steps=2)}.get(linear_solver)  # fmt: skip
+    # This script's rows name `kdto.Riccati()` (no refinement) "riccati" (the others' riccati0).
+    lin = C.linear_solver_of("riccati0" if linear_solver == "riccati" else linear_solver)
     solver = kdto.InteriorPoint(**options, **({} if lin is None else {"linear_solver": lin}))
     ocp = dt.detumble_ocp(sc.config)
     rows = []
