@@ -294,8 +294,11 @@ def test_solve_stream_rejects_bad_arguments():
     p = _batch_params()
     with pytest.raises(ValueError, match="slots"):
         kdto.solve_stream(BLOCK_P, p, slots=0)
-    with pytest.raises(ValueError, match="tail_slots must be None or >= 1; got tail_slots=0"):
-        kdto.solve_stream(BLOCK_P, p, tail_slots=0)
+    for bad in (0, 2.5):
+        with pytest.raises(
+            ValueError, match=f"tail_slots must be None or an integer >= 1; got {bad}"
+        ):
+            kdto.solve_stream(BLOCK_P, p, tail_slots=bad)
     with pytest.raises(ValueError, match="cannot be traced"):
         jax.jit(lambda q: kdto.solve_stream(BLOCK_P, q, num_segments=N_SEG).cost)(p)
     with pytest.raises(ValueError, match="needs a guess"):

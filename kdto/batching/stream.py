@@ -152,16 +152,18 @@ def solve_stream(
     Arguments as `solve_batch`, plus `slots` (the vmapped batch size), `chunk` (iterations
     between refills), `tail_slots` (default `None`: off; else once nothing is left to load and
     at most `tail_slots` members are running, they go on in that many slots, at the cost of
-    compiling the step at that size too) and `progress`: `True` shows a tqdm bar of the finished members on
-    stderr, a callable `progress(finished, total)` is called after each chunk (default `None`:
+    compiling the step at that size too) and `progress`: `True` shows a tqdm bar of the
+    finished members on stderr, a callable `progress(finished, total)` is called after each chunk (default `None`:
     silent; the results do not depend on it), and `fallbacks` (solvers, or `Restart`s, tried in
     turn on the members that did not converge; module docstring).  Returns the batched
     `Solution` in member order, as `solve_batch` does (the same member-by-member computation, up to rounding).  Not
     traceable (no `jit` / `grad` around it)."""
     if slots < 1 or chunk < 1:
         raise ValueError(f"slots and chunk must be >= 1; got slots={slots}, chunk={chunk}")
-    if tail_slots is not None and tail_slots < 1:
-        raise ValueError(f"tail_slots must be None or >= 1; got tail_slots={tail_slots}")
+    if tail_slots is not None and (
+        isinstance(tail_slots, bool) or not isinstance(tail_slots, int) or tail_slots < 1
+    ):
+        raise ValueError(f"tail_slots must be None or an integer >= 1; got {tail_slots!r}")
     if any(isinstance(a, jax.core.Tracer) for a in jax.tree_util.tree_leaves((p_batch, guess))):
         raise ValueError(
             "solve_stream runs a host-side loop and cannot be traced (jit, grad, vmap); "
@@ -170,9 +172,9 @@ def solve_stream(
     fallbacks = checked_fallbacks(fallbacks, "kdto.solve_stream", (p_batch, guess))
     if fallbacks:
         kw = dict(
-            slots=slots, chunk=chunk, tail_slots=tail_slots, num_segments=num_segments, method=method, mesh=mesh,
-            dtype=dtype, state_scale=state_scale, control_scale=control_scale,
-            progress=progress,
+            slots=slots, chunk=chunk, tail_slots=tail_slots, num_segments=num_segments,
+            method=method, mesh=mesh, dtype=dtype, state_scale=state_scale,
+            control_scale=control_scale, progress=progress,
         )  # fmt: skip
         run = lambda p, g, batched, s: solve_stream(
             ocp, p, guess=g, guess_batched=batched, solver=s, **kw
