@@ -118,6 +118,7 @@ def main(argv=None):
     import dataclasses
 
     import kdto.detumble
+    from kdto.solvers import members
 
     meta = C.machine(jax)
     # The planner's default (kdto.detumble.plan.DEFAULT_SOLVER) with this run's options.
@@ -153,12 +154,10 @@ def main(argv=None):
     )
     if a.tail_slots:
         slow = np.arange(n) >= n - max(1, a.tail_slots // 2)
-        copies = jax.tree_util.tree_map(
-            lambda c, x: jax.numpy.where(
-                slow.reshape((-1,) + (1,) * (c.ndim - 1)), x[a.warmup_slow_member], c
-            ),
-            copies, params,
-        )  # fmt: skip
+        slow_copies = jax.tree_util.tree_map(
+            lambda x: jax.numpy.broadcast_to(x[a.warmup_slow_member], x.shape), params
+        )
+        copies = members.select(jax.numpy.asarray(slow), slow_copies, copies)
     ipopt = None
     if a.ipopt_problems:
         from bench_batch import ipopt_throughput

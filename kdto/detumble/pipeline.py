@@ -85,6 +85,8 @@ def solve_scenario(
     )
     t0 = time.perf_counter()
     if not sc.batched:
+        if batch != "vmap" or stream_slots is not None:
+            say(f"  (one case: batch={batch!r} and stream_slots={stream_slots!r} do not apply)")
         pl = P.plan(sc.params, sc.config, label=sc.labels[0], num_segments=segments, method=method)
         beat(f"exporting {name}")
         say("  exporting the plan (dense samples, predictions)")
