@@ -290,6 +290,25 @@ def test_solve_stream_equals_solve_batch_member_by_member(solver, caplog):
     assert all(a[0] <= b[0] for a, b in zip(seen, seen[1:], strict=False))
 
 
+def test_solve_stream_of_another_size_compiles_no_solver_program(caplog):
+    """The programs that run the solver see only slot-sized arrays, so a stream of 11 members
+    after one of 7 (same slots) compiles only gathers, scatters and a concatenation; both
+    reach the closed form J* = 12 xf^2.  (Sizes no other test streams, so the gathers at 11
+    are compiled here and the log is not empty.)"""
+    p = jax.tree_util.tree_map(lambda a: a[:11], _batch_params())
+    kw = dict(num_segments=N_SEG, slots=3, chunk=2)
+    first = kdto.solve_stream(BLOCK_P, jax.tree_util.tree_map(lambda a: a[:7], p), **kw)
+    with jax.log_compiles(True), caplog.at_level(logging.WARNING, logger="jax"):
+        sol = kdto.solve_stream(BLOCK_P, p, **kw)
+    compiled = [r.getMessage() for r in caplog.records if "Compiling" in r.getMessage()]
+    assert compiled, "the log of compiles is empty: the check below would pass vacuously"
+    for name in ("_start", "_run_slots", "_refill", "_results"):
+        assert not any(f"jit({name})" in m for m in compiled), name
+    for s, xf in ((first, p["xf"][:7]), (sol, p["xf"])):
+        assert bool(np.all(np.asarray(s.converged)))
+        np.testing.assert_allclose(np.asarray(s.cost), 12 * np.asarray(xf) ** 2, rtol=1e-6)
+
+
 def test_solve_stream_rejects_bad_arguments():
     p = _batch_params()
     with pytest.raises(ValueError, match="slots"):

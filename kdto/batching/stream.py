@@ -10,7 +10,8 @@ still running they move to a stream of `tail_slots` slots (the step compiled onc
 size), so the last stragglers, often a few members that run to the iteration limit, no longer
 step at the full slot count (as `solve_batch(..., batch="compact")` does inside one loop).
 Measured (benchmarks/RESULTS.md): 4,096 random detumbling problems in `slots=1024, chunk=10,
-tail_slots=128` at 55.5 solves/s on an H200, 1.54x `batch="compact"` on the same card.
+tail_slots=128` at 55.5 solves/s on an H200, 1.54x `batch="compact"` on the same card (60.3 with the
+adaptive barrier).
 
 Each member takes the steps it takes in `solve` (its iteration counter travels with its state,
 so `max_iterations` and the status codes mean the same thing); only the grouping of members into
@@ -74,18 +75,17 @@ def _init_slots(ocp, p, guess, tr, setup, guess_batched):
     )(p, guess)
 
 
-# Every host-side step below is one jitted program of fixed shapes (the slots, the batch), so a
-# refill of any number of slots reuses the same compiled code: eager indexing with index arrays
-# of varying length would compile new gathers and scatters for every leaf at every new size.
+# Every host-side step below is one jitted program of fixed shapes, so a refill of any number of
+# slots reuses the same compiled code (eager indexing with index arrays of varying length would
+# compile new gathers and scatters for every leaf at every new size).  The programs that run the
+# solver's code (`_start`, `_refill`, `_run_slots`, `_results`) see only slot-sized arrays:
+# a stream of another number of problems compiles only `_take`, `_collect` and `_concat`
+# (gathers, scatters and a concatenation), so a warm-up at one size serves every size.
 
 
 @eqx.filter_jit
-def _start(ocp, p_batch, guess, tr, setup, guess_batched, slots):
-    first = lambda tree: jax.tree_util.tree_map(lambda a: a[:slots], tree)
-    p_s = first(p_batch)
-    g_s = first(guess) if guess_batched else guess
-    scaling, st = _init_slots(ocp, p_s, g_s, tr, setup, guess_batched)
-    return p_s, g_s, scaling, st
+def _start(ocp, p_s, g_s, tr, setup, guess_batched):
+    return _init_slots(ocp, p_s, g_s, tr, setup, guess_batched)
 
 
 @eqx.filter_jit
@@ -94,13 +94,12 @@ def _run_slots(ocp, p, scaling, st, tr, setup, k):
 
 
 @eqx.filter_jit
-def _refill(ocp, p_batch, guess, tr, setup, guess_batched, p_s, g_s, scaling, st, load, new):
-    """Slots where `load` take member `new` of the batch and start afresh; the others keep
-    their state."""
-    take = lambda tree: jax.tree_util.tree_map(lambda a: a[new], tree)
-    p_s = members.select(load, take(p_batch), p_s)
+def _refill(ocp, tr, setup, guess_batched, p_s, g_s, scaling, st, load, p_new, g_new):
+    """Slots where `load` take the member in `p_new` (and `g_new`, the slots' rows of the
+    batch) and start afresh; the others keep their state."""
+    p_s = members.select(load, p_new, p_s)
     if guess_batched:
-        g_s = members.select(load, take(guess), g_s)
+        g_s = members.select(load, g_new, g_s)
     fresh = _init_slots(ocp, p_s, g_s, tr, setup, guess_batched)
     scaling, st = members.select(load, fresh, (scaling, st))
     return p_s, g_s, scaling, st
@@ -121,10 +120,25 @@ def _collect(buf, scaling, st, done_now, member):
 
 
 @eqx.filter_jit
-def _finish_all(ocp, p, buf, tr, setup):
-    n = jax.tree_util.tree_leaves(p)[0].shape[0]
-    scaling, st = jax.tree_util.tree_map(lambda a: a[:n], buf)
+def _results(ocp, p, scaling, st, tr, setup):
     return eqx.filter_vmap(lambda pp, sc, s: _result_one(ocp, pp, sc, s, tr, setup))(p, scaling, st)
+
+
+@eqx.filter_jit
+def _concat(parts, n):
+    return jax.tree_util.tree_map(lambda *a: jnp.concatenate(a)[:n], *parts)
+
+
+def _finish_all(ocp, p_batch, buf, tr, setup, size):
+    """The members' `Solution`s, `size` at a time (the last group padded with the last
+    member), so the result program is the one compiled at the slot count."""
+    n = int(jax.tree_util.tree_leaves(p_batch)[0].shape[0])
+    parts = []
+    for lo in range(0, n, size):
+        idx = np.minimum(np.arange(lo, lo + size), n - 1)
+        p, (scaling, st) = _take((p_batch, buf), idx)
+        parts.append(_results(ocp, p, scaling, st, tr, setup))
+    return parts[0] if n == size else _concat(parts, n)
 
 
 def solve_stream(
@@ -189,7 +203,10 @@ def solve_stream(
     slots = min(slots, n)
     member = np.arange(slots)  # the member in each slot; -1: finished, nothing left to load
     pending = slots
-    p_s, g_s, scaling, st = _start(ocp, p_batch, guess, tr, setup, guess_batched, slots)
+    size = slots  # the result program's batch (`_finish_all`)
+    p_s = _take(p_batch, member)
+    g_s = _take(guess, member) if guess_batched else guess
+    scaling, st = _start(ocp, p_s, g_s, tr, setup, guess_batched)
     buf = jax.tree_util.tree_map(
         lambda a: jnp.zeros((n + 1,) + a.shape[1:], a.dtype), (scaling, st)
     )
@@ -208,9 +225,11 @@ def solve_stream(
                     pending += load.size
                     mask = np.zeros(slots, bool)
                     mask[load] = True
+                    rows = np.maximum(member, 0)
+                    g_new = _take(guess, rows) if guess_batched else None
                     p_s, g_s, scaling, st = _refill(
-                        ocp, p_batch, guess, tr, setup, guess_batched, p_s, g_s, scaling, st,
-                        mask, np.maximum(member, 0),
+                        ocp, tr, setup, guess_batched, p_s, g_s, scaling, st, mask,
+                        _take(p_batch, rows), g_new,
                     )  # fmt: skip
             if report is not None:
                 report(finished, n)
@@ -225,4 +244,4 @@ def solve_stream(
                 member, slots = member[idx], tail_slots
                 log.info("kdto.solve_stream: the last %d running go on in %d slots",
                          running.size, slots)  # fmt: skip
-    return _finish_all(ocp, p_batch, buf, tr, setup)
+    return _finish_all(ocp, p_batch, buf, tr, setup, size)
