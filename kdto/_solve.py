@@ -57,10 +57,11 @@ __all__ = ["solve", "solve_refined", "solution_shape", "Guess"]
 
 
 class _Setup(eqx.Module):
-    """What a compiled solve is specialized on besides shapes (all static): the solver object
-    and the scale overrides."""
+    """What a compiled solve is specialized on besides shapes: the solver object and the scale
+    overrides, all static except the solver's runtime options (`AbstractSolver.as_runtime`:
+    arrays, so that a new value of one reuses the compiled program)."""
 
-    solver: AbstractSolver = eqx.field(static=True)
+    solver: AbstractSolver
     state_scale: tuple | None = eqx.field(static=True, default=None)
     control_scale: tuple | None = eqx.field(static=True, default=None)
     #: whether a `Solution` guess of the NLP's layout passes its multipliers (a padded guess of
@@ -540,6 +541,7 @@ def _checked_arguments(
     setup = _make_setup(ocp, solver, state_scale, control_scale)
     dtype = _dtype(dtype)
     _check_reach(setup.solver, dtype)
+    setup = _runtime_options(setup, dtype)
     p = {} if p is None else p
     validate_parameters(ocp, p, dtype=dtype)
     guess = _check_guess(ocp, guess)
@@ -666,6 +668,12 @@ def _make_setup(ocp: OCP, solver, state_scale, control_scale) -> _Setup:
     return _Setup(solver, *scales)
 
 
+def _runtime_options(setup: _Setup, dtype) -> _Setup:
+    """The setup with the solver's runtime options as arrays of `dtype`
+    (`AbstractSolver.as_runtime`), after every check has read them as numbers."""
+    return dataclasses.replace(setup, solver=setup.solver.as_runtime(dtype))
+
+
 def _check_reach(solver: AbstractSolver, dtype) -> None:
     if jnp.dtype(dtype) != jnp.float32:
         return
@@ -784,6 +792,7 @@ def _batch_inputs(
     check_batch_mode(batch)
     dtype = _dtype(dtype)
     _check_reach(setup.solver, dtype)
+    setup = _runtime_options(setup, dtype)
     validate_parameters(ocp, p_batch, batched=True, dtype=dtype)
     if not jax.tree_util.tree_leaves(p_batch):
         raise ValueError("p_batch has no arrays to batch over")

@@ -3,7 +3,10 @@ postprocess`, run by `kdto.solvers.driver`): every solver object of `tests/probl
 the block move's collocation NLP by `driver.run`, ends where `kdto.solve` ends; a subclass that
 leaves a method of the protocol out cannot be instantiated."""
 
+import logging
+
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -51,6 +54,31 @@ def test_driver_run_of_every_solver_equals_kdto_solve(solver):
     assert int(res.steps) == int(sol.iterations.outer)
     assert int(res.inner_steps) == int(sol.iterations.inner)
     np.testing.assert_allclose(float(res.kkt), float(sol.kkt_residual), rtol=1e-6, atol=1e-12)
+
+
+def test_runtime_options_reuse_the_compiled_solve_and_mean_what_they_say(caplog):
+    """`InteriorPoint`'s tolerances and step limit enter the compiled solve as arrays
+    (`as_runtime`): new values compile nothing, a step limit of 1 (the default takes 2) ends where `driver.run` of
+    the same solver with the limit as a Python number (static: its own program) ends, and
+    tighter tolerances bring the cost closer to the closed form."""
+    ipm = kdto.InteriorPoint()
+    base = kdto.solve(BLOCK, num_segments=N, solver=ipm)
+    short, tight = kdto.InteriorPoint(max_steps=1), kdto.InteriorPoint(constraint_tol=1e-12, optimality_tol=1e-12)  # fmt: skip
+    with jax.log_compiles(True), caplog.at_level(logging.WARNING, logger="jax"):
+        s3 = kdto.solve(BLOCK, num_segments=N, solver=short, throw=False)
+        st = kdto.solve(BLOCK, num_segments=N, solver=tight)
+        jax.jit(lambda x: x + 1)(jnp.ones(3))  # the log's positive control
+    compiled = [r.getMessage() for r in caplog.records if "Compiling" in r.getMessage()]
+    assert any("jit(<lambda>)" in m for m in compiled), compiled
+    assert not any("_solve_one" in m for m in compiled), compiled
+    assert int(s3.status) == RESULTS.max_iterations and int(s3.iterations.outer) == 1
+    nlp, z0 = _block_nlp(short)
+    ref = eqx.filter_jit(driver.run)(short, nlp, z0)
+    assert int(ref.steps) == 1
+    np.testing.assert_allclose(np.asarray(s3.z), np.asarray(ref.z), rtol=0, atol=1e-12)
+    assert int(st.status) == RESULTS.converged and float(st.kkt_residual) <= 1e-12
+    assert abs(float(st.cost) - BLOCK_COST) <= abs(float(base.cost) - BLOCK_COST)
+    assert int(st.iterations.outer) > int(base.iterations.outer)
 
 
 class _Complete(AbstractSolver):

@@ -198,7 +198,8 @@ def solve_sharded(
     meta = {
         "segments": tr.num_segments,
         "method": method,
-        "setup": repr(setup),
+        # The runtime options' values, not just their shapes (an array's repr).
+        "setup": repr(jax.tree_util.tree_map(lambda x: x.item() if eqx.is_array(x) else x, setup)),
         "batch": batch,
         "dtype": str(jnp.dtype(dtype)),
         "ocp": _fingerprint(ocp),

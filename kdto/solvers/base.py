@@ -231,6 +231,13 @@ class AbstractSolver(eqx.Module):
     def postprocess(self, nlp: AbstractNLP, state) -> SolverResult:
         """The `SolverResult` of a final state."""
 
+    def as_runtime(self, dtype) -> AbstractSolver:
+        """This solver with its runtime options (those only the compiled solve's arithmetic
+        reads) as 0-d arrays, so that they are arguments of the compiled program, not part of
+        its cache key: `kdto.solve` calls it after its checks.  None here."""
+        del dtype
+        return self
+
     @property
     def linear_solver(self):
         """The linear solver that factors the stage-structured Newton systems of `nlp`."""
@@ -239,11 +246,14 @@ class AbstractSolver(eqx.Module):
         return BlockCholesky()
 
     def tolerances(self, dtype) -> tuple[float, float]:
-        """(constraint_tol, optimality_tol), the dtype's defaults where `None`."""
+        """(constraint_tol, optimality_tol), the dtype's defaults where `None` (numbers, or
+        inside a compiled solve the arrays `kdto.solve` passed them as)."""
         default = DEFAULT_TOLERANCES.get(jnp.dtype(dtype).name, DEFAULT_TOLERANCES["float64"])
-        ctol = default[0] if self.constraint_tol is None else float(self.constraint_tol)
-        otol = default[1] if self.optimality_tol is None else float(self.optimality_tol)
-        return ctol, otol
+        given = (self.constraint_tol, self.optimality_tol)
+        return tuple(
+            d if v is None else v if eqx.is_array(v) else float(v)
+            for d, v in zip(default, given, strict=True)
+        )
 
     def _check_common(self) -> None:
         for name in ("constraint_tol", "optimality_tol"):

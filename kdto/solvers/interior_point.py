@@ -212,7 +212,8 @@ class InteriorPoint(AbstractSolver):
     - `constraint_tol`, `optimality_tol`: scaled constraint violation, and scaled dual residual
       and complementarity, at convergence (IPOPT eq. 5-6; `None`: the dtype's default, 1e-7 /
       1e-6 in float64, 1e-5 / 1e-4 in float32);
-    - `max_steps`: Newton steps at most;
+    - `max_steps`: Newton steps at most (these three are runtime options: another value
+      reuses the compiled solve, `as_runtime`; every other field is part of its cache key);
     - `barrier_init`, `barrier_min`: the barrier weight's start and floor;
     - `dual_penalty`: $\\rho$, the inverse of the dual regularization that lets the multiplier
       block be eliminated (`docs/decisions/interior-point.md`);
@@ -282,9 +283,11 @@ class InteriorPoint(AbstractSolver):
       whether the step is a restoration step).
     """
 
-    constraint_tol: float | None = eqx.field(static=True, default=None)
-    optimality_tol: float | None = eqx.field(static=True, default=None)
-    max_steps: int = eqx.field(static=True, default=500)
+    # Not static: `kdto.solve` passes these three into the compiled solve as values
+    # (`kdto._solve._runtime_options`), so a new tolerance or step limit reuses the program.
+    constraint_tol: float | None = None
+    optimality_tol: float | None = None
+    max_steps: int = 500
     barrier_init: float = eqx.field(static=True, default=0.1)
     barrier_min: float = eqx.field(static=True, default=1e-9)
     dual_penalty: float = eqx.field(static=True, default=1e6)
@@ -328,6 +331,15 @@ class InteriorPoint(AbstractSolver):
                 "InteriorPoint.linear_solver must be a kdto linear solver (BlockCholesky(), "
                 f"CyclicReduction() or Riccati()); got {self.linear_solver!r}"
             )
+
+    def as_runtime(self, dtype) -> InteriorPoint:
+        """`constraint_tol` and `optimality_tol` (their defaults in `dtype` where `None`) as
+        arrays of `dtype`, `max_steps` as an int32 array: another value of one reuses the
+        compiled solve (`AbstractSolver.as_runtime`)."""
+        ctol, otol = self.tolerances(dtype)
+        values = (jnp.asarray(ctol, dtype), jnp.asarray(otol, dtype), jnp.asarray(self.max_steps, jnp.int32))  # fmt: skip
+        where = lambda s: (s.constraint_tol, s.optimality_tol, s.max_steps)
+        return eqx.tree_at(where, self, values, is_leaf=lambda x: x is None)
 
     def barrier_update_of(self, dtype) -> str:
         """The barrier update in `dtype`: `barrier_update`, by default "monotone" in both
@@ -548,7 +560,7 @@ class InteriorPoint(AbstractSolver):
         e_bd, e_bc = self._errors(nlp, z, st.mult, st, grad_lag, st.barrier, flo, fhi, hold)
         e_b = jnp.maximum(jnp.maximum(e_bd, e_bc), jnp.maximum(st.viol.equality, _maxabs(rg)))
         # IPOPT's mu_min: below the tolerance, so complementarity can meet it.
-        beta_min = min(self.barrier_min, otol / (_KAPPA_EPS + 1))
+        beta_min = jnp.minimum(self.barrier_min, otol / (_KAPPA_EPS + 1))
         beta = jnp.where(
             e_b <= _KAPPA_EPS * st.barrier,
             jnp.maximum(beta_min, jnp.minimum(0.2 * st.barrier, st.barrier**1.5)),
