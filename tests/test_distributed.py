@@ -121,3 +121,23 @@ def test_interrupted_sweep_resumes_without_repeating(tmp_path, stop_after):
     # The resumed result equals an uninterrupted run.
     fresh = _run(tmp_path, 10, tmp_path / "fresh_work", 0)["cost"]
     assert max(abs(a - b) for a, b in zip(second["cost"], fresh, strict=True)) < 1e-12
+
+
+def test_the_saved_chunks_key_holds_the_runtime_options_values():
+    """A sweep resumed with another tolerance or step limit must not reuse the chunks saved
+    under the first: the key reads the runtime options' values (arrays in the setup), which
+    an array's repr (its shape) would drop."""
+    from problems import BLOCK
+
+    import kdto
+    from kdto._solve import _make_setup, _runtime_options
+    from kdto.batching.sharded import setup_key
+
+    def key(**options):
+        setup = _make_setup(BLOCK, kdto.InteriorPoint(**options), None, None)
+        return setup_key(_runtime_options(setup, "float64"))
+
+    assert key(constraint_tol=1e-9) == key(constraint_tol=1e-9)
+    keys = {key(), key(constraint_tol=1e-9), key(optimality_tol=1e-9), key(max_steps=7)}
+    assert len(keys) == 4
+    assert "max_steps=7" in key(max_steps=7)

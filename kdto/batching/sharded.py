@@ -111,6 +111,12 @@ def _gather(tree):
     return multihost_utils.process_allgather(tree, tiled=True)
 
 
+def setup_key(setup) -> str:
+    """The setup as saved chunks are keyed on: its repr with the solver's runtime options
+    (0-d arrays, `AbstractSolver.as_runtime`) written as their values, not their shapes."""
+    return repr(jax.tree_util.tree_map(lambda x: x.item() if eqx.is_array(x) else x, setup))
+
+
 def _fingerprint(obj) -> str:
     """A description of a pytree that is stable across processes: array bytes, and for callables
     their qualified name and bytecode (object addresses differ from run to run)."""
@@ -198,8 +204,7 @@ def solve_sharded(
     meta = {
         "segments": tr.num_segments,
         "method": method,
-        # The runtime options' values, not just their shapes (an array's repr).
-        "setup": repr(jax.tree_util.tree_map(lambda x: x.item() if eqx.is_array(x) else x, setup)),
+        "setup": setup_key(setup),
         "batch": batch,
         "dtype": str(jnp.dtype(dtype)),
         "ocp": _fingerprint(ocp),
