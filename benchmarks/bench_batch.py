@@ -73,7 +73,7 @@ def compile_batch(jax, ocp, params, guess, segments, method, solver, dtype, batc
 
     dtype = S._dtype(dtype)
     tr = S._transcription(segments, method, None, dtype)
-    setup = S._Setup(solver)
+    setup = S._runtime_options(S._Setup(solver), dtype)  # as kdto.solve passes it
     args = (S._cast(ocp, dtype), S._cast(params, dtype), S._cast(guess, dtype), tr, setup, True,
             batch_mode)  # fmt: skip
     t0 = time.perf_counter()

@@ -92,7 +92,7 @@ def kdto_solve(jax, ocp, p, guess, segments, method, solver, repeats) -> dict:
 
     dtype = S._dtype("float64")
     tr = S._transcription(segments, method, None, dtype)
-    setup = S._Setup(solver)
+    setup = S._runtime_options(S._Setup(solver), dtype)  # as kdto.solve passes it
     args = (S._cast(ocp, dtype), S._cast(p, dtype), S._cast(guess, dtype), tr, setup)
     t0 = time.perf_counter()
     compiled = eqx.filter_jit(S._solve_impl).lower(*args).compile()

@@ -70,7 +70,7 @@ def worker(a) -> dict:
 
     dtype = S._dtype(a.dtype)
     tr = S._transcription(a.segments, a.method, None, dtype)
-    setup = S._Setup(solver)
+    setup = S._runtime_options(S._Setup(solver), dtype)  # as kdto.solve passes it
     dmesh = Mesh(np.asarray(devs), ("batch",))
     fn, shard = D._sharded_fn(S._cast(ocp, dtype), tr, setup, guess, True, dmesh, "vmap")
     host = lambda t: jax.tree_util.tree_map(np.asarray, t)

@@ -328,7 +328,7 @@ def _step_program(
     solver = kdto.InteriorPoint(linear_solver=lin, **(options or {}))
     jdt = jnp.float64 if dtype == "float64" else jnp.float32
     tr = S._transcription(segments, "hermite_simpson", None, jdt, ocp)
-    setup = S._Setup(solver)
+    setup = S._runtime_options(S._Setup(solver), dtype)  # as kdto.solve passes it
     ocp_c, p_c = S._cast(ocp, jdt), S._cast(params, jdt)
     guess = S._cast(S._check_guess(ocp, guess), jdt)
     scaling, z0 = S._prepare(ocp_c, p_c, guess, tr, setup)

@@ -234,7 +234,8 @@ class AbstractSolver(eqx.Module):
     def as_runtime(self, dtype) -> AbstractSolver:
         """This solver with its runtime options (those only the compiled solve's arithmetic
         reads) as 0-d arrays, so that they are arguments of the compiled program, not part of
-        its cache key: `kdto.solve` calls it after its checks.  None here."""
+        its cache key: `kdto.solve` calls it after its checks.  A solver without runtime
+        options (the augmented Lagrangian) returns itself."""
         del dtype
         return self
 
