@@ -58,12 +58,13 @@ def test_driver_run_of_every_solver_equals_kdto_solve(solver):
 
 def test_runtime_options_reuse_the_compiled_solve_and_mean_what_they_say(caplog):
     """`InteriorPoint`'s tolerances and step limit enter the compiled solve as arrays
-    (`as_runtime`): new values compile nothing, a step limit of 1 (the default takes 2) ends where `driver.run` of
-    the same solver with the limit as a Python number (static: its own program) ends, and
-    tighter tolerances bring the cost closer to the closed form."""
+    (`as_runtime`): new values compile nothing, a step limit of 1 (the default takes 2) ends
+    where `driver.run` of the same solver with the limit as a Python number (static: its own
+    program) ends, and tighter tolerances bring the cost closer to the closed form."""
     ipm = kdto.InteriorPoint()
     base = kdto.solve(BLOCK, num_segments=N, solver=ipm)
-    short, tight = kdto.InteriorPoint(max_steps=1), kdto.InteriorPoint(constraint_tol=1e-12, optimality_tol=1e-12)  # fmt: skip
+    short = kdto.InteriorPoint(max_steps=1)
+    tight = kdto.InteriorPoint(constraint_tol=1e-12, optimality_tol=1e-12)
     with jax.log_compiles(True), caplog.at_level(logging.WARNING, logger="jax"):
         s3 = kdto.solve(BLOCK, num_segments=N, solver=short, throw=False)
         st = kdto.solve(BLOCK, num_segments=N, solver=tight)

@@ -337,7 +337,9 @@ class InteriorPoint(AbstractSolver):
         arrays of `dtype`, `max_steps` as an int32 array: another value of one reuses the
         compiled solve (`AbstractSolver.as_runtime`)."""
         ctol, otol = self.tolerances(dtype)
-        values = (jnp.asarray(ctol, dtype), jnp.asarray(otol, dtype), jnp.asarray(self.max_steps, jnp.int32))  # fmt: skip
+        values = (
+            jnp.asarray(ctol, dtype), jnp.asarray(otol, dtype), jnp.asarray(self.max_steps, jnp.int32)
+        )  # fmt: skip
         where = lambda s: (s.constraint_tol, s.optimality_tol, s.max_steps)
         return eqx.tree_at(where, self, values, is_leaf=lambda x: x is None)
 
