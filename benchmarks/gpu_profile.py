@@ -1,11 +1,11 @@
 """Where a large batch's step goes on the accelerator, from a profile (issue 19, goal 1).
 
     python benchmarks/gpu_profile.py --batch 1024 --steps 30 [--linear-solver cyclic]
-        [--out benchmarks/results/gpu_profile.json]
+        [--dtype float64|float32] [--no-trace] [--out benchmarks/results/gpu_profile.json]
 
 `solve_batch`'s program for the first `--batch` members of `random-<batch>` (50
-Hermite-Simpson segments, float64, the default interior point with `--linear-solver`, at most
-`--steps` steps) is compiled ahead of time (`compile_s`, with the process's `XLA_FLAGS`, so
+Hermite-Simpson segments, in `--dtype` (float64 unless told), the default interior point with
+`--linear-solver`, at most `--steps` steps) is compiled ahead of time (`compile_s`, with the process's `XLA_FLAGS`, so
 `XLA_FLAGS=... python benchmarks/gpu_profile.py` measures a compiler option's cost), called
 once, then called again under `jax.profiler.trace`.  The trace is read back here
 (`jax.profiler.ProfileData`): on the device plane (the host's XLA thunks on a CPU), the
@@ -15,7 +15,10 @@ below, it waits on launches and the host).
 The 25 kernels with the most time are listed with their counts, and the time is also summed
 by how often an HLO op ran (`by_count_s`: an op run once a step is in the step's straight-line
 part, one run more often is in the inertia correction's or the line search's loop).  Rows
-merge into `--out` on (batch, steps, linear solver, `--ipm-options`, device, XLA flags).
+merge into `--out` on (batch, steps, linear solver, `--ipm-options`, device, XLA flags, dtype;
+rows without a dtype are float64).  float32 is worth its convergence trouble on the card only
+if its step is much cheaper than float64's; `--dtype float32 --linear-solver riccati` (the
+factorization float32 converges with) against float64's rows says by how much.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ import time
 import _common as C
 
 XLA_FLAGS = os.environ.get("XLA_FLAGS", "")  # before `import kdto` adds its CPU flags
-KEYS = ("batch", "steps", "linear_solver", "ipm_options", "device", "xla_flags")
+KEYS = ("batch", "steps", "linear_solver", "ipm_options", "device", "xla_flags", "dtype")
 
 
 def kind_of(name: str) -> str:
@@ -123,6 +126,8 @@ def main(argv=None):
     ap.add_argument("--ipm-options", default="{}",
                     help="more InteriorPoint fields, JSON, e.g. "
                          '\'{"inertia_zero_first": false}\'')  # fmt: skip
+    ap.add_argument("--dtype", default="float64", choices=("float64", "float32"))
+    ap.add_argument("--no-trace", action="store_true", help="time the call only, no profile")
     ap.add_argument("--out", default=str(C.RESULTS / "gpu_profile.json"))
     a = ap.parse_args(argv)
     jax = C.setup_jax("float64")
@@ -142,19 +147,12 @@ def main(argv=None):
     build_s = time.perf_counter() - t0
     params, guess = take(sc.params, a.batch, jax), take(guess, a.batch, jax)
     compiled, args, ct = compile_batch(
-        jax, ocp, params, guess, 50, "hermite_simpson", solver, "float64", "vmap"
+        jax, ocp, params, guess, 50, "hermite_simpson", solver, a.dtype, "vmap"
     )
-    print(f"gpu_profile on {meta['device']}: B={a.batch}, XLA_FLAGS={XLA_FLAGS!r}: built in "
-          f"{build_s:.1f} s, compiled in {ct['compile_s']:.1f} s", flush=True)  # fmt: skip
+    print(f"gpu_profile on {meta['device']}: B={a.batch}, {a.dtype}, XLA_FLAGS={XLA_FLAGS!r}: "
+          f"built in {build_s:.1f} s, compiled in {ct['compile_s']:.1f} s", flush=True)  # fmt: skip
     sol, times = run_batch(jax, compiled, args, 1)
     steps = int(jax.numpy.max(sol.iterations.outer))
-    with tempfile.TemporaryDirectory() as d:
-        with jax.profiler.trace(d):
-            t1 = time.perf_counter()
-            jax.block_until_ready(compiled(*args))
-            wall = time.perf_counter() - t1
-        files = glob.glob(os.path.join(d, "**", "*.xplane.pb"), recursive=True)
-        prof = summarize(files[-1], steps, wall) if files else {}
     row = {
         "batch": a.batch,
         "steps": steps,
@@ -162,16 +160,30 @@ def main(argv=None):
         "ipm_options": a.ipm_options,
         "device": meta["device"],
         "xla_flags": XLA_FLAGS,
+        "dtype": a.dtype,
         "build_s": build_s,
         **ct,
         "wall_s": times[0],
-        "profiled_wall_s": wall,
-        "ms_per_batch_step": wall / max(steps, 1) * 1e3,
-        **prof,
+        "ms_per_batch_step_unprofiled": times[0] / max(steps, 1) * 1e3,
         "date": meta["date"],
         "host_cpu": meta["host_cpu"],
         "jax": meta["jax"],
     }
+    print(f"  unprofiled: {steps} steps in {times[0]:.2f} s "
+          f"({row['ms_per_batch_step_unprofiled']:.1f} ms a step)", flush=True)  # fmt: skip
+    # Saved before the trace: a deep step's trace (millions of kernels) can take minutes to
+    # record and to read back, and a run cut off there keeps its timing.
+    C.merge_rows(a.out, [row], KEYS)
+    if a.no_trace:
+        return
+    with tempfile.TemporaryDirectory() as d:
+        with jax.profiler.trace(d):
+            t1 = time.perf_counter()
+            jax.block_until_ready(compiled(*args))
+            wall = time.perf_counter() - t1
+        files = glob.glob(os.path.join(d, "**", "*.xplane.pb"), recursive=True)
+        prof = summarize(files[-1], steps, wall) if files else {}
+    row.update(profiled_wall_s=wall, ms_per_batch_step=wall / max(steps, 1) * 1e3, **prof)
     kinds = {k: round(v, 3) for k, v in prof.get("by_kind_s", {}).items()}
     print(
         f"  {steps} steps in {wall:.2f} s ({row['ms_per_batch_step']:.1f} ms a step): "

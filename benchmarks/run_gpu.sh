@@ -13,7 +13,9 @@
 #
 # profile: benchmarks/gpu_profile.py (the batch of BATCH_PR members, default 1024, PR_STEPS
 # steps, default 30, per linear solver in PR_SOLVERS, default "cyclic", and per set of
-# InteriorPoint fields in PR_OPTIONS ("|"-separated JSON objects, default "{}"): compile time,
+# InteriorPoint fields in PR_OPTIONS ("|"-separated JSON objects, default "{}") and per dtype in
+# PR_DTYPES (default "float64"; "float64 float32" for both; PR_ARGS more flags, e.g. --no-trace
+# for a deep step whose trace takes minutes): compile time,
 # step time
 # and where the step's kernel time goes) once per XLA flag set in FLAG_SETS ("|"-separated, `default` = XLA's defaults; default
 # "--xla_gpu_autotune_level=0|default"), each in a fresh process, in turn, within the step's
@@ -101,13 +103,15 @@ for arg in "$@"; do
         for ls in ${PR_SOLVERS:-cyclic}; do
           IFS='|' read -r -a opts <<<"${PR_OPTIONS:-{\}}"
           for op in "${opts[@]}"; do
-            share=$((end - $(date +%s)))
-            [ "$share" -lt 20 ] && break 2
-            echo "--- $ls $op, XLA_FLAGS='$fl' (timeout $share s) $(date -u +%H:%M:%S)" | log
-            XLA_FLAGS="$fl" timeout "$share" python3 benchmarks/gpu_profile.py \
-              --batch ${BATCH_PR:-1024} --steps ${PR_STEPS:-30} --linear-solver $ls \
-              --ipm-options "$op" 2>&1 | log
-            save
+            for dt in ${PR_DTYPES:-float64}; do
+              share=$((end - $(date +%s)))
+              [ "$share" -lt 20 ] && break 3
+              echo "--- $ls $op $dt, XLA_FLAGS='$fl' (timeout $share s) $(date -u +%H:%M:%S)" | log
+              XLA_FLAGS="$fl" timeout "$share" python3 benchmarks/gpu_profile.py \
+                --batch ${BATCH_PR:-1024} --steps ${PR_STEPS:-30} --linear-solver $ls \
+                --ipm-options "$op" --dtype $dt ${PR_ARGS:-} 2>&1 | log
+              save
+            done
           done
         done
       done ;;

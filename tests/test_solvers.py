@@ -56,15 +56,22 @@ def test_driver_run_of_every_solver_equals_kdto_solve(solver):
     np.testing.assert_allclose(float(res.kkt), float(sol.kkt_residual), rtol=1e-6, atol=1e-12)
 
 
-def test_runtime_options_reuse_the_compiled_solve_and_mean_what_they_say(caplog):
-    """`InteriorPoint`'s tolerances and step limit enter the compiled solve as arrays
-    (`as_runtime`): new values compile nothing, a step limit of 1 (the default takes 2) ends
-    where `driver.run` of the same solver with the limit as a Python number (static: its own
-    program) ends, and tighter tolerances bring the cost closer to the closed form."""
-    ipm = kdto.InteriorPoint()
-    base = kdto.solve(BLOCK, num_segments=N, solver=ipm)
-    short = kdto.InteriorPoint(max_steps=1)
-    tight = kdto.InteriorPoint(constraint_tol=1e-12, optimality_tol=1e-12)
+# The augmented Lagrangian in the slow suite (its solve is a program of its own: suite time).
+@pytest.mark.parametrize(
+    "cls, tight_tol",
+    [
+        pytest.param(kdto.InteriorPoint, 1e-12, id="ipm"),
+        pytest.param(kdto.AugmentedLagrangian, 1e-10, marks=pytest.mark.slow, id="al"),
+    ],
+)
+def test_runtime_options_reuse_the_compiled_solve_and_mean_what_they_say(caplog, cls, tight_tol):
+    """A solver's tolerances and step limit enter the compiled solve as arrays
+    (`as_runtime`): new values compile nothing, a step limit of 1 (the defaults take more)
+    ends where `driver.run` of the same solver with the limit as a Python number (static: its
+    own program) ends, and tighter tolerances bring the cost closer to the closed form."""
+    base = kdto.solve(BLOCK, num_segments=N, solver=cls())
+    short = cls(max_steps=1)
+    tight = cls(constraint_tol=tight_tol, optimality_tol=tight_tol)
     with jax.log_compiles(True), caplog.at_level(logging.WARNING, logger="jax"):
         s3 = kdto.solve(BLOCK, num_segments=N, solver=short, throw=False)
         st = kdto.solve(BLOCK, num_segments=N, solver=tight)
@@ -77,7 +84,7 @@ def test_runtime_options_reuse_the_compiled_solve_and_mean_what_they_say(caplog)
     ref = eqx.filter_jit(driver.run)(short, nlp, z0)
     assert int(ref.steps) == 1
     np.testing.assert_allclose(np.asarray(s3.z), np.asarray(ref.z), rtol=0, atol=1e-12)
-    assert int(st.status) == RESULTS.converged and float(st.kkt_residual) <= 1e-12
+    assert int(st.status) == RESULTS.converged and float(st.kkt_residual) <= tight_tol
     assert abs(float(st.cost) - BLOCK_COST) <= abs(float(base.cost) - BLOCK_COST)
     assert int(st.iterations.outer) > int(base.iterations.outer)
 

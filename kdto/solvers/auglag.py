@@ -93,7 +93,8 @@ class AugmentedLagrangian(AbstractSolver):
       in the merit) or `BarrierNewton()` (each with its own options);
     - `constraint_tol`, `optimality_tol`: scaled constraint violation and max-norm of the
       scaled Lagrangian gradient at convergence (`None`: the dtype's default);
-    - `max_steps`: outer iterations;
+    - `max_steps`: outer iterations (these three are runtime options: another value reuses
+      the compiled solve, `as_runtime`; every other field is part of its cache key);
     - `penalty_init`, `penalty_growth`, `penalty_max`: the penalty $\\mu$ schedule in scaled
       units (`None`: the inner solver's defaults: 10 / 1e8 for L-BFGS(-B), 1e5 / 1e6 for
       Newton);
@@ -105,9 +106,11 @@ class AugmentedLagrangian(AbstractSolver):
     """
 
     inner: LBFGS | LBFGSB | BarrierNewton = eqx.field(static=True, default=LBFGSB())
-    constraint_tol: float | None = eqx.field(static=True, default=None)
-    optimality_tol: float | None = eqx.field(static=True, default=None)
-    max_steps: int = eqx.field(static=True, default=40)
+    # Runtime options, as InteriorPoint's: `kdto.solve` passes them as arrays (`as_runtime`),
+    # so another tolerance or outer-step limit reuses the compiled solve.
+    constraint_tol: float | None = None
+    optimality_tol: float | None = None
+    max_steps: int = 40
     penalty_init: float | None = eqx.field(static=True, default=None)
     penalty_growth: float = eqx.field(static=True, default=10.0)
     penalty_max: float | None = eqx.field(static=True, default=None)
@@ -139,6 +142,16 @@ class AugmentedLagrangian(AbstractSolver):
             )
         check_count(self, "time_continuation")
         check_positive(self, "time_release_violation")
+
+    def as_runtime(self, dtype) -> AugmentedLagrangian:
+        """`constraint_tol` and `optimality_tol` (their defaults in `dtype` where `None`) as
+        arrays of `dtype`, `max_steps` as an int32 array (`AbstractSolver.as_runtime`)."""
+        ctol, otol = self.tolerances(dtype)
+        values = (
+            jnp.asarray(ctol, dtype), jnp.asarray(otol, dtype), jnp.asarray(self.max_steps, jnp.int32)
+        )  # fmt: skip
+        where = lambda s: (s.constraint_tol, s.optimality_tol, s.max_steps)
+        return eqx.tree_at(where, self, values, is_leaf=lambda x: x is None)
 
     @property
     def initial_penalty(self) -> float:
@@ -178,7 +191,7 @@ class AugmentedLagrangian(AbstractSolver):
             z=z0,
             mult=mult,
             mu=jnp.asarray(self.initial_penalty, dtype),
-            omega=jnp.asarray(max(self.inner_tol_init, otol), dtype),
+            omega=jnp.maximum(jnp.asarray(self.inner_tol_init, dtype), otol).astype(dtype),
             viol=viol,
             best_viol=viol.total,
             stall=jnp.zeros((), jnp.int32),

@@ -235,7 +235,7 @@ class AbstractSolver(eqx.Module):
         """This solver with its runtime options (those only the compiled solve's arithmetic
         reads) as 0-d arrays, so that they are arguments of the compiled program, not part of
         its cache key: `kdto.solve` calls it after its checks.  A solver without runtime
-        options (the augmented Lagrangian) returns itself."""
+        options returns itself."""
         del dtype
         return self
 
