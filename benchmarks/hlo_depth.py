@@ -313,6 +313,17 @@ def _step_program(
     segments: int, linear_solver: str, dtype: str, problem: str = "paper-4.1", options=None
 ):
     """The compiled program of one interior-point step (from the problem's first iterate)."""
+    step, dyn = step_function(segments, linear_solver, dtype, problem, options)
+    t0 = time.perf_counter()
+    compiled = step.lower(dyn).compile(compiler_options=_default_pipeline())
+    return compiled, time.perf_counter() - t0
+
+
+def step_function(
+    segments: int, linear_solver: str, dtype: str, problem: str = "paper-4.1", options=None
+):
+    """(the jitted step, its array arguments): one interior-point step of the problem, from its
+    first iterate, as `kdto.solve` builds the NLP (shapes only; nothing is evaluated)."""
     import equinox as eqx
     import jax
     import jax.numpy as jnp
@@ -336,10 +347,7 @@ def _step_program(
     state = eqx.filter_eval_shape(solver.init, nlp, z0)  # shapes suffice to compile the step
     is_leaf = lambda x: eqx.is_array(x) or isinstance(x, jax.ShapeDtypeStruct)
     dyn, static = eqx.partition((nlp, state), is_leaf)
-    step = jax.jit(lambda d: solver.step(*eqx.combine(d, static)))
-    t0 = time.perf_counter()
-    compiled = step.lower(dyn).compile(compiler_options=_default_pipeline())
-    return compiled, time.perf_counter() - t0
+    return jax.jit(lambda d: solver.step(*eqx.combine(d, static))), dyn
 
 
 def main(argv=None) -> int:
