@@ -11,6 +11,9 @@ processes slowed each other ~4x until `import kdto` set `OPENBLAS_NUM_THREADS=1`
 same NLP and guess, one process) solves the same N problems in the same run.
 
     .venv/bin/python benchmarks/process_pool.py --n 64 --out benchmarks/results/process_pool.json
+    .venv/bin/python benchmarks/process_pool.py --ipm-options '{}' '{"barrier_update": "adaptive"}'
+
+`--ipm-options` gives the children's `InteriorPoint` fields (JSON), a pinned row per set.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 _CHILD = r"""
 import json, sys, time, pathlib
 cache, barrier, name, index, count = sys.argv[1], pathlib.Path(sys.argv[2]), sys.argv[3], int(sys.argv[4]), int(sys.argv[5])
+options = json.loads(sys.argv[6])
 import jax
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_compilation_cache_dir", cache)
@@ -41,7 +45,7 @@ member = lambda i: jax.tree_util.tree_map(lambda a: a[i], sc.params)
 def solve(i):
     p = member(i)
     return jax.block_until_ready(kdto.solve(ocp, p, guess=kdto.detumble.problem.default_guess(p),
-                                            num_segments=50))
+                                            num_segments=50, solver=kdto.InteriorPoint(**options)))
 solve(mine[0])
 if not count:
     sys.exit(0)
@@ -58,13 +62,14 @@ print(json.dumps({"wall_s": time.perf_counter() - t0, "solves": out}))
 """
 
 
-def _pool(name: str, processes: int, pinned: bool, cache: str) -> dict:
+def _pool(name: str, processes: int, pinned: bool, cache: str, options: str = "{}") -> dict:
     cores = sorted(os.sched_getaffinity(0))
     with tempfile.TemporaryDirectory() as barrier:
         procs = []
         for i in range(processes):
             pre = ["taskset", "-c", str(cores[i % len(cores)])] if pinned else []
-            argv = [sys.executable, "-c", _CHILD, cache, barrier, name, str(i), str(processes)]
+            argv = [sys.executable, "-c", _CHILD, cache, barrier, name, str(i), str(processes),
+                    options]  # fmt: skip
             procs.append(subprocess.Popen(pre + argv, cwd=ROOT, stdout=subprocess.PIPE,
                                           stderr=subprocess.DEVNULL, text=True))  # fmt: skip
         outs = [json.loads(p.communicate()[0].strip().splitlines()[-1]) for p in procs]
@@ -72,7 +77,8 @@ def _pool(name: str, processes: int, pinned: bool, cache: str) -> dict:
     wall = max(o["wall_s"] for o in outs)
     conv = sum(s["converged"] for s in solves)
     return {
-        "what": f"kdto, {processes} processes" + (", pinned" if pinned else ", unpinned"),
+        "what": f"kdto, {processes} processes" + (", pinned" if pinned else ", unpinned")
+        + ("" if options == "{}" else f", InteriorPoint(**{options})"),
         "problems": len(solves), "wall_s": round(wall, 2),
         "solves_per_s": round(len(solves) / wall, 3),
         "converged_solves_per_s": round(conv / wall, 3), "converged": conv,
@@ -108,19 +114,22 @@ def main(argv=None) -> int:
     ap.add_argument("--n", type=int, default=64, help="problems: the members of random-N")
     ap.add_argument("--processes", type=int, default=len(os.sched_getaffinity(0)))
     ap.add_argument("--unpinned", action="store_true", help="also a row of unpinned processes")
+    ap.add_argument("--ipm-options", nargs="+", default=["{}"],
+                    help="InteriorPoint fields, JSON, a pinned row each (default: the default)")  # fmt: skip
     ap.add_argument("--out", type=Path)
     args = ap.parse_args(argv)
     load = round(os.getloadavg()[0], 2)
     name = f"random-{args.n}"
     rows = []
     with tempfile.TemporaryDirectory() as cache:
-        # One child fills the cache (its compile is not part of any row).
-        subprocess.run([sys.executable, "-c", _CHILD, cache, "-", name, "0", "0"], cwd=ROOT,
-                       check=True, capture_output=True)  # fmt: skip
-        rows.append(_pool(name, args.processes, True, cache))
-        print(json.dumps({k: v for k, v in rows[-1].items() if k != "costs"}), flush=True)
+        for options in args.ipm_options:
+            # One child fills the cache (its compile is not part of any row).
+            subprocess.run([sys.executable, "-c", _CHILD, cache, "-", name, "0", "0", options],
+                           cwd=ROOT, check=True, capture_output=True)  # fmt: skip
+            rows.append(_pool(name, args.processes, True, cache, options))
+            print(json.dumps({k: v for k, v in rows[-1].items() if k != "costs"}), flush=True)
         if args.unpinned:
-            rows.append(_pool(name, args.processes, False, cache))
+            rows.append(_pool(name, args.processes, False, cache, args.ipm_options[0]))
             print(json.dumps({k: v for k, v in rows[-1].items() if k != "costs"}), flush=True)
     rows.append(_ipopt(name))
     print(json.dumps({k: v for k, v in rows[-1].items() if k != "costs"}), flush=True)
