@@ -13,7 +13,8 @@ same NLP and guess, one process) solves the same N problems in the same run.
     .venv/bin/python benchmarks/process_pool.py --n 64 --out benchmarks/results/process_pool.json
     .venv/bin/python benchmarks/process_pool.py --ipm-options '{}' '{"barrier_update": "adaptive"}'
 
-`--ipm-options` gives the children's `InteriorPoint` fields (JSON), a pinned row per set.
+`--ipm-options` gives the children's `InteriorPoint` fields (JSON), a pinned row per set and
+per count of `--processes` (`--processes 1 2`: how two processes scale, in one run).
 """
 
 from __future__ import annotations
@@ -112,7 +113,8 @@ def _ipopt(name: str) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=64, help="problems: the members of random-N")
-    ap.add_argument("--processes", type=int, default=len(os.sched_getaffinity(0)))
+    ap.add_argument("--processes", type=int, nargs="+", default=[len(os.sched_getaffinity(0))],
+                    help="children per row (several: a row each, e.g. 1 2 for the scaling)")  # fmt: skip
     ap.add_argument("--unpinned", action="store_true", help="also a row of unpinned processes")
     ap.add_argument("--ipm-options", nargs="+", default=["{}"],
                     help="InteriorPoint fields, JSON, a pinned row each (default: the default)")  # fmt: skip
@@ -126,10 +128,11 @@ def main(argv=None) -> int:
             # One child fills the cache (its compile is not part of any row).
             subprocess.run([sys.executable, "-c", _CHILD, cache, "-", name, "0", "0", options],
                            cwd=ROOT, check=True, capture_output=True)  # fmt: skip
-            rows.append(_pool(name, args.processes, True, cache, options))
-            print(json.dumps({k: v for k, v in rows[-1].items() if k != "costs"}), flush=True)
+            for count in args.processes:
+                rows.append(_pool(name, count, True, cache, options))
+                print(json.dumps({k: v for k, v in rows[-1].items() if k != "costs"}), flush=True)
         if args.unpinned:
-            rows.append(_pool(name, args.processes, False, cache, args.ipm_options[0]))
+            rows.append(_pool(name, args.processes[-1], False, cache, args.ipm_options[0]))
             print(json.dumps({k: v for k, v in rows[-1].items() if k != "costs"}), flush=True)
     rows.append(_ipopt(name))
     print(json.dumps({k: v for k, v in rows[-1].items() if k != "costs"}), flush=True)
