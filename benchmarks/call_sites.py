@@ -52,13 +52,14 @@ def _kind(path: str) -> str:
     """`solver` (kdto/solvers), `library` (the rest of the generic kdto), `jax` (site-packages:
     JAX, equinox, ...) or `user`."""
     p = path.replace("\\", "/")
-    if "/site-packages/" in p or "/jax/" in p or "/equinox/" in p:
-        return "jax"
+    # kdto first: installed without `-e`, it lives in site-packages too.
     if "/kdto/" in p or p.startswith("kdto/"):
         tail = p.split("/kdto/")[-1] if "/kdto/" in p else p[len("kdto/") :]
         if tail.startswith("detumble/"):
             return "user"
         return "solver" if tail.startswith("solvers/") else "library"
+    if "/site-packages/" in p or "/jax/" in p or "/equinox/" in p:
+        return "jax"
     return "user"
 
 
