@@ -15,12 +15,13 @@ from kdto import RESULTS
 
 #: (solver, problem) pairs that stop short of convergence today (benchmarks/RESULTS.md, the
 #: catalogue table): the augmented Lagrangian with L-BFGS (the bounds in its merit) on the
-#: minimum-time, path-constrained and bounded-end problems, and with barrier Newton on the
-#: bounded final state.  With L-BFGS-B (`al-lbfgsb`, the bounds kept by the inner solver) it
+#: minimum-time and bounded-end problems, and with barrier Newton on the bounded final state.
+#: (L-BFGS on the path-constrained block move converges now, at its 40th and last outer
+#: iteration: its strict xfail passed on 2026-12-25, also at `c126dc0`, before that day's
+#: solver changes, so it left the list; the change that made it converge was not traced.)  With L-BFGS-B (`al-lbfgsb`, the bounds kept by the inner solver) it
 #: converges on all twelve.
 KNOWN = {
     ("al-lbfgs", "min_time"): "AL + L-BFGS stops at its outer limit (max_iterations)",
-    ("al-lbfgs", "block_path"): "AL + L-BFGS stops at its outer limit (max_iterations)",
     ("al-lbfgs", "lq_x0"): "AL + L-BFGS stalls at an active initial-state bound",
     ("al-lbfgs", "block_xT"): "AL + L-BFGS stalls at an active final-state bound",
     ("al-newton", "block_xT"): "AL + barrier Newton reaches the optimum, not its test",
