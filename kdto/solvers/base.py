@@ -239,6 +239,17 @@ class AbstractSolver(eqx.Module):
         del dtype
         return self
 
+    def _runtime_tolerances(self, dtype) -> AbstractSolver:
+        """`as_runtime` for a solver whose runtime options are `constraint_tol` and
+        `optimality_tol` (their defaults in `dtype` where `None`, as arrays of `dtype`) and a
+        `max_steps` field (an int32 array)."""
+        ctol, otol = self.tolerances(dtype)
+        values = (
+            jnp.asarray(ctol, dtype), jnp.asarray(otol, dtype), jnp.asarray(self.max_steps, jnp.int32)
+        )  # fmt: skip
+        where = lambda s: (s.constraint_tol, s.optimality_tol, s.max_steps)
+        return eqx.tree_at(where, self, values, is_leaf=lambda x: x is None)
+
     @property
     def linear_solver(self):
         """The linear solver that factors the stage-structured Newton systems of `nlp`."""

@@ -336,12 +336,7 @@ class InteriorPoint(AbstractSolver):
         """`constraint_tol` and `optimality_tol` (their defaults in `dtype` where `None`) as
         arrays of `dtype`, `max_steps` as an int32 array: another value of one reuses the
         compiled solve (`AbstractSolver.as_runtime`)."""
-        ctol, otol = self.tolerances(dtype)
-        values = (
-            jnp.asarray(ctol, dtype), jnp.asarray(otol, dtype), jnp.asarray(self.max_steps, jnp.int32)
-        )  # fmt: skip
-        where = lambda s: (s.constraint_tol, s.optimality_tol, s.max_steps)
-        return eqx.tree_at(where, self, values, is_leaf=lambda x: x is None)
+        return self._runtime_tolerances(dtype)
 
     def barrier_update_of(self, dtype) -> str:
         """The barrier update in `dtype`: `barrier_update`, by default "monotone" in both
