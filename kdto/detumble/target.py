@@ -25,6 +25,7 @@ from kdto.detumble import rotations as rot
 __all__ = [
     "TargetParams",
     "inertia_in_base",
+    "omega_dot",
     "mass_matrix",
     "coriolis",
     "grasp_vectors",
@@ -67,6 +68,25 @@ class TargetParams(eqx.Module):
 def inertia_in_base(target: TargetParams, R: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
     r"""${}^0 I_t = R\, {}^t I_t R^T$ (used in eq. 13)."""
     return R @ target.inertia @ R.T
+
+
+def _inverse3(A: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
+    r"""$A^{-1}$ of a 3 x 3 matrix by its adjugate: rows $(a_2\times a_3, a_3\times a_1,
+    a_1\times a_2) / \det A$, $a_i$ the columns.  Elementwise arithmetic only: no LU factor
+    in the traced point functions, whose derivatives the solver takes every iteration."""
+    a1, a2, a3 = A[:, 0], A[:, 1], A[:, 2]
+    adj = jnp.stack([jnp.cross(a2, a3), jnp.cross(a3, a1), jnp.cross(a1, a2)])
+    return adj / jnp.dot(a1, adj[0])
+
+
+def omega_dot(
+    target: TargetParams, R: Float[Array, "3 3"], omega: Float[Array, "3"], tau: Float[Array, "3"]
+) -> Float[Array, "3"]:
+    r"""$\dot\omega = {}^0I_t^{-1}(\tau - \omega \times {}^0I_t\omega)$ (Euler's equation, eq. 22),
+    with ${}^0I_t^{-1} = R\,{}^tI_t^{-1}R^T$: the body-frame inertia is inverted in closed form
+    (`_inverse3`; it does not depend on the state), so no linear solve is traced."""
+    I = inertia_in_base(target, R)
+    return R @ (_inverse3(target.inertia) @ (R.T @ (tau - jnp.cross(omega, I @ omega))))
 
 
 def mass_matrix(target: TargetParams, R: Float[Array, "3 3"]) -> Float[Array, "6 6"]:
@@ -157,9 +177,8 @@ def state_derivative(
     R = rot.euler_zyx_to_matrix(psi)
     omega = rot.angular_velocity(psi, psid)
     F_t = total_wrench(target, R, F)
-    I = inertia_in_base(target, R)
     vdot = F_t[:3] / target.mass
-    omegadot = jnp.linalg.solve(I, F_t[3:] - jnp.cross(omega, I @ omega))
+    omegadot = omega_dot(target, R, omega, F_t[3:])
     psiddot = rot.euler_accelerations(psi, psid, omegadot)
     return jnp.concatenate([v, psid, vdot, psiddot])
 
@@ -176,10 +195,9 @@ def state_derivative_quat(
     q, v, omega = sq[3:7], sq[7:10], sq[10:13]
     R = rot.quat_to_matrix(q)
     F_t = total_wrench(target, R, F)
-    I = inertia_in_base(target, R)
     qdot = rot.quat_derivative(q, omega) + stabilization * (1.0 - jnp.sum(q * q)) * q
     vdot = F_t[:3] / target.mass
-    omegadot = jnp.linalg.solve(I, F_t[3:] - jnp.cross(omega, I @ omega))
+    omegadot = omega_dot(target, R, omega, F_t[3:])
     return jnp.concatenate([v, qdot, vdot, omegadot])
 
 
