@@ -319,11 +319,9 @@ def _step_program(
     return compiled, time.perf_counter() - t0
 
 
-def step_function(
-    segments: int, linear_solver: str, dtype: str, problem: str = "paper-4.1", options=None
-):
-    """(the jitted step, its array arguments): one interior-point step of the problem, from its
-    first iterate, as `kdto.solve` builds the NLP (shapes only; nothing is evaluated)."""
+def _parts(segments: int, linear_solver: str, dtype: str, problem: str, options):
+    """(solver, the NLP's arrays and the rest, the first state's arrays and the rest): the
+    problem as `kdto.solve` builds it, shapes only (nothing is evaluated)."""
     import equinox as eqx
     import jax
     import jax.numpy as jnp
@@ -346,8 +344,61 @@ def step_function(
     nlp = S._build_nlp(ocp_c, tr, p_c, scaling, lin)
     state = eqx.filter_eval_shape(solver.init, nlp, z0)  # shapes suffice to compile the step
     is_leaf = lambda x: eqx.is_array(x) or isinstance(x, jax.ShapeDtypeStruct)
-    dyn, static = eqx.partition((nlp, state), is_leaf)
-    return jax.jit(lambda d: solver.step(*eqx.combine(d, static))), dyn
+    return solver, eqx.partition(nlp, is_leaf), eqx.partition(state, is_leaf), is_leaf
+
+
+def step_function(
+    segments: int, linear_solver: str, dtype: str, problem: str = "paper-4.1", options=None
+):
+    """(the jitted step, its array arguments): one interior-point step of the problem, from its
+    first iterate, as `kdto.solve` builds the NLP (shapes only; nothing is evaluated)."""
+    import equinox as eqx
+    import jax
+
+    solver, (dn, sn), (ds, ss), _ = _parts(segments, linear_solver, dtype, problem, options)
+    step = lambda d: solver.step(eqx.combine(d[0], sn), eqx.combine(d[1], ss))
+    return jax.jit(step), (dn, ds)
+
+
+def loop_depth(
+    segments: int, linear_solver: str, dtype: str, problem: str = "paper-4.1", options=None
+) -> int:
+    """The depth of one step as the solver runs it: the step as the body of a `while_loop` with
+    a runtime trip count (the NLP loop-invariant, as in `kdto.solve`), compiled, and the
+    deepest loop's body plus condition counted (`loop_body_depth`).  XLA's loop-invariant code
+    motion moves what depends on the parameters alone (paper-4.1: the arms' reach geometry)
+    out of that body, so this is at most the standalone step's count."""
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    solver, (dn, sn), (ds, ss), is_leaf = _parts(segments, linear_solver, dtype, problem, options)
+
+    def loop(dn, ds, k):
+        nlp = eqx.combine(dn, sn)
+
+        def body(c):
+            i, d = c
+            st = solver.step(nlp, eqx.combine(d, ss))
+            return i + 1, eqx.partition(st, is_leaf)[0]
+
+        return jax.lax.while_loop(lambda c: c[0] < k, body, (jnp.int32(0), ds))[1]
+
+    k = jax.ShapeDtypeStruct((), jnp.int32)
+    compiled = jax.jit(loop).lower(dn, ds, k).compile(compiler_options=_default_pipeline())
+    return loop_body_depth(compiled.as_text())
+
+
+def loop_body_depth(text: str) -> int:
+    """The depth of the entry computation's deepest `while` loop, body plus condition, once."""
+    comps, entry = parse(text)
+    dp = Depth(comps)
+    loops = [
+        _called(attrs, "body") + _called(attrs, "condition")
+        for _, op, _, attrs in comps[entry]
+        if op == "while"
+    ]
+    return max((sum(dp.of(c) for c in parts) for parts in loops), default=0)
 
 
 def main(argv=None) -> int:
@@ -359,6 +410,8 @@ def main(argv=None) -> int:
     ap.add_argument("--dtype", choices=["float64", "float32"], default="float64")
     ap.add_argument("--ipm-options", default="{}",
                     help='more InteriorPoint fields, JSON (e.g. \'{"barrier_update": "monotone"}\')')  # fmt: skip
+    ap.add_argument("--in-loop", action="store_true",
+                    help="also the step's depth inside the solver's loop (`loop_depth`)")  # fmt: skip
     ap.add_argument("--out", type=Path, help="write the rows to this JSON file (a list of rows)")
     args = ap.parse_args(argv)
     options = json.loads(args.ipm_options)
@@ -379,6 +432,10 @@ def main(argv=None) -> int:
                 **Work(text).total(),
                 "compile_s": round(seconds, 2),
             }
+            if args.in_loop:
+                row["depth_in_loop"] = loop_depth(
+                    segments, linear_solver, args.dtype, args.problem, options
+                )
             print(json.dumps(row), flush=True)
             rows.append(row)
     if args.out is not None:

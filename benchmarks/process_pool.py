@@ -2,10 +2,13 @@
 (issue 19, goal 2: a batch of 64 at >= 2x IPOPT's one-core throughput, both cores used).
 
 The members of `random-N` (50 Hermite-Simpson segments, the default interior point, the default
-guess) are dealt round-robin to `--processes` child processes; each solves its members one at a
-time with `kdto.solve` (one compiled solver, from a persistent cache that a first child fills).
-Every child compiles, waits until all have, then solves its share; the throughput is N over the
-slowest child's wall time.  `--unpinned` lets the children run on any core (two unpinned kdto
+guess) are solved by `--processes` child processes, one member at a time with `kdto.solve` (one
+compiled solver, from a persistent cache that a first child fills).  Every child compiles,
+waits until all have, then claims the next unsolved member whenever it is free (a file created
+with `O_EXCL`: the pool's `chunksize=1`, as IPOPT's pool in `ipopt_bench.py`; until
+2026-12-25 16:00 UTC the members were dealt round-robin, so one child could be left with the
+slow ones); the throughput is N over the slowest child's wall time.  `--unpinned` lets the
+children run on any core (two unpinned kdto
 processes slowed each other ~4x until `import kdto` set `OPENBLAS_NUM_THREADS=1`:
 `benchmarks/contention.py`).  IPOPT (`ipopt_bench.serial`: the
 same NLP and guess, one process) solves the same N problems in the same run.
@@ -30,7 +33,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 _CHILD = r"""
-import json, sys, time, pathlib
+import json, os, sys, time, pathlib
 cache, barrier, name, index, count = sys.argv[1], pathlib.Path(sys.argv[2]), sys.argv[3], int(sys.argv[4]), int(sys.argv[5])
 options = json.loads(sys.argv[6])
 import jax
@@ -41,13 +44,20 @@ import kdto, kdto.detumble
 sc = kdto.detumble.scenarios.get(name)
 ocp = kdto.detumble.problem.detumble_ocp(sc.config)
 n = sc.params.s_ini.shape[0]
-mine = list(range(index, n, count)) if count else [0]
+def claims():
+    # The next member no other child has claimed (O_EXCL: exactly one creator per file).
+    for i in range(n):
+        try:
+            os.close(os.open(barrier / f"claim{i}", os.O_CREAT | os.O_EXCL))
+        except FileExistsError:
+            continue
+        yield i
 member = lambda i: jax.tree_util.tree_map(lambda a: a[i], sc.params)
 def solve(i):
     p = member(i)
     return jax.block_until_ready(kdto.solve(ocp, p, guess=kdto.detumble.problem.default_guess(p),
                                             num_segments=50, solver=kdto.InteriorPoint(**options)))
-solve(mine[0])
+solve(0)
 if not count:
     sys.exit(0)
 (barrier / f"ready{index}").touch()
@@ -55,7 +65,7 @@ while len(list(barrier.glob("ready*"))) < count:
     time.sleep(0.05)
 t0 = time.perf_counter()
 out = []
-for i in mine:
+for i in claims():
     s = solve(i)
     out.append({"member": i, "converged": bool(s.converged), "iterations": int(s.iterations.outer),
                 "cost": float(s.cost)})

@@ -1,6 +1,7 @@
 """`benchmarks/hlo_depth.py`, the latency proxy of issue 19: its count on a hand-written HLO
 module (closed form) and on a tiny problem's compiled interior-point step (the scan's depth
-grows with the mesh; cyclic reduction's grows by less, a slow test)."""
+grows with the mesh; cyclic reduction's grows by less, a slow test; inside the solver's loop it
+is at most the step's alone)."""
 
 import json
 import os
@@ -76,6 +77,21 @@ def test_depth_of_a_hand_written_module_is_its_closed_form():
     row = hlo_depth.depth_of_hlo(_HLO)
     assert row["depth"] == 17
     assert row["data_dependent_loops"] == 1
+
+
+def test_loop_body_depth_is_the_deepest_loop_once():
+    # The 5-trip loop's body (2) and condition (1), once; the data-dependent one is 1 + 1.
+    assert hlo_depth.loop_body_depth(_HLO) == 3
+
+
+def test_the_step_in_the_solvers_loop_is_at_most_the_step_alone(tmp_path):
+    # Inside the loop, XLA may move loop-invariant work out of the body, never add to it; and
+    # the body it measures is the step's, not an inner loop's (the line search's is ~1/20).
+    out = tmp_path / "depth.json"
+    argv = ["--problem", "block", "--segments", "4", "--linear-solver", "scan", "--in-loop"]
+    assert hlo_depth.main([*argv, "--out", str(out)]) == 0
+    (row,) = json.loads(out.read_text())
+    assert row["depth"] / 2 <= row["depth_in_loop"] <= row["depth"]
 
 
 def _depths(tmp_path, *argv):
