@@ -15,6 +15,11 @@ round-trip through memory, so the depth bounds the latency of an iteration from 
     python benchmarks/hlo_depth.py --linear-solver cyclic
     python benchmarks/hlo_depth.py --out benchmarks/results/hlo_depth.json
     python benchmarks/hlo_depth.py --problem block --segments 8 16 --linear-solver scan cyclic
+    python benchmarks/hlo_depth.py --linear-solver cyclic --in-loop   # also `depth_in_loop`
+
+The step is compiled on its own (`depth`), and with `--in-loop` also as the body of a
+`while_loop`, as the solver runs it (`depth_in_loop`, `loop_depth`): there XLA's loop-invariant
+code motion moves the work that depends on the parameters alone out of the body.
 
 The HLO is XLA:CPU's (the machine this runs on) with XLA's default pipeline: where kdto's CPU
 code generator flag is in `XLA_FLAGS` (`kdto.config.cpu_codegen_flags`, which `import kdto`
